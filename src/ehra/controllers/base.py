@@ -1,0 +1,110 @@
+"""Controller interface and registry.
+
+A controller is a :class:`ControllerSpec` of pure functions over explicit state::
+
+    params = spec.make_params(rig, gains, period)     # pytree (gains + nominal model)
+    state  = spec.init(params)                         # pytree
+    u, state = spec.step(state, obs, ref, params)      # u: pump speed command [rad/s]
+    diag   = spec.diagnostics(state, params)           # dict of scalars, recorded
+
+``obs`` is an :class:`ehra.sensors.Obs`, ``ref`` an :class:`ehra.references.Ref`.
+Gains are a frozen, validated dataclass per controller (``spec.gains_cls``); unknown
+gain names are errors. ``period`` is the reference period in s (``None`` if not
+periodic), used by controllers that learn across iterations.
+
+A new controller is one module that builds a ``ControllerSpec`` and calls
+:func:`register`; see ``docs/controllers.md`` for a 50-line example.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from ..errors import ConfigError
+from ..params import from_dict
+
+__all__ = ["ControllerSpec", "register", "get_controller", "list_controllers", "make_gains"]
+
+
+def _no_diagnostics(state, params) -> dict:
+    return {}
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller as pure functions (see module docstring).
+
+    Attributes
+    ----------
+    name : str
+        Registry name (``pid``, ``fpid``, ...).
+    gains_cls : type
+        Frozen dataclass of the gains and options, with documented defaults.
+    make_params : callable
+        ``make_params(rig, gains, period) -> params`` pytree.
+    init : callable
+        ``init(params) -> state``.
+    step : callable
+        ``step(state, obs, ref, params) -> (u, state)``.
+    diagnostics : callable
+        ``diagnostics(state, params) -> dict`` of scalar internals to record.
+    learns : bool
+        Whether the controller learns across iterations of a periodic reference.
+    description : str
+    """
+
+    name: str
+    gains_cls: type
+    make_params: Callable
+    init: Callable
+    step: Callable
+    diagnostics: Callable = _no_diagnostics
+    learns: bool = False
+    description: str = ""
+
+
+_REGISTRY: dict[str, ControllerSpec] = {}
+
+
+def register(spec: ControllerSpec) -> ControllerSpec:
+    """Add ``spec`` to the registry (replacing one of the same name)."""
+    _REGISTRY[spec.name] = spec
+    return spec
+
+
+def list_controllers() -> list[str]:
+    _load_builtin()
+    return list(_REGISTRY)
+
+
+def get_controller(name: str | ControllerSpec) -> ControllerSpec:
+    """Controller by name (or pass a spec through)."""
+    if isinstance(name, ControllerSpec):
+        return name
+    _load_builtin()
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ConfigError(f"unknown controller {name!r}: expected one of {list(_REGISTRY)}") from None
+
+
+def make_gains(spec: ControllerSpec, overrides: dict[str, Any] | None = None, base=None):
+    """Gains of ``spec`` from its defaults (or ``base``) updated by ``overrides``."""
+    overrides = overrides or {}
+    return from_dict(spec.gains_cls, overrides, base=base, prefix=f"gains.{spec.name}")
+
+
+_BUILTIN = ("pid", "fpid", "fsmc", "backstepping")
+
+
+def _load_builtin():
+    import importlib
+
+    for mod in _BUILTIN:
+        try:
+            importlib.import_module(f"ehra.controllers.{mod}")
+        except ModuleNotFoundError as exc:  # a controller module not written yet
+            if exc.name != f"ehra.controllers.{mod}":
+                raise

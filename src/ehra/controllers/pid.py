@@ -1,0 +1,92 @@
+"""Discrete PID on the angle error, the paper's baseline.
+
+Law at sample k (``e = r - theta_meas``, period ``dt``)::
+
+    P = kp e
+    D = (tf D + kd (e - e_prev)) / (tf + dt)          # filtered derivative, tf >= 0
+    v = P + ki * integ + D
+    u = clip(v, -u_max, u_max)
+    integ += e dt    unless anti-windup is on and the output is saturated with e
+                     driving it further into saturation (conditional integration)
+
+With ``tf = 0`` and ``anti_windup = False`` this is exactly the PID of benchmark P0
+(``integ`` is updated before it is used, as there).
+
+Gains are in pump-speed units: ``kp`` [(rad/s)/rad], ``ki`` [(rad/s)/(rad s)],
+``kd`` [(rad/s)/(rad/s)]. Tuning of the defaults for ``ehra-rig-v1``: see
+``docs/controllers.md``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from ..params import param, params_dataclass, static
+from .base import ControllerSpec, register
+
+
+@params_dataclass
+class PIDGains:
+    """PID gains and options (pump-speed units, see module docstring)."""
+
+    kp: float = param(600.0, "(rad/s)/rad", 0.0, lo_open=False)
+    ki: float = param(3000.0, "(rad/s)/(rad s)", 0.0, lo_open=False)
+    kd: float = param(5.0, "(rad/s)/(rad/s)", 0.0, lo_open=False)
+    tf: float = param(2.0e-3, "s", 0.0, lo_open=False, doc="derivative filter time constant")
+    u_max: float = param(0.0, "rad/s", 0.0, lo_open=False, doc="output limit (0: the drive speed limit)")
+    anti_windup: bool = static(True)
+
+
+@params_dataclass
+class PIDParams:
+    gains: PIDGains
+    dt: float
+    u_max: float
+
+
+class PIDState(NamedTuple):
+    integ: float
+    e_prev: float
+    d: float
+
+
+def make_params(rig, gains: PIDGains, period=None) -> PIDParams:
+    u_max = gains.u_max if float(gains.u_max) > 0 else rig.drive.speed_limit
+    return PIDParams(gains=gains, dt=rig.control.sample_time, u_max=u_max)
+
+
+def init(params: PIDParams) -> PIDState:
+    z = jnp.asarray(0.0)
+    return PIDState(integ=z, e_prev=z, d=z)
+
+
+def step(state: PIDState, obs, ref, params: PIDParams):
+    g, dt = params.gains, params.dt
+    e = ref.r - obs.theta
+    integ = state.integ + e * dt
+    d = (g.tf * state.d + g.kd * (e - state.e_prev)) / (g.tf + dt)
+    v = g.kp * e + g.ki * integ + d
+    u = jnp.clip(v, -params.u_max, params.u_max)
+    if g.anti_windup:
+        winding = (v != u) & (jnp.sign(e) == jnp.sign(v))
+        integ = jnp.where(winding, state.integ, integ)
+    return u, PIDState(integ=integ, e_prev=e, d=d)
+
+
+def diagnostics(state: PIDState, params: PIDParams) -> dict:
+    return {"integral": state.integ}
+
+
+SPEC = register(
+    ControllerSpec(
+        name="pid",
+        gains_cls=PIDGains,
+        make_params=make_params,
+        init=init,
+        step=step,
+        diagnostics=diagnostics,
+        description="discrete PID with filtered derivative, saturation and anti-windup",
+    )
+)

@@ -1,0 +1,35 @@
+"""Exception hierarchy of ehra.
+
+Every error raised for bad user input derives from :class:`EhraError`, itself a
+:class:`ValueError`, and names the parameter, the value and what was expected.
+"""
+
+from __future__ import annotations
+
+
+class EhraError(ValueError):
+    """Base class of every user-facing ehra error."""
+
+
+class ParameterError(EhraError):
+    """A physical or numerical parameter is out of its allowed range."""
+
+
+class ConfigError(EhraError):
+    """A configuration file or override is malformed (unknown key, bad type)."""
+
+
+class ReferenceSpecError(EhraError):
+    """A reference trajectory is invalid or not realisable by the rig."""
+
+
+class SimulationError(EhraError):
+    """A simulation produced a non-finite state or could not be set up."""
+
+
+def describe_range(lo, hi, lo_open, hi_open) -> str:
+    left = "(" if lo_open else "["
+    right = ")" if hi_open else "]"
+    lo_s = "-inf" if lo is None else repr(lo)
+    hi_s = "inf" if hi is None else repr(hi)
+    return f"{left}{lo_s}, {hi_s}{right}"

@@ -1,0 +1,57 @@
+"""Fixed-step integrators for the plant between control samples.
+
+The plant is integrated over each control period with ``substeps`` equal steps of a
+fixed-step explicit Runge-Kutta method, the input held (zero-order hold). The default,
+classical RK4 at 10 kHz for a 1 kHz controller, is chosen because:
+
+* the hold makes the input piecewise constant, so a fixed step aligned with the samples
+  never straddles a discontinuity of ``u``;
+* the stiffest modes of ``ehra-rig-v1`` (check valves at full opening, relief valves,
+  the friction regularisation, the end stops) have |lambda| <= about 5e3 1/s, i.e.
+  ``h |lambda| <= 0.5`` at h = 0.1 ms, well inside RK4's stability bound (2.78);
+* it is 4th-order accurate: against ``solve_ivp(Radau, rtol=1e-10)`` the closed-loop
+  angle error is below 1e-6 rad (tests/test_accuracy.py, figures in docs/model.md);
+* it vectorises and compiles to a tight loop, which implicit or adaptive methods do not.
+"""
+
+from __future__ import annotations
+
+import jax
+
+__all__ = ["step_rk4", "step_rk2", "step_euler", "integrate", "METHODS"]
+
+
+def step_rk4(rhs, t, x, u, params, h):
+    """One classical Runge-Kutta 4 step of ``x' = rhs(t, x, u, params)``."""
+    hh = 0.5 * h
+    k1 = rhs(t, x, u, params)
+    k2 = rhs(t + hh, x + hh * k1, u, params)
+    k3 = rhs(t + hh, x + hh * k2, u, params)
+    k4 = rhs(t + h, x + h * k3, u, params)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def step_rk2(rhs, t, x, u, params, h):
+    """One Heun (explicit trapezoidal, order 2) step."""
+    k1 = rhs(t, x, u, params)
+    k2 = rhs(t + h, x + h * k1, u, params)
+    return x + (0.5 * h) * (k1 + k2)
+
+
+def step_euler(rhs, t, x, u, params, h):
+    """One explicit Euler step (order 1; for comparisons only)."""
+    return x + h * rhs(t, x, u, params)
+
+
+METHODS = {"rk4": step_rk4, "rk2": step_rk2, "euler": step_euler}
+
+
+def integrate(rhs, t0, x, u, params, dt, substeps: int, method: str = "rk4"):
+    """Integrate over ``[t0, t0 + dt]`` with ``substeps`` steps of ``method``, ``u`` held."""
+    stepper = METHODS[method]
+    h = dt / substeps
+
+    def body(j, xj):
+        return stepper(rhs, t0 + j * h, xj, u, params, h)
+
+    return jax.lax.fori_loop(0, substeps, body, x, unroll=True)
