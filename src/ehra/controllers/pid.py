@@ -31,9 +31,9 @@ from .base import ControllerSpec, register
 class PIDGains:
     """PID gains and options (pump-speed units, see module docstring)."""
 
-    kp: float = param(600.0, "(rad/s)/rad", 0.0, lo_open=False)
-    ki: float = param(3000.0, "(rad/s)/(rad s)", 0.0, lo_open=False)
-    kd: float = param(5.0, "(rad/s)/(rad/s)", 0.0, lo_open=False)
+    kp: float = param(250.0, "(rad/s)/rad", 0.0, lo_open=False)
+    ki: float = param(2000.0, "(rad/s)/(rad s)", 0.0, lo_open=False)
+    kd: float = param(0.5, "(rad/s)/(rad/s)", 0.0, lo_open=False)
     tf: float = param(2.0e-3, "s", 0.0, lo_open=False, doc="derivative filter time constant")
     u_max: float = param(0.0, "rad/s", 0.0, lo_open=False, doc="output limit (0: the drive speed limit)")
     anti_windup: bool = static(True)
