@@ -1,0 +1,1278 @@
+"""Grid sweeps and Monte Carlo studies: the study model and the execution engine.
+
+A *study* (a TOML file, see ``docs/robustness.md``) names a base configuration (rig
+preset and overrides, reference, disturbance, controller gains), the controllers to
+compare, grid **axes** (``[[axis]]``: a parameter path and its values) and random
+**parameters** (``[[param]]``: a parameter path and its distribution). Its scenarios
+are the product of the grid points and the draws (``repeats`` draws per grid point in
+a sweep, ``n`` in a Monte Carlo study)::
+
+    scenario id = draw * n_grid + grid_index
+
+Every scenario runs once per controller, on the same plant, reference, disturbance
+and noise seed (a paired design). Parameter paths:
+
+=============================== ==============================================================
+path                            what it changes
+=============================== ==============================================================
+``rig.<component>.<field>``     a float field of the rig (``rig.actuator.inertia``)
+``reference.<field>``           a field of the reference (``reference.frequency``)
+``disturbance.<field>``         a float field of the disturbance (``disturbance.noise_std``)
+``disturbance.load_step_pct``   a load step of this % of the scenario's nominal load torque
+                                at ``load_step_time`` (default: half the duration)
+``gains.<controller>.<field>``  a gain of one controller (the others are unchanged)
+``delay_steps``                 the extra transport delay of the command [control steps]
+=============================== ==============================================================
+
+with an operation ``op``: ``set`` (the value), ``scale`` (base value times the value),
+``percent`` (base value times ``1 + value/100``) or ``add`` (base value plus the value).
+The controllers are designed on the nominal (base) rig unless ``design = "perturbed"``.
+
+Reproducibility: the noise seed of draw ``d`` is ``ehra.sim.scenario_seeds(seed, n)[d]``
+and its parameter values come from ``numpy.random.default_rng(SeedSequence(seed,
+spawn_key=(d,)))``, so a scenario's values depend only on the study seed and its draw
+index (running 500 draws gives the first 500 rows of running 1000).
+
+Execution: the scenarios of one controller and one delay are cut into chunks of
+``chunk_size`` and each chunk runs as one vmapped program
+(:func:`ehra.sim.simulate_batch`, only the final sample stored: the scores come from the
+in-loop streaming accumulator). The last chunk of a group is padded to the same shape,
+so there is one compiled program per controller and delay. Chunks run in worker
+processes (``jobs``) or on a Dask cluster (``scheduler``); each finished chunk is written
+at once to ``DIR/results/chunk-<id>.parquet`` (temporary name, then an atomic rename),
+so an interruption loses at most the chunks in flight, and running again skips the
+finished chunks. ``DIR/study.json`` holds the study and its hash; a rerun with a
+different study in the same directory is an error.
+
+Status: a run is ``failed`` (with its reason, never dropped) when its state became
+non-finite (``Result.first_bad_step >= 0``), a score is not finite, or its max |e|
+exceeds ``fail_error_rad`` (default: half the stroke, i.e. the actuator ran away);
+a scenario whose drawn parameters are invalid is ``failed`` for every controller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import itertools
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError, EhraError
+
+__all__ = [
+    "Axis",
+    "Distribution",
+    "Study",
+    "Chunk",
+    "load_study",
+    "parse_study",
+    "list_studies",
+    "scenario_table",
+    "plan_chunks",
+    "build_scenario",
+    "run_chunk",
+    "run_study",
+    "read_results",
+    "STATUS_OK",
+    "STATUS_FAILED",
+]
+
+STATUS_OK = "ok"
+STATUS_FAILED = "failed"
+
+OPS = ("set", "scale", "percent", "add")
+DISTS = {
+    "normal": ("mean", "std"),
+    "uniform": ("low", "high"),
+    "lognormal": ("median", "sigma"),
+    "integers": ("low", "high"),
+    "choice": ("values",),
+}
+_DIST_OPTIONAL = {"clip", "p", "median"}
+REFERENCE_KINDS = ("sine", "chirp", "multistep", "sawtooth")
+FIXED_COLUMNS = (
+    "scenario",
+    "draw",
+    "grid",
+    "seed",
+    "controller",
+    "chunk",
+    "delay_steps",
+    "status",
+    "reason",
+    "first_bad_step",
+)
+_TOP_KEYS = {
+    "name", "description", "kind", "seed", "preset", "plant", "controllers", "duration",
+    "chunk_size", "repeats", "n", "delay_steps", "fail_error_rad", "design", "load_step_time",
+    "rig", "reference", "disturbance", "gains", "axis", "param",
+}
+
+
+# ---------------------------------------------------------------------------
+# Study model
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One grid axis.
+
+    Attributes
+    ----------
+    name : str
+        Column name in the results.
+    path : str
+        Parameter path (module docstring).
+    op : str
+        ``set``, ``scale``, ``percent`` or ``add``.
+    values : tuple of float
+        Grid values (units of the parameter, or factor / % for ``scale`` / ``percent``).
+    """
+
+    name: str
+    path: str
+    op: str
+    values: tuple
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """One randomly drawn parameter.
+
+    Attributes
+    ----------
+    name, path, op : str
+        As for :class:`Axis`.
+    dist : str
+        ``normal`` (mean, std), ``uniform`` (low, high), ``lognormal`` (median, sigma:
+        ``median * exp(sigma z)``), ``integers`` (low, high, both included) or ``choice``
+        (values, optional probabilities p).
+    args : tuple of (str, value)
+        The distribution's parameters.
+    clip : tuple or None
+        ``(lo, hi)``: draws are clipped to this interval.
+    """
+
+    name: str
+    path: str
+    op: str
+    dist: str
+    args: tuple
+    clip: tuple | None = None
+
+    def kwargs(self) -> dict:
+        return dict(self.args)
+
+    def draw(self, rng: np.random.Generator):
+        """One value from ``rng`` (a NumPy Generator)."""
+        a = self.kwargs()
+        if self.dist == "normal":
+            v = rng.normal(a["mean"], a["std"])
+        elif self.dist == "uniform":
+            v = rng.uniform(a["low"], a["high"])
+        elif self.dist == "lognormal":
+            v = a.get("median", 1.0) * math.exp(a["sigma"] * rng.standard_normal())
+        elif self.dist == "integers":
+            v = int(rng.integers(int(a["low"]), int(a["high"]) + 1))
+        else:  # choice
+            vals = list(a["values"])
+            v = vals[int(rng.choice(len(vals), p=a.get("p")))]
+        if self.clip is not None:
+            v = type(v)(min(max(v, self.clip[0]), self.clip[1]))
+        return v
+
+    def extremes(self) -> list:
+        """Values at the ends of the support (the median for unbounded ones)."""
+        a = self.kwargs()
+        if self.dist in ("uniform", "integers"):
+            out = [a["low"], a["high"]]
+        elif self.dist == "choice":
+            out = list(a["values"])
+        elif self.dist == "normal":
+            out = [a["mean"]]
+        else:
+            out = [a.get("median", 1.0)]
+        if self.clip is not None:
+            out = [min(max(v, self.clip[0]), self.clip[1]) for v in out] + list(self.clip)
+        return out
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study (see the module docstring and ``docs/robustness.md``).
+
+    Attributes
+    ----------
+    name, description, kind : str
+        ``kind`` is ``sweep`` or ``montecarlo``.
+    seed : int
+        Master seed of every random number of the study.
+    preset, plant : str
+        Rig preset and plant model (``hifi`` or ``design``).
+    controllers : tuple of str
+    duration : float
+        Run length [s].
+    chunk_size : int
+        Scenarios per vmapped program.
+    n_draws : int
+        Draws per grid point (``repeats`` of a sweep, ``n`` of a Monte Carlo study).
+    delay_steps : int
+        Base extra delay of the command [control steps].
+    fail_error_rad : float
+        A run whose max |e| exceeds this is failed [rad].
+    design : str
+        ``nominal``: controllers are designed on the base rig; ``perturbed``: on each
+        scenario's rig.
+    load_step_time : float
+        Time of the ``disturbance.load_step_pct`` step [s].
+    config : dict
+        The study table as read (for the hash and ``study.json``).
+    axes : tuple of Axis
+    params : tuple of Distribution
+    """
+
+    name: str
+    description: str
+    kind: str
+    seed: int
+    preset: str
+    plant: str
+    controllers: tuple
+    duration: float
+    chunk_size: int
+    n_draws: int
+    delay_steps: int
+    fail_error_rad: float
+    design: str
+    load_step_time: float
+    config: dict = field(repr=False)
+    axes: tuple = ()
+    params: tuple = ()
+
+    # -- derived objects (rebuilt on demand; the study stays a plain picklable value) --
+    @functools.cached_property
+    def base_rig(self):
+        from ..params import Rig, from_dict
+        from ..presets import get_preset
+
+        rig = get_preset(self.preset)
+        return from_dict(Rig, self.config.get("rig", {}), base=rig, prefix="rig")
+
+    @functools.cached_property
+    def base_reference(self):
+        return _build_reference(self.config.get("reference", {}))
+
+    def base_disturbance(self, rig=None):
+        return _build_disturbance(self.config.get("disturbance", {}), rig or self.base_rig, self.duration)
+
+    def base_gains(self, controller: str):
+        from ..controllers import get_controller, make_gains
+
+        cache = self.__dict__.setdefault("_gains_cache", {})
+        if controller not in cache:
+            cache[controller] = make_gains(get_controller(controller), self.config.get("gains", {}).get(controller, {}))
+        return cache[controller]
+
+    @property
+    def n_grid(self) -> int:
+        return int(np.prod([len(a.values) for a in self.axes])) if self.axes else 1
+
+    @property
+    def n_scenarios(self) -> int:
+        return self.n_grid * self.n_draws
+
+    @property
+    def items(self) -> tuple:
+        """Axes then random parameters, in file order."""
+        return tuple(self.axes) + tuple(self.params)
+
+    def with_draws(self, n: int) -> "Study":
+        """This study with ``n`` draws (``--n`` of ``ehra montecarlo``)."""
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"n = {n!r}: expected a positive integer number of draws")
+        cfg = dict(self.config)
+        cfg["repeats" if self.kind == "sweep" else "n"] = n
+        return dataclasses.replace(self, n_draws=n, config=cfg)
+
+    def canonical(self) -> dict:
+        """The configuration that determines the results (description left out)."""
+        cfg = {k: v for k, v in self.config.items() if k != "description"}
+        cfg["repeats" if self.kind == "sweep" else "n"] = self.n_draws
+        return cfg
+
+    @property
+    def hash(self) -> str:
+        """SHA-256 of the canonical configuration (hex, 16 characters)."""
+        blob = json.dumps(self.canonical(), sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _err(where: str, msg: str) -> ConfigError:
+    return ConfigError(f"{where}: {msg}")
+
+
+def _check_keys(table, allowed, where):
+    if not isinstance(table, dict):
+        raise _err(where, f"expected a table, got {table!r}")
+    for k in table:
+        if k not in allowed:
+            raise ConfigError(f"unknown key {where + '.' if where else ''}{k!s}: expected one of {sorted(allowed)}")
+
+
+def _number(value, where, lo=None, hi=None, lo_open=True, hi_open=True, integer=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _err(where, f"{value!r} is not a number")
+    if integer and not isinstance(value, int):
+        raise _err(where, f"{value!r}: expected an integer")
+    if not math.isfinite(value):
+        raise _err(where, f"{value!r}: expected a finite number")
+    bad = (lo is not None and (value <= lo if lo_open else value < lo)) or (
+        hi is not None and (value >= hi if hi_open else value > hi)
+    )
+    if bad:
+        from ..errors import describe_range
+
+        raise _err(where, f"{value!r} is out of range: expected {describe_range(lo, hi, lo_open, hi_open)}")
+    return value
+
+
+def _build_reference(table: dict):
+    from .. import references as R
+    from ..params import from_dict
+
+    table = dict(table)
+    if "case" in table:
+        _check_keys(table, {"case"}, "reference")
+        try:
+            return R.paper_case(table["case"])
+        except EhraError as exc:
+            raise ConfigError(f"reference.case: {exc}") from None
+    kind = table.pop("kind", "sine")
+    classes = {"sine": R.Sine, "chirp": R.Chirp, "multistep": R.MultiStep, "sawtooth": R.Sawtooth}
+    if kind not in classes:
+        raise ConfigError(f"reference.kind = {kind!r}: expected one of {list(classes)} (or reference.case)")
+    cls = classes[kind]
+    tuples = {f.name: table.pop(f.name) for f in dataclasses.fields(cls) if f.name in table and isinstance(f.default, tuple)}
+    obj = from_dict(cls, table, prefix="reference")
+    for k, v in tuples.items():
+        if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            raise ConfigError(f"reference.{k} = {v!r}: expected a list of numbers")
+        obj = dataclasses.replace(obj, **{k: tuple(float(x) for x in v)})
+    return obj
+
+
+def _build_disturbance(table: dict, rig, duration: float):
+    from ..disturbances import Disturbance, paper_disturbance
+    from ..params import from_dict
+
+    table = dict(table)
+    preset = table.pop("preset", "none")
+    if preset == "paper":
+        base = paper_disturbance(float(rig.load.torque), duration)
+    elif preset == "none":
+        base = Disturbance()
+    else:
+        raise ConfigError(f"disturbance.preset = {preset!r}: expected 'paper' or 'none'")
+    tuples = {k: table.pop(k) for k in ("step_times", "step_values") if k in table}
+    obj = from_dict(Disturbance, table, base=base, prefix="disturbance")
+    for k, v in tuples.items():
+        if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            raise ConfigError(f"disturbance.{k} = {v!r}: expected a list of numbers")
+    if tuples:
+        obj = dataclasses.replace(
+            obj,
+            step_times=tuple(float(x) for x in tuples.get("step_times", obj.step_times)),
+            step_values=tuple(float(x) for x in tuples.get("step_values", obj.step_values)),
+        )
+    return obj
+
+
+def _parse_item(table, where, is_axis, controllers):
+    keys = {"name", "path", "op"} | ({"values", "linspace"} if is_axis else {"dist"} | _DIST_OPTIONAL | {
+        a for args in DISTS.values() for a in args
+    })
+    _check_keys(table, keys, where)
+    path = table.get("path")
+    if not isinstance(path, str) or not path:
+        raise _err(f"{where}.path", f"{path!r}: expected a parameter path such as 'rig.actuator.inertia'")
+    head = path.split(".")[0]
+    if head not in ("rig", "reference", "disturbance", "gains", "delay_steps"):
+        raise _err(
+            f"{where}.path",
+            f"{path!r}: expected a path starting with rig., reference., disturbance., gains.<controller>. or delay_steps",
+        )
+    if head == "gains":
+        parts = path.split(".")
+        if len(parts) != 3 or parts[1] not in controllers:
+            raise _err(f"{where}.path", f"{path!r}: expected gains.<controller>.<gain> with a controller of {list(controllers)}")
+    op = table.get("op", "set")
+    if op not in OPS:
+        raise _err(f"{where}.op", f"{op!r}: expected one of {list(OPS)}")
+    if path == "delay_steps" and op not in ("set", "add"):
+        raise _err(f"{where}.op", f"{op!r}: delay_steps takes 'set' or 'add'")
+    if path == "disturbance.load_step_pct" and op != "set":
+        raise _err(f"{where}.op", f"{op!r}: disturbance.load_step_pct takes 'set'")
+    name = table.get("name", path)
+    if not isinstance(name, str) or not name:
+        raise _err(f"{where}.name", f"{name!r}: expected a non-empty string")
+    if is_axis:
+        if ("values" in table) == ("linspace" in table):
+            raise _err(where, "expected exactly one of 'values' (a list) or 'linspace' ([start, stop, num])")
+        if "values" in table:
+            vals = table["values"]
+            if not isinstance(vals, list) or not vals:
+                raise _err(f"{where}.values", f"{vals!r}: expected a non-empty list of numbers")
+            vals = tuple(_number(v, f"{where}.values") for v in vals)
+        else:
+            ls = table["linspace"]
+            if not isinstance(ls, list) or len(ls) != 3:
+                raise _err(f"{where}.linspace", f"{ls!r}: expected [start, stop, num]")
+            a, b = _number(ls[0], f"{where}.linspace[0]"), _number(ls[1], f"{where}.linspace[1]")
+            num = _number(ls[2], f"{where}.linspace[2]", 1, None, lo_open=False, integer=True)
+            vals = tuple(float(v) for v in np.round(np.linspace(a, b, num), 12))
+        if len(set(vals)) != len(vals):
+            raise _err(f"{where}.values", f"{list(vals)!r}: values repeat")
+        if path == "delay_steps":
+            for v in vals:
+                if not float(v).is_integer():
+                    raise _err(f"{where}.values", f"{v!r}: delay_steps needs integers")
+            vals = tuple(int(v) for v in vals)
+        return Axis(name=name, path=path, op=op, values=vals)
+    dist = table.get("dist")
+    if dist not in DISTS:
+        raise _err(f"{where}.dist", f"{dist!r}: expected one of {list(DISTS)}")
+    needed = DISTS[dist]
+    allowed_here = set(needed) | {"clip"} | ({"p"} if dist == "choice" else set()) | (
+        {"median"} if dist == "lognormal" else set()
+    )
+    for k in table:
+        if k not in allowed_here | {"name", "path", "op", "dist"}:
+            raise ConfigError(f"unknown key {where}.{k} for dist {dist!r}: expected one of {sorted(allowed_here)}")
+    args = {}
+    for k in needed:
+        if k == "median" and k not in table:
+            continue
+        if k not in table:
+            raise _err(where, f"dist {dist!r} needs {k!r}")
+    if dist == "normal":
+        args["mean"] = float(_number(table["mean"], f"{where}.mean"))
+        args["std"] = float(_number(table["std"], f"{where}.std", 0.0))
+    elif dist == "uniform":
+        lo, hi = _number(table["low"], f"{where}.low"), _number(table["high"], f"{where}.high")
+        if not hi > lo:
+            raise _err(f"{where}.high", f"{hi!r} must exceed low = {lo!r}")
+        args.update(low=float(lo), high=float(hi))
+    elif dist == "lognormal":
+        args["median"] = float(_number(table.get("median", 1.0), f"{where}.median", 0.0))
+        args["sigma"] = float(_number(table["sigma"], f"{where}.sigma", 0.0))
+    elif dist == "integers":
+        lo = _number(table["low"], f"{where}.low", integer=True)
+        hi = _number(table["high"], f"{where}.high", integer=True)
+        if hi < lo:
+            raise _err(f"{where}.high", f"{hi!r} must be >= low = {lo!r}")
+        args.update(low=lo, high=hi)
+    else:
+        vals = table["values"]
+        if not isinstance(vals, list) or not vals:
+            raise _err(f"{where}.values", f"{vals!r}: expected a non-empty list of numbers")
+        args["values"] = tuple(_number(v, f"{where}.values") for v in vals)
+        if "p" in table:
+            p = table["p"]
+            if not isinstance(p, list) or len(p) != len(vals):
+                raise _err(f"{where}.p", f"{p!r}: expected {len(vals)} probabilities")
+            p = tuple(float(_number(x, f"{where}.p", 0.0, 1.0, lo_open=False, hi_open=False)) for x in p)
+            if abs(sum(p) - 1.0) > 1e-9:
+                raise _err(f"{where}.p", f"{list(p)!r} sums to {sum(p)!r}: expected 1")
+            args["p"] = p
+    clip = None
+    if "clip" in table:
+        c = table["clip"]
+        if not isinstance(c, list) or len(c) != 2:
+            raise _err(f"{where}.clip", f"{c!r}: expected [lo, hi]")
+        lo, hi = _number(c[0], f"{where}.clip[0]"), _number(c[1], f"{where}.clip[1]")
+        if not hi > lo:
+            raise _err(f"{where}.clip", f"{c!r}: expected lo < hi")
+        clip = (lo, hi)
+    if path == "delay_steps" and dist not in ("integers", "choice"):
+        raise _err(f"{where}.dist", f"{dist!r}: delay_steps needs an integer distribution ('integers' or 'choice')")
+    return Distribution(name=name, path=path, op=op, dist=dist, args=tuple(sorted(args.items())), clip=clip)
+
+
+def parse_study(data: dict, source: str = "<study>", check_controllers: bool = True) -> Study:
+    """Validate a study table (as read from TOML) and return a :class:`Study`.
+
+    Parameters
+    ----------
+    data : dict
+        The study table (see ``docs/robustness.md``).
+    source : str
+        Where it came from (for messages).
+    check_controllers : bool
+        Check that every controller is registered (``ehra.controllers.list_controllers``).
+
+    Raises
+    ------
+    ConfigError
+        Unknown keys, bad types, impossible ranges or values outside a parameter's range,
+        naming the field.
+    """
+    from ..controllers import list_controllers
+    from ..metrics import METRIC_NAMES
+    from ..sim import n_steps_for
+
+    _check_keys(data, _TOP_KEYS, "")
+    for req in ("name", "kind", "controllers"):
+        if req not in data:
+            raise ConfigError(f"{source}: missing key {req!r}")
+    name = data["name"]
+    if not isinstance(name, str) or not name:
+        raise _err("name", f"{name!r}: expected a non-empty string")
+    kind = data["kind"]
+    if kind not in ("sweep", "montecarlo"):
+        raise _err("kind", f"{kind!r}: expected 'sweep' or 'montecarlo'")
+    seed = _number(data.get("seed", 0), "seed", 0, 2**63, lo_open=False, integer=True)
+    preset = data.get("preset", "ehra-rig-v1")
+    plant = data.get("plant", "hifi")
+    if plant not in ("hifi", "design"):
+        raise _err("plant", f"{plant!r}: expected 'hifi' or 'design'")
+    ctrls = data["controllers"]
+    if not isinstance(ctrls, list) or not ctrls or not all(isinstance(c, str) for c in ctrls):
+        raise _err("controllers", f"{ctrls!r}: expected a non-empty list of controller names")
+    if len(set(ctrls)) != len(ctrls):
+        raise _err("controllers", f"{ctrls!r}: names repeat")
+    if check_controllers:
+        available = list_controllers()
+        missing = [c for c in ctrls if c not in available]
+        if missing:
+            raise _err(
+                "controllers",
+                f"{missing!r} not available in this installation (registered: {available}); "
+                "remove them from the study or install the controller modules",
+            )
+    duration = float(_number(data.get("duration", 20.0), "duration", 0.0))
+    chunk_size = _number(data.get("chunk_size", 64), "chunk_size", 1, None, lo_open=False, integer=True)
+    repeats = _number(data.get("repeats", 1), "repeats", 1, None, lo_open=False, integer=True)
+    n = _number(data.get("n", 100), "n", 1, None, lo_open=False, integer=True)
+    delay = _number(data.get("delay_steps", 0), "delay_steps", 0, None, lo_open=False, integer=True)
+    design = data.get("design", "nominal")
+    if design not in ("nominal", "perturbed"):
+        raise _err("design", f"{design!r}: expected 'nominal' or 'perturbed'")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise _err("description", f"{description!r}: expected a string")
+    for t in ("rig", "reference", "disturbance", "gains"):
+        if t in data and not isinstance(data[t], dict):
+            raise _err(t, f"expected a table, got {data[t]!r}")
+    for c in data.get("gains", {}):
+        if c not in ctrls:
+            raise ConfigError(f"unknown key gains.{c}: expected one of the study's controllers {ctrls}")
+    axes_raw = data.get("axis", [])
+    params_raw = data.get("param", [])
+    if not isinstance(axes_raw, list) or not isinstance(params_raw, list):
+        raise ConfigError("axis and param: expected arrays of tables ([[axis]], [[param]])")
+    axes = tuple(_parse_item(t, f"axis[{i}]", True, ctrls) for i, t in enumerate(axes_raw))
+    params = tuple(_parse_item(t, f"param[{i}]", False, ctrls) for i, t in enumerate(params_raw))
+    names = [it.name for it in axes + params]
+    for nm in names:
+        if names.count(nm) > 1:
+            raise ConfigError(f"parameter name {nm!r} is used twice in axis/param: expected unique names")
+        if nm in FIXED_COLUMNS or nm in METRIC_NAMES:
+            raise ConfigError(f"parameter name {nm!r} clashes with a results column: choose another 'name'")
+    paths = [it.path for it in axes + params]
+    for p in paths:
+        if paths.count(p) > 1:
+            raise ConfigError(f"parameter path {p!r} appears twice in axis/param: expected each path once")
+    if kind == "sweep" and not axes:
+        raise ConfigError(f"{source}: a sweep needs at least one [[axis]]")
+    if kind == "montecarlo" and not params:
+        raise ConfigError(f"{source}: a Monte Carlo study needs at least one [[param]]")
+
+    # base objects: build them now so their errors surface at load time
+    from ..params import Rig, from_dict
+    from ..presets import get_preset
+
+    rig = from_dict(Rig, data.get("rig", {}), base=get_preset(preset), prefix="rig")
+    try:
+        n_steps_for(duration, float(rig.control.sample_time))
+    except ConfigError as exc:
+        raise ConfigError(f"duration: {exc}") from None
+    lst = data.get("load_step_time", duration / 2.0)
+    lst = float(_number(lst, "load_step_time", 0.0, duration))
+    fail = data.get("fail_error_rad", 0.5 * float(rig.actuator.theta_max - rig.actuator.theta_min))
+    fail = float(_number(fail, "fail_error_rad", 0.0))
+    study = Study(
+        name=name, description=description, kind=kind, seed=int(seed), preset=preset, plant=plant,
+        controllers=tuple(ctrls), duration=duration, chunk_size=int(chunk_size),
+        n_draws=int(repeats if kind == "sweep" else n), delay_steps=int(delay), fail_error_rad=fail,
+        design=design, load_step_time=lst, config=json.loads(json.dumps(data)), axes=axes, params=params,
+    )
+    _validate_values(study, check_controllers)
+    return study
+
+
+def _validate_values(study: Study, check_controllers: bool) -> None:
+    """Build every axis value and every distribution extreme alone on the base scenario."""
+    from ..references import check_feasible
+
+    base_rig = study.base_rig
+    ref = study.base_reference
+    study.base_disturbance(base_rig)
+    if check_controllers:
+        for c in study.controllers:
+            study.base_gains(c)
+    check_feasible(ref, base_rig, study.duration)
+    for i, it in enumerate(study.items):
+        where = f"{'axis' if isinstance(it, Axis) else 'param'}[{i if isinstance(it, Axis) else i - len(study.axes)}]"
+        vals = it.values if isinstance(it, Axis) else it.extremes()
+        for v in vals:
+            if not check_controllers and it.path.startswith("gains."):
+                continue
+            try:
+                sc = build_scenario(study, {it.name: v}, only=(it,))
+            except EhraError as exc:
+                raise ConfigError(f"{where} ({it.path}) value {v!r}: {exc}") from None
+            if it.path.startswith("reference."):
+                try:
+                    check_feasible(sc["reference"], base_rig, study.duration)
+                except EhraError as exc:
+                    raise ConfigError(f"{where} ({it.path}) value {v!r}: {exc}") from None
+
+
+def list_studies() -> list[str]:
+    """Names of the studies shipped in the package (``ehra/data/studies/*.toml``)."""
+    folder = resources.files("ehra") / "data" / "studies"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_study(path, check_controllers: bool = True) -> Study:
+    """Read and validate a study file, or a shipped study by name (``paper-robustness``).
+
+    Raises
+    ------
+    ConfigError
+        The file is missing, is not valid TOML, or fails validation.
+    """
+    p = Path(path)
+    if not p.exists():
+        shipped = resources.files("ehra") / "data" / "studies" / f"{path}.toml"
+        if shipped.is_file():
+            text = shipped.read_text()
+            source = f"{path} (shipped)"
+        else:
+            raise ConfigError(f"study {str(path)!r}: no such file and no shipped study of that name ({list_studies()})")
+    else:
+        text = p.read_text()
+        source = str(p)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    return parse_study(data, source, check_controllers)
+
+
+# ---------------------------------------------------------------------------
+# Scenarios
+# ---------------------------------------------------------------------------
+
+
+def _get_path(obj, path):
+    for part in path.split("."):
+        if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj)}:
+            raise ConfigError(f"unknown parameter path component {part!r} in {path!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def _apply(op, base, v):
+    if isinstance(base, (bool, str)) or dataclasses.is_dataclass(base) or isinstance(base, tuple):
+        raise ConfigError(f"not a numeric parameter (value {base!r})")
+    base = float(base)
+    if op == "set":
+        return float(v)
+    if op == "scale":
+        return base * v
+    if op == "percent":
+        return base * (1.0 + v / 100.0)
+    return base + v
+
+
+def build_scenario(study: Study, values: dict, only=None) -> dict:
+    """The objects of one scenario.
+
+    Parameters
+    ----------
+    study : Study
+    values : dict
+        Parameter name -> value (of the study's axes and params; missing ones keep
+        their base value).
+    only : sequence of Axis/Distribution, optional
+        Apply only these items (validation).
+
+    Returns
+    -------
+    dict
+        ``rig`` (plant), ``design_rig``, ``reference``, ``disturbance``, ``gains``
+        (controller -> gains dataclass or dict), ``delay_steps``.
+
+    Raises
+    ------
+    EhraError
+        A value is outside its parameter's range.
+    """
+    from ..params import replace_path
+
+    items = study.items if only is None else tuple(only)
+    base_rig = study.base_rig
+    rig = base_rig
+    ref = study.base_reference
+    ref0 = ref
+    gains: dict[str, Any] = {}
+    delay = study.delay_steps
+    dist_vals = {}
+    load_step = None
+    for it in items:
+        if it.name not in values:
+            continue
+        v = values[it.name]
+        head, _, rest = it.path.partition(".")
+        if head == "rig":
+            rig = replace_path(rig, rest, _apply(it.op, _get_path(base_rig, rest), v))
+        elif head == "reference":
+            ref = replace_path(ref, rest, _apply(it.op, _get_path(ref0, rest), v))
+        elif head == "disturbance":
+            if rest == "load_step_pct":
+                load_step = float(v)
+            else:
+                dist_vals[rest] = (it.op, v)
+        elif head == "gains":
+            ctrl, _, gname = rest.partition(".")
+            if ctrl not in gains:
+                gains[ctrl] = study.base_gains(ctrl)
+            gains[ctrl] = replace_path(gains[ctrl], gname, _apply(it.op, _get_path(study.base_gains(ctrl), gname), v))
+        else:  # delay_steps
+            iv = int(round(float(v)))
+            delay = iv if it.op == "set" else study.delay_steps + iv
+            if delay < 0:
+                raise ConfigError(f"delay_steps = {delay}: expected a non-negative integer")
+    dist0 = study.base_disturbance(rig)
+    dist = dist0
+    for rest, (op, v) in dist_vals.items():
+        dist = replace_path(dist, rest, _apply(op, _get_path(dist0, rest), v))
+    if any(it.path == "disturbance.load_step_pct" for it in study.items):
+        pct = 0.0 if load_step is None else load_step
+        dist = dataclasses.replace(
+            dist,
+            step_times=tuple(dist.step_times) + (study.load_step_time,),
+            step_values=tuple(dist.step_values) + (pct / 100.0 * float(rig.load.torque),),
+        )
+    return {
+        "rig": rig,
+        "design_rig": base_rig if study.design == "nominal" else rig,
+        "reference": ref,
+        "disturbance": dist,
+        "gains": gains,
+        "delay_steps": delay,
+    }
+
+
+def scenario_table(study: Study):
+    """The scenarios of ``study`` as a :class:`pandas.DataFrame`.
+
+    Columns: ``scenario``, ``draw``, ``grid``, ``seed`` (of the noise), one column per
+    axis and per random parameter, and ``delay_steps``. Rows are ordered by scenario id.
+    """
+    import pandas as pd
+
+    from ..sim import scenario_seeds
+
+    grid = list(itertools.product(*[a.values for a in study.axes])) if study.axes else [()]
+    n_grid = len(grid)
+    seeds = scenario_seeds(study.seed, study.n_draws)
+    rows = []
+    for d in range(study.n_draws):
+        rng = np.random.default_rng(np.random.SeedSequence(study.seed, spawn_key=(d,)))
+        drawn = {p.name: p.draw(rng) for p in study.params}
+        for g, point in enumerate(grid):
+            row = {"scenario": d * n_grid + g, "draw": d, "grid": g, "seed": int(seeds[d])}
+            row.update({a.name: v for a, v in zip(study.axes, point)})
+            row.update(drawn)
+            rows.append(row)
+    df = pd.DataFrame(rows)
+    delay_item = [it for it in study.items if it.path == "delay_steps"]
+    if delay_item:
+        it = delay_item[0]
+        col = df[it.name].round().astype(int)
+        df["delay_steps"] = col if it.op == "set" else study.delay_steps + col
+    else:
+        df["delay_steps"] = study.delay_steps
+    return df
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """A batch of scenarios of one controller and one delay, run as one program.
+
+    Attributes
+    ----------
+    id : str
+        ``<controller>-d<delay>-<k>``; also the file name of its results.
+    controller : str
+    delay_steps : int
+    rows : tuple of dict
+        The scenario rows (as in :func:`scenario_table`).
+    shape : int
+        Batch size of the compiled program (rows are padded up to it).
+    """
+
+    id: str
+    controller: str
+    delay_steps: int
+    rows: tuple
+    shape: int
+
+
+def plan_chunks(study: Study, table) -> list[Chunk]:
+    """Cut the scenario table into chunks (deterministic order: controller, delay, id)."""
+    chunks = []
+    records = table.to_dict("records")
+    by_delay: dict[int, list] = {}
+    for r in records:
+        by_delay.setdefault(int(r["delay_steps"]), []).append(r)
+    for ctrl in study.controllers:
+        for delay in sorted(by_delay):
+            group = by_delay[delay]
+            shape = min(study.chunk_size, len(group))
+            for k in range(0, len(group), shape):
+                chunks.append(
+                    Chunk(
+                        id=f"{ctrl}-d{delay}-{k // shape:05d}",
+                        controller=ctrl,
+                        delay_steps=delay,
+                        rows=tuple(group[k : k + shape]),
+                        shape=shape,
+                    )
+                )
+    return chunks
+
+
+# ---------------------------------------------------------------------------
+# Worker side
+# ---------------------------------------------------------------------------
+
+
+def _enable_compile_cache():
+    """Turn on JAX's persistent compilation cache (``$EHRA_JAX_CACHE`` or
+    ``~/.cache/ehra/jax``) so that workers reuse each other's compiled programs."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    path = os.environ.get("EHRA_JAX_CACHE") or str(Path.home() / ".cache" / "ehra" / "jax")
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    except Exception:  # pragma: no cover - a read-only home: run without the cache
+        pass
+
+
+def _clean(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    return v
+
+
+def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
+    """Run one chunk and return its result rows (one per scenario).
+
+    Runs whose state became non-finite, whose scores are not finite, or whose max |e|
+    exceeds ``study.fail_error_rad`` get ``status = 'failed'`` and a ``reason``;
+    scenarios whose parameters are invalid are failed without being simulated.
+
+    Returns
+    -------
+    list of dict
+        Scenario columns, ``controller``, ``chunk``, ``status``, ``reason``,
+        ``first_bad_step`` and every score of :data:`ehra.metrics.METRIC_NAMES`.
+    """
+    import ehra  # noqa: F401  (float64 in a fresh worker)
+
+    from ..metrics import METRIC_NAMES
+    from ..sim import n_steps_for, simulate_batch
+
+    _enable_compile_cache()
+    built, bad = [], {}
+    for i, row in enumerate(chunk.rows):
+        try:
+            built.append((i, build_scenario(study, row)))
+        except EhraError as exc:
+            bad[i] = f"invalid parameters: {exc}"
+    out_rows = []
+    metrics = {}
+    fbs = {}
+    if built:
+        members = list(built) + [built[-1]] * (chunk.shape - len(built))
+        scen = [b for _, b in members]
+        n_steps = n_steps_for(study.duration, float(study.base_rig.control.sample_time))
+        ctrl = chunk.controller
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = simulate_batch(
+                [s["rig"] for s in scen],
+                ctrl,
+                [s["reference"] for s in scen],
+                [s["disturbance"] for s in scen],
+                seeds=[int(chunk.rows[i]["seed"]) for i, _ in members],
+                plant=study.plant,
+                gains=[s["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl)) for s in scen],
+                duration=study.duration,
+                store_every=n_steps,
+                delay_steps=chunk.delay_steps,
+                allow_infeasible=True,
+                design_rigs=[s["design_rig"] for s in scen],
+            )
+        dt = float(res.meta["sample_time"])
+        for j, (i, _) in enumerate(built):
+            metrics[i] = {k: float(np.asarray(res.metrics[k])[j]) for k in METRIC_NAMES}
+            fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt)
+    for i, row in enumerate(chunk.rows):
+        rec = {k: _clean(v) for k, v in row.items()}
+        rec["controller"] = chunk.controller
+        rec["chunk"] = chunk.id
+        if i in bad:
+            rec.update(status=STATUS_FAILED, reason=bad[i], first_bad_step=-1)
+            rec.update({k: float("nan") for k in METRIC_NAMES})
+        else:
+            m = metrics[i]
+            k_bad, dt = fbs[i]
+            reason = ""
+            if k_bad >= 0:
+                reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
+            elif not all(math.isfinite(v) for v in m.values()):
+                reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
+            elif m["max_abs_err_rad"] > study.fail_error_rad:
+                reason = (
+                    f"max |e| = {m['max_abs_err_rad']:.4g} rad exceeds fail_error_rad = "
+                    f"{study.fail_error_rad:.4g} rad (ran away)"
+                )
+            rec.update(status=STATUS_FAILED if reason else STATUS_OK, reason=reason, first_bad_step=k_bad)
+            rec.update(m)
+        out_rows.append(rec)
+    return out_rows
+
+
+def _worker_init():
+    import ehra  # noqa: F401
+
+    _enable_compile_cache()
+
+
+# ---------------------------------------------------------------------------
+# Driver side
+# ---------------------------------------------------------------------------
+
+
+def _results_dir(out: Path) -> Path:
+    return out / "results"
+
+
+def _chunk_file(out: Path, chunk_id: str) -> Path:
+    return _results_dir(out) / f"chunk-{chunk_id}.parquet"
+
+
+def _write_chunk(out: Path, chunk: Chunk, rows: list[dict], columns: list[str]) -> None:
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    df = df[[c for c in columns if c in df.columns]]
+    final = _chunk_file(out, chunk.id)
+    tmp = final.with_name(f".tmp-{os.getpid()}-{final.name}")
+    df.to_parquet(tmp, index=False)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+
+
+def _prepare_out(study: Study, out: Path, table) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    _results_dir(out).mkdir(exist_ok=True)
+    manifest = out / "study.json"
+    if manifest.exists():
+        try:
+            old = json.loads(manifest.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{manifest}: unreadable ({exc}); delete it or choose another --out") from None
+        if old.get("hash") != study.hash:
+            raise ConfigError(
+                f"{out} holds results of another study (hash {old.get('hash')}, name {old.get('name')!r}, "
+                f"{old.get('n_draws')} draws); this one has hash {study.hash} ({study.n_draws} draws): "
+                "use another --out directory or delete it"
+            )
+    else:
+        from .. import __version__
+
+        info = {
+            "name": study.name,
+            "kind": study.kind,
+            "hash": study.hash,
+            "n_draws": study.n_draws,
+            "n_scenarios": study.n_scenarios,
+            "controllers": list(study.controllers),
+            "axes": [a.name for a in study.axes],
+            "params": [p.name for p in study.params],
+            "ehra_version": __version__,
+            "study": study.canonical(),
+            "description": study.description,
+        }
+        tmp = manifest.with_name(".tmp-study.json")
+        tmp.write_text(json.dumps(info, indent=2, default=str))
+        os.replace(tmp, manifest)
+        table.to_parquet(out / "scenarios.parquet", index=False)
+    for stale in _results_dir(out).glob(".tmp-*"):
+        try:
+            stale.unlink()
+        except OSError:  # pragma: no cover
+            pass
+
+
+def _columns(study: Study) -> list[str]:
+    from ..metrics import METRIC_NAMES
+
+    names = [it.name for it in study.items]
+    return ["scenario", "draw", "grid", "seed", "controller", *names, "delay_steps", "chunk", "status",
+            "reason", "first_bad_step", *METRIC_NAMES]
+
+
+class _Progress:
+    def __init__(self, total, initial, desc, enabled):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, desc=desc, unit="run", dynamic_ncols=True,
+                            disable=None, smoothing=0.1)
+        self.failed = 0
+
+    def update(self, rows):
+        self.failed += sum(r["status"] != STATUS_OK for r in rows)
+        if self.bar is not None:
+            self.bar.update(len(rows))
+            self.bar.set_postfix(failed=self.failed)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _local_executor(jobs):
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init)
+
+
+def _dask_client(address: str):
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ConfigError(
+            f"--scheduler {address}: Dask is not installed; install the optional extra: pip install 'ehra[dask]'"
+        ) from None
+    try:
+        return Client(address, timeout="20s")
+    except (OSError, TimeoutError) as exc:
+        raise ConfigError(f"--scheduler {address}: cannot connect to the Dask scheduler ({exc})") from None
+
+
+def run_study(
+    study: Study,
+    out,
+    *,
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    retries: int = 1,
+    log=None,
+):
+    """Run (or resume) ``study`` into directory ``out`` and return the results table.
+
+    Parameters
+    ----------
+    study : Study
+    out : path
+        Output directory: ``study.json``, ``scenarios.parquet``, ``results/`` (one
+        Parquet file per finished chunk).
+    jobs : int, optional
+        Worker processes (default: the number of CPUs; 1 runs in this process).
+    scheduler : str, optional
+        Address of a Dask distributed scheduler (``tcp://HOST:PORT``); overrides ``jobs``.
+    progress : bool
+        Show a tqdm progress bar (runs done, rate, time left) on a terminal.
+    retries : int
+        How often to restart a broken worker pool (a killed worker) before giving up.
+    log : callable, optional
+        Where to print messages (default: stderr).
+
+    Returns
+    -------
+    pandas.DataFrame
+        :func:`read_results` of ``out`` (one row per scenario x controller).
+
+    Raises
+    ------
+    ConfigError
+        ``out`` holds another study's results, or the scheduler is unreachable.
+    SimulationError
+        Some chunks raised an error (the others are kept; rerun to retry them).
+    KeyboardInterrupt
+        After saving every finished chunk (rerun to resume).
+    """
+    from ..errors import SimulationError
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = Path(out)
+    table = scenario_table(study)
+    chunks = plan_chunks(study, table)
+    _prepare_out(study, out, table)
+    columns = _columns(study)
+    todo = [c for c in chunks if not _chunk_file(out, c.id).exists()]
+    n_runs = len(table) * len(study.controllers)
+    done_runs = sum(len(c.rows) for c in chunks if c not in todo)
+    if done_runs:
+        log(f"resuming {study.name}: {len(chunks) - len(todo)} of {len(chunks)} chunks already done")
+    bar = _Progress(n_runs, done_runs, study.name, progress)
+    errors: dict[str, str] = {}
+    t0 = time.perf_counter()
+
+    def finished(chunk, rows):
+        _write_chunk(out, chunk, rows, columns)
+        bar.update(rows)
+
+    try:
+        if scheduler:
+            _run_dask(study, todo, scheduler, finished, errors)
+        elif (jobs or os.cpu_count() or 1) <= 1 or len(todo) <= 1:
+            _enable_compile_cache()
+            for chunk in todo:
+                try:
+                    rows = run_chunk(study, chunk)
+                except EhraError as exc:
+                    errors[chunk.id] = f"{type(exc).__name__}: {exc}"
+                    continue
+                finished(chunk, rows)
+        else:
+            _run_pool(study, todo, jobs or os.cpu_count(), finished, errors, retries, log)
+    except KeyboardInterrupt:
+        bar.close()
+        n_done = sum(_chunk_file(out, c.id).exists() for c in chunks)
+        log(f"interrupted: {n_done} of {len(chunks)} chunks saved in {out}; run the same command again to resume")
+        raise
+    bar.close()
+    if errors:
+        first = next(iter(errors.items()))
+        raise SimulationError(
+            f"{len(errors)} of {len(chunks)} chunks raised an error (first: {first[0]}: {first[1]}); "
+            f"the other chunks are saved in {out}; rerun to retry"
+        )
+    log(f"{study.name}: {n_runs} runs in {out} ({time.perf_counter() - t0:.1f} s this session)")
+    return read_results(out)
+
+
+def _run_pool(study, todo, jobs, finished, errors, retries, log):
+    from concurrent.futures import as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    pending = list(todo)
+    attempt = 0
+    while pending:
+        ex = _local_executor(min(jobs, len(pending)))
+        broken = []
+        try:
+            futures = {ex.submit(run_chunk, study, c): c for c in pending}
+            for fut in as_completed(futures):
+                chunk = futures[fut]
+                try:
+                    rows = fut.result()
+                except BrokenProcessPool:
+                    broken.append(chunk)
+                    continue
+                except Exception as exc:  # an error inside the chunk: keep going
+                    errors[chunk.id] = f"{type(exc).__name__}: {exc}"
+                    continue
+                finished(chunk, rows)
+        except BaseException:
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise
+        ex.shutdown(wait=True)
+        pending = broken
+        if pending:
+            attempt += 1
+            if attempt > retries:
+                for c in pending:
+                    errors[c.id] = "a worker process died (BrokenProcessPool)"
+                return
+            log(f"a worker process died; restarting the pool for {len(pending)} unfinished chunks")
+
+
+def _run_dask(study, todo, address, finished, errors):
+    client = _dask_client(address)
+    try:
+        from distributed import as_completed
+
+        futures = {}
+        for c in todo:
+            f = client.submit(run_chunk, study, c, pure=False, key=f"ehra-{study.hash}-{c.id}-{time.time_ns()}")
+            futures[f] = c
+        try:
+            for fut in as_completed(list(futures)):
+                chunk = futures[fut]
+                try:
+                    rows = fut.result()
+                except Exception as exc:
+                    errors[chunk.id] = f"{type(exc).__name__}: {exc}"
+                    continue
+                finished(chunk, rows)
+        except BaseException:
+            client.cancel(list(futures))
+            raise
+    finally:
+        client.close()
+
+
+def read_results(out):
+    """The results table of directory ``out`` (finished chunks only), sorted by
+    scenario and controller (in the study's order).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per scenario x controller.
+    """
+    import pandas as pd
+
+    out = Path(out)
+    files = sorted(_results_dir(out).glob("chunk-*.parquet"))
+    if not files:
+        return pd.DataFrame()
+    df = pd.concat([pd.read_parquet(f) for f in files], ignore_index=True)
+    order = {c: i for i, c in enumerate(json.loads((out / "study.json").read_text())["controllers"])}
+    df["_c"] = df["controller"].map(order)
+    df = df.sort_values(["scenario", "_c"], kind="stable").drop(columns="_c").reset_index(drop=True)
+    return df
