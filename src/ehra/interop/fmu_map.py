@@ -1,0 +1,283 @@
+"""Map files: which FMU variables are the plant's inputs and outputs.
+
+A map file (TOML) tells :func:`ehra.interop.simulate_fmu` how an FMU's variables
+correspond to ehra's plant signals. Example (the test-fixture FMU)::
+
+    [fmu]
+    interface = "co-simulation"     # "auto" (default), "co-simulation" or "model-exchange"
+    steps_per_control_period = 1    # doStep calls per control period (co-simulation)
+    tolerance = 1e-8                # relative tolerance of FMPy's CVode (model exchange)
+
+    [inputs]
+    pump_speed = { name = "pump_speed" }                 # required
+    load_torque = { name = "load_torque", scale = 1.0 }  # optional
+    # leakage_factor = { name = "..." }                  # optional
+
+    [outputs]
+    theta = { name = "theta" }                           # required
+    omega = { name = "omega" }
+    p1 = { name = "p1", scale = 1e5, offset = 0.0 }      # e.g. an FMU in bar
+    p2 = { name = "p2", scale = 1e5 }
+    # motor_speed = { name = "..." }                     # optional
+
+    [start]                                              # optional start values
+    theta0 = 0.0
+
+Units: for every mapped variable ``ehra_value = scale * fmu_value + offset`` in ehra's SI
+units (rad, rad/s, N m, Pa gauge, -); ``scale`` defaults to 1, ``offset`` to 0. An FMU
+speed in rpm has ``scale = 0.10471975511965977`` (2 pi / 60), an absolute pressure in bar
+``scale = 1e5, offset = -101325``. Inputs are converted the other way,
+``fmu_value = (ehra_value - offset) / scale``.
+
+Start values are written to the FMU before initialisation, in FMU units. Inputs must be
+FMU variables of causality ``input``, outputs of causality ``output``, start values
+``parameter`` or ``input`` variables; all must be ``Real``. :func:`load_map` reports every
+problem of the file at once, :func:`check_map` every mismatch with an FMU.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError
+
+__all__ = ["VariableMap", "FmuMap", "FmuMapError", "load_map", "parse_map", "check_map", "INPUT_ROLES", "OUTPUT_ROLES"]
+
+#: input roles -> (required, unit)
+INPUT_ROLES = {"pump_speed": (True, "rad/s"), "load_torque": (False, "N m"), "leakage_factor": (False, "-")}
+#: output roles -> (required, unit)
+OUTPUT_ROLES = {
+    "theta": (True, "rad"),
+    "omega": (False, "rad/s"),
+    "p1": (False, "Pa"),
+    "p2": (False, "Pa"),
+    "motor_speed": (False, "rad/s"),
+}
+INTERFACES = ("auto", "co-simulation", "model-exchange")
+_SECTIONS = ("fmu", "inputs", "outputs", "start")
+_FMU_KEYS = ("interface", "steps_per_control_period", "tolerance")
+_VAR_KEYS = ("name", "scale", "offset")
+
+
+class FmuMapError(ConfigError):
+    """A map file is malformed or does not fit the FMU; ``problems`` lists every problem."""
+
+    def __init__(self, source: str, problems: list[str]):
+        self.source = source
+        self.problems = list(problems)
+        lines = "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(f"{source}: {len(self.problems)} problem(s):\n{lines}")
+
+
+@dataclass(frozen=True)
+class VariableMap:
+    """One mapped FMU variable: ``ehra_value = scale * fmu_value + offset``."""
+
+    name: str
+    scale: float = 1.0
+    offset: float = 0.0
+
+    def to_ehra(self, fmu_value: float) -> float:
+        return self.scale * fmu_value + self.offset
+
+    def to_fmu(self, ehra_value: float) -> float:
+        return (ehra_value - self.offset) / self.scale
+
+
+@dataclass(frozen=True)
+class FmuMap:
+    """A parsed, validated map file (see module docstring)."""
+
+    inputs: dict[str, VariableMap]
+    outputs: dict[str, VariableMap]
+    start: dict[str, float] = field(default_factory=dict)
+    interface: str = "auto"
+    steps_per_control_period: int = 1
+    tolerance: float = 1e-8
+    source: str = "<map>"
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _parse_var(section: str, role: str, value, problems: list[str]) -> VariableMap | None:
+    path = f"{section}.{role}"
+    if isinstance(value, str):
+        value = {"name": value}
+    if not isinstance(value, dict):
+        problems.append(f"{path} = {value!r}: expected a table {{ name = \"...\", scale = 1.0, offset = 0.0 }}")
+        return None
+    ok = True
+    for key in value:
+        if key not in _VAR_KEYS:
+            problems.append(f"unknown key {path}.{key!r}: expected one of {list(_VAR_KEYS)}")
+            ok = False
+    name = value.get("name")
+    if not isinstance(name, str) or not name:
+        problems.append(f"{path}.name = {name!r}: expected the name of an FMU variable")
+        ok = False
+    scale = value.get("scale", 1.0)
+    if not _number(scale) or scale == 0:
+        problems.append(f"{path}.scale = {scale!r}: expected a finite non-zero number")
+        ok = False
+    offset = value.get("offset", 0.0)
+    if not _number(offset):
+        problems.append(f"{path}.offset = {offset!r}: expected a finite number")
+        ok = False
+    return VariableMap(name, float(scale), float(offset)) if ok else None
+
+
+def parse_map(data: dict[str, Any], source: str = "<map>") -> FmuMap:
+    """Validate a map given as a nested dict (the parsed TOML).
+
+    Raises
+    ------
+    FmuMapError
+        Listing every problem: unknown sections or keys, missing required roles,
+        bad names, scales, offsets, start values or options.
+    """
+    problems: list[str] = []
+    if not isinstance(data, dict):
+        raise FmuMapError(source, [f"expected a TOML table, got {type(data).__name__}"])
+    for key in data:
+        if key not in _SECTIONS:
+            problems.append(f"unknown section {key!r}: expected one of {list(_SECTIONS)}")
+    opts = data.get("fmu", {})
+    interface, steps, tol = "auto", 1, 1e-8
+    if not isinstance(opts, dict):
+        problems.append(f"fmu = {opts!r}: expected a table")
+        opts = {}
+    for key in opts:
+        if key not in _FMU_KEYS:
+            problems.append(f"unknown key fmu.{key!r}: expected one of {list(_FMU_KEYS)}")
+    if "interface" in opts:
+        interface = opts["interface"]
+        if interface not in INTERFACES:
+            problems.append(f"fmu.interface = {interface!r}: expected one of {list(INTERFACES)}")
+    if "steps_per_control_period" in opts:
+        steps = opts["steps_per_control_period"]
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            problems.append(f"fmu.steps_per_control_period = {steps!r}: expected a positive integer")
+    if "tolerance" in opts:
+        tol = opts["tolerance"]
+        if not _number(tol) or not (0 < tol < 1):
+            problems.append(f"fmu.tolerance = {tol!r}: expected a number in (0, 1)")
+
+    maps: dict[str, dict[str, VariableMap]] = {}
+    for section, roles in (("inputs", INPUT_ROLES), ("outputs", OUTPUT_ROLES)):
+        table = data.get(section)
+        out: dict[str, VariableMap] = {}
+        if table is None:
+            table = {}
+        if not isinstance(table, dict):
+            problems.append(f"{section} = {table!r}: expected a table")
+            table = {}
+        for role, value in table.items():
+            if role not in roles:
+                problems.append(f"unknown key {section}.{role!r}: expected one of {list(roles)}")
+                continue
+            var = _parse_var(section, role, value, problems)
+            if var is not None:
+                out[role] = var
+        for role, (required, unit) in roles.items():
+            if required and role not in table:
+                problems.append(f"{section}.{role} is missing: name the FMU variable of the {role.replace('_', ' ')} [{unit}]")
+        maps[section] = out
+
+    start = data.get("start", {})
+    starts: dict[str, float] = {}
+    if not isinstance(start, dict):
+        problems.append(f"start = {start!r}: expected a table of FMU variable = value")
+        start = {}
+    for name, value in start.items():
+        if not _number(value):
+            problems.append(f"start.{name} = {value!r}: expected a finite number (in FMU units)")
+        else:
+            starts[name] = float(value)
+    if problems:
+        raise FmuMapError(source, problems)
+    return FmuMap(
+        inputs=maps["inputs"],
+        outputs=maps["outputs"],
+        start=starts,
+        interface=interface,
+        steps_per_control_period=int(steps),
+        tolerance=float(tol),
+        source=source,
+    )
+
+
+def load_map(path) -> FmuMap:
+    """Read and validate a TOML map file (see module docstring).
+
+    Raises
+    ------
+    FmuMapError
+        When the file is missing, is not valid TOML, or has any problem of :func:`parse_map`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FmuMapError(str(path), ["map file does not exist"])
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise FmuMapError(str(path), [f"not valid TOML: {exc}"]) from None
+    return parse_map(data, str(path))
+
+
+def _lookup(variables: dict, name: str, where: str, problems: list[str]):
+    var = variables.get(name)
+    if var is None:
+        close = difflib.get_close_matches(name, list(variables), n=3)
+        hint = f" (close matches: {', '.join(close)})" if close else ""
+        problems.append(f"{where}: FMU variable {name!r} not found{hint}")
+    return var
+
+
+def check_map(fmu_map: FmuMap, model_description) -> list[str]:
+    """Every mismatch between ``fmu_map`` and an FMU's model description.
+
+    Parameters
+    ----------
+    fmu_map : FmuMap
+    model_description : fmpy.model_description.ModelDescription
+
+    Returns
+    -------
+    list of str
+        Missing variables (with close matches), wrong causality or type; empty if the
+        map fits.
+    """
+    problems: list[str] = []
+    variables = {v.name: v for v in model_description.modelVariables}
+    for section, expected in (("inputs", "input"), ("outputs", "output")):
+        for role, vm in getattr(fmu_map, section).items():
+            where = f"{section}.{role}"
+            var = _lookup(variables, vm.name, where, problems)
+            if var is None:
+                continue
+            if var.type != "Real":
+                problems.append(f"{where}: FMU variable {vm.name!r} is of type {var.type}: expected Real")
+            if var.causality != expected:
+                problems.append(
+                    f"{where}: FMU variable {vm.name!r} has causality {var.causality!r}: expected {expected!r}"
+                )
+    for name in fmu_map.start:
+        where = f"start.{name}"
+        var = _lookup(variables, name, where, problems)
+        if var is None:
+            continue
+        if var.type != "Real":
+            problems.append(f"{where}: FMU variable {name!r} is of type {var.type}: expected Real")
+        if var.causality not in ("parameter", "input") or var.variability == "constant":
+            problems.append(
+                f"{where}: FMU variable {name!r} (causality {var.causality!r}, variability "
+                f"{var.variability!r}) cannot be given a start value: expected a parameter or an input"
+            )
+    return problems

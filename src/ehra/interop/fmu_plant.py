@@ -1,0 +1,621 @@
+"""Run ehra's controllers against a plant exported as an FMI 2.0 FMU (FMPy).
+
+The paper validated its controller against an AMESim plant by co-simulation; AMESim,
+Simscape, Hopsan and OpenModelica all export FMI 2.0 FMUs. :func:`simulate_fmu` closes
+ehra's loop around such an FMU: the controller, the reference, the load torque and the
+sensors stay ehra's own (pure JAX, one jit-compiled step called from a Python loop),
+the plant is the FMU, connected through a map file (:mod:`ehra.interop.fmu_map`).
+
+At every control step ``k`` (``t_k = k dt``), as in :mod:`ehra.sim.loop`:
+
+1. the mapped outputs (angle, speed, chamber pressures) are read from the FMU and
+   converted to SI;
+2. ehra's compiled step evaluates the reference, the load torque and leakage factor,
+   measures the outputs (:func:`ehra.sensors.measure`, the rig's sensors) and runs the
+   controller (the same ``spec.step`` as in ehra's simulator);
+3. the pump-speed command, load torque and leakage factor are written to the FMU and
+   held while the FMU advances to ``t_{k+1}``: a co-simulation FMU by
+   ``steps_per_control_period`` calls of ``fmi2DoStep``, a model-exchange FMU by FMPy's
+   CVode solver (restarted at each control step, where the held inputs jump).
+
+Before anything runs, the FMU is checked and every problem is reported at once
+(:class:`FmuError`): not an FMU, FMPy's validation of ``modelDescription.xml``, an FMI
+version other than 2.0, no binary for this platform, the interface asked for missing,
+and every mismatch of the map (missing variable, wrong causality or type). During the
+run, a failed FMI call (``fmi2DoStep`` with its time) and a non-finite output (name,
+value, time) raise :class:`FmuError`. The FMU instance is always terminated and freed
+(``try``/``finally``, also on ``KeyboardInterrupt``) and its extraction folder removed.
+
+The FMU's initial state is its own (set it with ``[start]`` values of the map); the load
+torque input holds its value at ``t = 0`` during initialisation, so an FMU that
+initialises "at rest holding the load" (as ehra's plants do) starts like ehra's.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+import zipfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import disturbances as dist_mod
+from .. import metrics as met
+from ..errors import SimulationError
+from ..references import evaluate
+from ..sensors import measure, sensor_init
+from .fmu_map import FmuMap, check_map, load_map, parse_map
+
+__all__ = ["simulate_fmu", "inspect_fmu", "FmuError", "FmuInfo"]
+
+_OUTPUT_ORDER = ("theta", "omega", "p1", "p2", "motor_speed")
+
+
+class FmuError(SimulationError):
+    """An FMU cannot be used or failed during a run; ``problems`` lists every problem."""
+
+    def __init__(self, fmu: str, problems):
+        self.fmu = fmu
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        if len(self.problems) == 1:
+            msg = f"{fmu}: {self.problems[0]}"
+        else:
+            msg = f"{fmu}: {len(self.problems)} problems:\n" + "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(msg)
+
+
+@dataclass(frozen=True)
+class FmuInfo:
+    """What :func:`inspect_fmu` found: the model description and the interface to use."""
+
+    path: str
+    model_description: object
+    interface: str  # "co-simulation" or "model-exchange"
+    fmu_map: FmuMap
+
+    @property
+    def model_identifier(self) -> str:
+        md = self.model_description
+        impl = md.coSimulation if self.interface == "co-simulation" else md.modelExchange
+        return impl.modelIdentifier
+
+
+def _as_map(fmu_map) -> FmuMap:
+    if isinstance(fmu_map, FmuMap):
+        return fmu_map
+    if isinstance(fmu_map, dict):
+        return parse_map(fmu_map)
+    return load_map(fmu_map)
+
+
+def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
+    """Check an FMU and a map against each other before running.
+
+    Parameters
+    ----------
+    fmu_path : path-like
+        The ``.fmu`` file.
+    fmu_map : path-like, dict or FmuMap
+        The map (file, parsed TOML or :class:`~ehra.interop.fmu_map.FmuMap`).
+
+    Returns
+    -------
+    FmuInfo
+
+    Raises
+    ------
+    FmuError
+        Listing every problem found (see module docstring).
+    FmuMapError
+        When the map file itself is malformed.
+    """
+    import fmpy
+    from fmpy.model_description import read_model_description
+    from fmpy.validation import validate_fmu
+
+    fmap = _as_map(fmu_map)
+    path = str(fmu_path)
+    if not Path(path).is_file():
+        raise FmuError(path, "file does not exist")
+    if not zipfile.is_zipfile(path):
+        raise FmuError(path, "not an FMU: the file is not a ZIP archive")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise FmuError(path, f"not an FMU: corrupt ZIP archive ({exc})") from None
+    if bad is not None:
+        raise FmuError(path, f"corrupt FMU: archive member {bad!r} fails its CRC check")
+    if "modelDescription.xml" not in names:
+        raise FmuError(path, "not an FMU: the archive has no modelDescription.xml")
+    problems = [f"modelDescription.xml: {p}" for p in validate_fmu(path)]
+    if problems:
+        raise FmuError(path, problems)
+    try:
+        md = read_model_description(path, validate=False)
+    except Exception as exc:  # FMPy raises bare Exceptions for malformed content
+        raise FmuError(path, f"modelDescription.xml cannot be read: {exc}") from None
+    if md.fmiVersion != "2.0":
+        raise FmuError(path, f"FMI version {md.fmiVersion}: ehra supports FMI 2.0 FMUs")
+    problems = []
+    platforms = fmpy.supported_platforms(path)
+    if fmpy.platform not in platforms:
+        have = ", ".join(platforms) if platforms else "none"
+        problems.append(
+            f"the FMU has no binary for this platform ({fmpy.platform}): it has binaries for {have}"
+        )
+    available = []
+    if md.coSimulation is not None:
+        available.append("co-simulation")
+    if md.modelExchange is not None:
+        available.append("model-exchange")
+    interface = fmap.interface
+    if interface == "auto":
+        interface = available[0] if available else "co-simulation"
+    if interface not in available:
+        problems.append(f"fmu.interface = {interface!r} but the FMU provides {available or 'no interface'}")
+    problems.extend(f"map {fmap.source}: {p}" for p in check_map(fmap, md))
+    if problems:
+        raise FmuError(path, problems)
+    return FmuInfo(path=path, model_description=md, interface=interface, fmu_map=fmap)
+
+
+# ---------------------------------------------------------------------------
+# ehra's side of the loop: one compiled step (reference, disturbance, sensors, controller)
+# ---------------------------------------------------------------------------
+
+
+def _step_function(spec, stochastic: bool):
+    """The controller-side step for one controller and randomness switch (pure JAX).
+
+    ``step(carry, k, y, rig, cparams, reference, disturbance, key_steps) -> (carry, out)``
+    with ``y = [theta, omega, p1, p2]`` (true, SI) and ``out`` one flat vector
+    ``[u, load_torque, leakage_factor, ref, ref_d, meas_theta, meas_omega, meas_p1,
+    meas_p2, *diagnostics]``.
+    """
+
+    def step(carry, k, y, rig, cparams, reference, disturbance, key_steps):
+        c, s, noise = carry
+        dt = rig.control.sample_time
+        t = k * dt
+        ref = evaluate(reference, t)
+        if stochastic:
+            z = jax.random.normal(jax.random.fold_in(key_steps, k), (3,))
+        else:
+            z = jnp.zeros(3)
+        tl = dist_mod.torque(disturbance, t, rig.load.torque, noise)
+        lf = dist_mod.leakage_factor(disturbance, t)
+        true = {"theta": y[0], "omega": y[1], "p1": y[2], "p2": y[3]}
+        obs, s = measure(t, true, s, z[:2], rig)
+        u, c = spec.step(c, obs, ref, cparams)
+        if stochastic:
+            noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
+        diag = [jnp.asarray(v, float) for v in spec.diagnostics(c, cparams).values()]
+        out = jnp.stack(
+            [jnp.asarray(v, float) for v in (u, tl, lf, ref.r, ref.r1, obs.theta, obs.omega, obs.p1, obs.p2)] + diag
+        )
+        return (c, s, noise), out
+
+    return step
+
+
+@lru_cache(maxsize=None)
+def _compiled_init(spec, stochastic: bool):
+    def init(rig, cparams, disturbance, key, theta0):
+        key_init, key_steps = jax.random.split(key)
+        noise0 = (
+            dist_mod.noise_initial(jax.random.normal(key_init, ()), disturbance) if stochastic else jnp.asarray(0.0)
+        )
+        carry = (spec.init(cparams), sensor_init(jnp.asarray(theta0, float), rig), noise0)
+        tl0 = dist_mod.torque(disturbance, 0.0, rig.load.torque, 0.0)
+        lf0 = dist_mod.leakage_factor(disturbance, 0.0)
+        return carry, key_steps, jnp.stack([jnp.asarray(tl0, float), jnp.asarray(lf0, float)])
+
+    return jax.jit(init)
+
+
+# ---------------------------------------------------------------------------
+# the FMU's side
+# ---------------------------------------------------------------------------
+
+
+class _NoInput:
+    """FMPy's solvers re-apply input signals; ehra sets the held inputs itself."""
+
+    def apply(self, time, continuous=True, discrete=True, after_event=False):
+        return None
+
+    def nextEvent(self, time):
+        return float("inf")
+
+
+class _Plant:
+    """An instantiated FMU behind a minimal interface: ``read()``, ``write(u)``, ``advance(t, dt)``."""
+
+    def __init__(self, info: FmuInfo, unzipdir: str, dt: float):
+        from fmpy.fmi2 import FMU2Model, FMU2Slave, fmi2Real, fmi2ValueReference
+
+        md = info.model_description
+        fmap = info.fmu_map
+        self.info = info
+        self.cs = info.interface == "co-simulation"
+        self.dt = dt
+        self.fmu = None
+        self.initialized = False
+        self.solver = None
+        self.fmu_seconds = 0.0
+        variables = {v.name: v for v in md.modelVariables}
+        self.out_roles = [r for r in _OUTPUT_ORDER if r in fmap.outputs]
+        self.in_roles = [r for r in ("pump_speed", "load_torque", "leakage_factor") if r in fmap.inputs]
+        outs = [fmap.outputs[r] for r in self.out_roles]
+        ins = [fmap.inputs[r] for r in self.in_roles]
+        self.out_scale = np.array([v.scale for v in outs])
+        self.out_offset = np.array([v.offset for v in outs])
+        self.in_scale = np.array([v.scale for v in ins])
+        self.in_offset = np.array([v.offset for v in ins])
+        self._out_vr = (fmi2ValueReference * len(outs))(*[variables[v.name].valueReference for v in outs])
+        self._out_val = (fmi2Real * len(outs))()
+        self._in_vr = (fmi2ValueReference * len(ins))(*[variables[v.name].valueReference for v in ins])
+        self._in_val = (fmi2Real * len(ins))()
+        self._n_out, self._n_in = len(outs), len(ins)
+        cls = FMU2Slave if self.cs else FMU2Model
+        try:
+            self.fmu = cls(
+                guid=md.guid,
+                unzipDirectory=unzipdir,
+                modelIdentifier=info.model_identifier,
+                instanceName="ehra_plant",
+            )
+        except Exception as exc:
+            raise FmuError(info.path, f"loading the FMU's binary failed: {exc}") from None
+        try:
+            self.fmu.instantiate()
+        except Exception as exc:
+            self.fmu = None  # nothing to free
+            raise FmuError(info.path, f"fmi2Instantiate failed: {exc}") from None
+        self.start_vr = {n: variables[n].valueReference for n in fmap.start}
+
+    def _call(self, what: str, fn, *args):
+        try:
+            return fn(*args)
+        except Exception as exc:
+            raise FmuError(self.info.path, f"{what} failed: {exc}") from None
+
+    def initialize(self, u0: np.ndarray):
+        fmu = self.fmu
+        self._call("fmi2SetupExperiment", fmu.setupExperiment, None, 0.0)
+        for name, value in self.info.fmu_map.start.items():
+            self._call(f"setting start value {name} = {value!r}", fmu.setReal, [self.start_vr[name]], [value])
+        self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        self.initialized = True
+        self.write(u0)
+        self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+        if not self.cs:
+            self._event_iteration()
+            self._call("fmi2EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+            from fmpy.sundials import CVodeSolver
+
+            md = self.info.model_description
+            self.solver = CVodeSolver(
+                nx=md.numberOfContinuousStates,
+                nz=md.numberOfEventIndicators or 0,
+                get_x=fmu.getContinuousStates,
+                set_x=fmu.setContinuousStates,
+                get_dx=fmu.getDerivatives,
+                get_z=fmu.getEventIndicators,
+                get_nominals=fmu.getNominalsOfContinuousStates,
+                set_time=fmu.setTime,
+                input=_NoInput(),
+                startTime=0.0,
+                maxStep=self.dt,
+                relativeTolerance=self.info.fmu_map.tolerance,
+            )
+            self.next_event = float("inf")
+
+    def _event_iteration(self):
+        needed, self.next_event = True, float("inf")
+        while needed:
+            needed, terminate, _, _, defined, t_next = self._call("fmi2NewDiscreteStates", self.fmu.newDiscreteStates)
+            if terminate:
+                raise FmuError(self.info.path, "the FMU requested termination during an event update")
+            self.next_event = t_next if defined else float("inf")
+
+    def read(self) -> np.ndarray:
+        """Mapped outputs in SI, order of ``out_roles``."""
+        t0 = time.perf_counter()
+        status = self.fmu.fmi2GetReal(self.fmu.component, self._out_vr, self._n_out, self._out_val)
+        self.fmu_seconds += time.perf_counter() - t0
+        del status
+        return self.out_scale * np.ctypeslib.as_array(self._out_val) + self.out_offset
+
+    def write(self, values: np.ndarray):
+        """Mapped inputs from SI values in the order of ``in_roles``."""
+        fmu_vals = (np.asarray(values, float) - self.in_offset) / self.in_scale
+        for i, v in enumerate(fmu_vals):
+            self._in_val[i] = v
+        t0 = time.perf_counter()
+        try:
+            self.fmu.fmi2SetReal(self.fmu.component, self._in_vr, self._n_in, self._in_val)
+        except Exception as exc:
+            raise FmuError(self.info.path, f"fmi2SetReal of the inputs failed: {exc}") from None
+        self.fmu_seconds += time.perf_counter() - t0
+
+    def advance(self, t: float):
+        """Advance the FMU from ``t`` to ``t + dt`` with the inputs held."""
+        t0 = time.perf_counter()
+        if self.cs:
+            n = self.info.fmu_map.steps_per_control_period
+            h = self.dt / n
+            for j in range(n):
+                tj = t + j * h
+                try:
+                    self.fmu.doStep(tj, h)
+                except Exception as exc:
+                    raise FmuError(
+                        self.info.path, f"fmi2DoStep failed at t = {tj:.9g} s (step size {h:.6g} s): {exc}"
+                    ) from None
+        else:
+            self._advance_me(t, t + self.dt)
+        self.fmu_seconds += time.perf_counter() - t0
+
+    def _advance_me(self, t: float, t_end: float):
+        fmu, solver = self.fmu, self.solver
+        md = self.info.model_description
+        solver.reset(t)  # the held inputs jumped at t
+        tt = t
+        while tt < t_end - 1e-12 * max(1.0, abs(t_end)):
+            target = min(t_end, self.next_event)
+            try:
+                state_event, _roots, tt = solver.step(tt, target)
+            except Exception as exc:
+                raise FmuError(self.info.path, f"CVode failed at t = {tt:.9g} s: {exc}") from None
+            self._call(f"fmi2SetTime at t = {tt:.9g} s", fmu.setTime, tt)
+            step_event = False
+            if md.modelExchange.needsCompletedIntegratorStep:
+                step_event, terminate = self._call(
+                    f"fmi2CompletedIntegratorStep at t = {tt:.9g} s", fmu.completedIntegratorStep
+                )
+                if terminate:
+                    raise FmuError(self.info.path, f"the FMU requested termination at t = {tt:.9g} s")
+            time_event = abs(tt - self.next_event) <= 1e-12 * max(1.0, abs(tt))
+            if state_event or step_event or time_event:
+                self._call(f"fmi2EnterEventMode at t = {tt:.9g} s", fmu.enterEventMode)
+                self._event_iteration()
+                self._call("fmi2EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+                solver.reset(tt)
+
+    def close(self):
+        """Terminate and free the instance (safe to call twice)."""
+        fmu, self.fmu = self.fmu, None
+        if fmu is None:
+            return
+        try:
+            if self.initialized:
+                fmu.terminate()
+        except Exception:
+            pass  # the instance is freed below whatever terminate said
+        finally:
+            self.solver = None
+            fmu.freeInstance()
+
+
+# ---------------------------------------------------------------------------
+# public entry point
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _FmuPlantTag:
+    name: str
+
+
+def simulate_fmu(
+    fmu_path,
+    map_path,
+    controller="pid",
+    reference=None,
+    disturbance=None,
+    *,
+    rig=None,
+    gains=None,
+    duration: float = 10.0,
+    seed: int = 0,
+):
+    """Simulate one closed-loop run of an ehra controller against an FMU plant.
+
+    Parameters
+    ----------
+    fmu_path : path-like
+        FMI 2.0 FMU (co-simulation or model exchange) for this platform.
+    map_path : path-like, dict or FmuMap
+        Map of the FMU's variables (:mod:`ehra.interop.fmu_map`).
+    controller : str or ControllerSpec
+        ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc`` or a registered spec.
+    reference : reference or str, optional
+        Reference (``ehra.references``) or study case name (default sinusoidal).
+    disturbance : Disturbance or {'paper', 'none'}, optional
+        Load torque (written to the FMU's load-torque input, if mapped) and leakage
+        drift (to the leakage-factor input, if mapped).
+    rig : Rig or str, optional
+        The rig the controller is designed for and whose sensors, sample time and
+        drive speed limit are used (default ``ehra-rig-v1``).
+    gains : dict or gains dataclass, optional
+        Overrides of the controller's default gains.
+    duration : float
+        Simulated time [s], a multiple of the sample time.
+    seed : int
+        Seed of the sensor and disturbance noise (as in :func:`ehra.sim.simulate`).
+
+    Returns
+    -------
+    ehra.sim.Result
+        Signals of :data:`ehra.sim.result.SIGNAL_UNITS` (shape ``(n,)``, one per control
+        step; signals the map does not provide are NaN; ``motor_speed`` is the held
+        command unless mapped), the scores of :mod:`ehra.metrics`, and ``meta`` with
+        ``plant = "fmu:<modelName>"``, ``meta["fmu"]`` (file, model, interface, map) and
+        ``meta["timing"]`` (wall-clock microseconds per control step: the whole loop,
+        the time inside FMU calls, and the rest = ehra's overhead).
+
+    Raises
+    ------
+    FmuError
+        The FMU cannot be used (every problem listed), a call fails (with the time), an
+        output or the command is non-finite (name, value, time).
+    FmuMapError
+        The map is malformed.
+    """
+    import fmpy
+
+    from ..sim import (
+        _check_refs,
+        _gains_for,
+        _is_stochastic,
+        _meta,
+        _period,
+        _reference_stats,
+        _resolve_disturbance,
+        _resolve_reference,
+        _resolve_rig,
+        n_steps_for,
+        stack,
+    )
+    from ..controllers import get_controller
+    from ..sim.result import Result
+
+    rig = _resolve_rig(rig)
+    spec = get_controller(controller)
+    reference = _resolve_reference(reference)
+    dt = float(rig.control.sample_time)
+    n_steps = n_steps_for(duration, dt)
+    dist = _resolve_disturbance(disturbance, rig, duration)
+    g = _gains_for(spec, gains)
+    cparams = spec.make_params(rig, g, _period(reference))
+    stats = [s[0] for s in _reference_stats(stack([reference]), duration, dt)]
+    _check_refs(stats, rig, False)
+    stochastic = _is_stochastic(rig, dist)
+
+    info = inspect_fmu(fmu_path, map_path)
+    md = info.model_description
+    step_fn = _step_function(spec, stochastic)
+    init = _compiled_init(spec, stochastic)
+    diag_names = [f"ctrl_{k}" for k in spec.diagnostics(spec.init(cparams), cparams)]
+
+    n_sig = 9 + len(diag_names)
+    outs = np.full((n_steps, n_sig), np.nan)
+    trues = np.full((n_steps, len(_OUTPUT_ORDER)), np.nan)
+    unzipdir = tempfile.mkdtemp(prefix="ehra-fmu-")
+    plant = None
+    u_prev = 0.0
+    try:
+        fmpy.extract(info.path, unzipdir)
+        plant = _Plant(info, unzipdir, dt)
+        key = jax.random.PRNGKey(int(seed))
+        carry, key_steps, tl_lf0 = init(rig, cparams, dist, key, jnp.asarray(0.0))
+        # the run's constants are closed over (compiled in): a call then passes only the
+        # small carry, k and y, which keeps the dispatch overhead per step low
+        step = jax.jit(lambda c_, k_, y_: step_fn(c_, k_, y_, rig, cparams, reference, dist, key_steps))
+        inputs0 = _input_vector(plant.in_roles, 0.0, *np.asarray(tl_lf0))
+        plant.initialize(inputs0)
+        col = {r: i for i, r in enumerate(plant.out_roles)}
+        y_full = np.full(4, np.nan)
+        t_compile0 = time.perf_counter()
+        jax.block_until_ready(step(carry, 0, y_full))  # compile before timing (pure: result unused)
+        compile_s = time.perf_counter() - t_compile0
+        plant.fmu_seconds = 0.0
+        t_loop0 = time.perf_counter()
+        for k in range(n_steps):
+            t = k * dt
+            y = plant.read()
+            bad = ~np.isfinite(y)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise FmuError(
+                    info.path,
+                    f"non-finite output {plant.out_roles[i]} = {y[i]!r} (FMU variable "
+                    f"{info.fmu_map.outputs[plant.out_roles[i]].name!r}) at t = {t:.9g} s",
+                )
+            for j, role in enumerate(("theta", "omega", "p1", "p2")):
+                y_full[j] = y[col[role]] if role in col else np.nan
+            if k == 0:
+                carry = (carry[0], sensor_init(jnp.asarray(y_full[0]), rig), carry[2])
+            carry, out = step(carry, k, y_full)
+            out = np.asarray(out)
+            u = float(out[0])
+            if not np.isfinite(u):
+                missing = [r for r in ("omega", "p1", "p2") if r not in col]
+                hint = f" (the map provides no {', '.join(missing)}: NaN to the controller)" if missing else ""
+                raise FmuError(info.path, f"controller {spec.name!r} returned a non-finite command u = {u!r} at t = {t:.9g} s{hint}")
+            outs[k] = out
+            trues[k, :4] = y_full
+            trues[k, 4] = y[col["motor_speed"]] if "motor_speed" in col else u_prev
+            plant.write(_input_vector(plant.in_roles, u, out[1], out[2]))
+            plant.advance(t)
+            u_prev = u
+        loop_s = time.perf_counter() - t_loop0
+        fmu_s = plant.fmu_seconds
+    finally:
+        if plant is not None:
+            plant.close()
+        shutil.rmtree(unzipdir, ignore_errors=True)
+
+    times = np.arange(n_steps) * dt
+    signals = {
+        "t": times,
+        "ref": outs[:, 3],
+        "ref_d": outs[:, 4],
+        "theta": trues[:, 0],
+        "omega": trues[:, 1],
+        "p1": trues[:, 2],
+        "p2": trues[:, 3],
+        "motor_speed": trues[:, 4],
+        "u": outs[:, 0],
+        "load_torque": outs[:, 1],
+        "leakage_factor": outs[:, 2],
+        "meas_theta": outs[:, 5],
+        "meas_omega": outs[:, 6],
+        "meas_p1": outs[:, 7],
+        "meas_p2": outs[:, 8],
+    }
+    for i, name in enumerate(diag_names):
+        signals[name] = outs[:, 9 + i]
+    power = float(rig.pump.displacement) * (signals["p1"] - signals["p2"]) * signals["motor_speed"]
+    metrics = met.from_signals(
+        times, signals["ref"], signals["theta"], signals["u"], power, float(rig.drive.speed_limit), dt, float(duration)
+    )
+    meta = _meta(rig, spec, g, _FmuPlantTag(f"fmu:{md.modelName}"), reference, dist, duration, dt, 1, 0, seed=int(seed))
+    fmap = info.fmu_map
+    meta["fmu"] = {
+        "path": str(Path(info.path).resolve()),
+        "model_name": md.modelName,
+        "guid": md.guid,
+        "generation_tool": md.generationTool,
+        "interface": info.interface,
+        "map": {
+            "source": fmap.source,
+            "inputs": {k: vars(v) for k, v in fmap.inputs.items()},
+            "outputs": {k: vars(v) for k, v in fmap.outputs.items()},
+            "start": dict(fmap.start),
+            "steps_per_control_period": fmap.steps_per_control_period,
+            "tolerance": fmap.tolerance,
+        },
+    }
+    meta["timing"] = {
+        "loop_us_per_step": 1e6 * loop_s / n_steps,
+        "fmu_us_per_step": 1e6 * fmu_s / n_steps,
+        "ehra_us_per_step": 1e6 * (loop_s - fmu_s) / n_steps,
+        "compile_s": compile_s,
+    }
+    return Result(signals=signals, metrics=metrics, meta=meta, first_bad_step=-1, final_state=None)
+
+
+def _input_vector(roles, u, tl, lf) -> np.ndarray:
+    values = {"pump_speed": u, "load_torque": tl, "leakage_factor": lf}
+    return np.array([float(values[r]) for r in roles])
+
