@@ -1,0 +1,782 @@
+"""``ehra reproduce``: the paper's study end to end.
+
+Runs every (case, controller) of a study (default ``ehra-paper-v1``, five controllers x
+four references, 100 s each on the high-fidelity plant of ``ehra-rig-v1``, the same
+seeded disturbances and sensor noise for every controller) and writes into ``--out``:
+
+``table1.csv``
+    one row per (case, controller): every score of :mod:`ehra.metrics` plus the rank by
+    RMSE within the case;
+``table1.md``
+    the paper's Table 1 layout (RMSE / ARE per case and controller), ours beside the
+    paper's, with the rank of each controller per case;
+``fig_*.png``
+    tracking and tracking error of all controllers per case, pump-speed command and
+    chamber pressures of the featured controller (IBSOC) per case, learning convergence
+    (RMSE per iteration of the reference), state-estimation errors;
+``claims.json``
+    the paper's two claims checked for the featured controller on every case;
+``report.html``
+    one self-contained page (figures embedded as data URIs, no external links);
+``manifest.json``
+    every file written (size, SHA-256) and the resolved study.
+
+Each (case, controller) is one compiled closed loop (:func:`ehra.sim.simulate`): the
+four references are different pytree classes and the learning controllers size their
+memory by the reference period, so cases cannot share one ``vmap``. Independent runs
+go to ``--jobs`` worker processes (``spawn``); the JAX persistent compilation cache
+makes a second invocation skip compilation. Results do not depend on ``--jobs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from .study import Study, load_study
+
+__all__ = [
+    "configure_parser",
+    "main",
+    "reproduce",
+    "run_cell",
+    "claim_position",
+    "claim_estimation",
+    "rmse_per_iteration",
+    "TABLE_COLUMNS",
+    "ESTIMATED_STATES",
+]
+
+#: columns of table1.csv, in order (after ``case, controller``)
+TABLE_COLUMNS = (
+    "rmse_rad",
+    "are_pct",
+    "are_excluded_frac",
+    "nare_pct",
+    "max_abs_err_rad",
+    "mean_abs_err_rad",
+    "std_err_rad",
+    "rmse_last20_rad",
+    "are_last20_pct",
+    "nare_last20_pct",
+    "max_abs_err_last20_rad",
+    "effort_rms_rad_s",
+    "chatter_p99_rad_s",
+    "saturated_frac",
+    "pump_energy_J",
+)
+
+#: estimated state -> (diagnostic signal, how the true value is formed, unit)
+ESTIMATED_STATES = {
+    "theta": ("ctrl_theta_hat", "theta", "rad"),
+    "omega": ("ctrl_omega_hat", "omega", "rad/s"),
+    "a34": ("ctrl_a34_hat", "(D_a/J)(P1 - P2)", "rad/s^2"),
+}
+
+_PLOT_POINTS = 8000  # samples kept per signal for the figures
+
+
+# ---------------------------------------------------------------------------
+# Analyses on full-rate signals (pure NumPy, used by the workers and the tests)
+# ---------------------------------------------------------------------------
+
+
+def claim_position(t, ref, theta, skip_s: float, step_times=(), exclusion_s: float = 1.0, duration=None) -> dict:
+    """Claim 1: ``max |e|`` after ``skip_s``, relative to the peak reference.
+
+    Parameters
+    ----------
+    t, ref, theta : ndarray, shape (n,)
+        Time [s], reference and true angle [rad] at every control step.
+    skip_s : float
+        Samples with ``t < skip_s`` are ignored [s].
+    step_times : sequence of float
+        Load-step instants [s]; the ``excluding`` figure also ignores
+        ``[t_s, t_s + exclusion_s)`` after each of them.
+    exclusion_s : float
+        Length of the window ignored after each load step [s].
+
+    Returns
+    -------
+    dict
+        ``peak_ref_rad``; ``strict_pct`` and ``excluding_load_steps_pct`` (100 max|e| /
+        peak|r|, None where no sample is left); ``strict_max_abs_err_rad``,
+        ``excluding_max_abs_err_rad``; ``n_strict``, ``n_excluding`` (samples used).
+    """
+    t = np.asarray(t, float)
+    e = np.abs(np.asarray(ref, float) - np.asarray(theta, float))
+    peak = float(np.max(np.abs(ref)))
+    strict = t >= skip_s - 1e-12
+    excl = strict.copy()
+    end = float(t[-1]) if duration is None else float(duration)
+    used_steps = [float(ts) for ts in step_times if ts <= end]
+    for ts in used_steps:
+        excl &= ~((t >= ts - 1e-12) & (t < ts + exclusion_s - 1e-12))
+
+    def figure(mask):
+        if not np.any(mask):
+            return None, None
+        m = float(np.max(e[mask]))
+        return m, 100.0 * m / peak if peak > 0 else math.inf
+
+    m_s, p_s = figure(strict)
+    m_x, p_x = figure(excl)
+    return {
+        "peak_ref_rad": peak,
+        "strict_max_abs_err_rad": m_s,
+        "strict_pct": p_s,
+        "excluding_max_abs_err_rad": m_x,
+        "excluding_load_steps_pct": p_x,
+        "n_strict": int(np.sum(strict)),
+        "n_excluding": int(np.sum(excl)),
+        "load_steps_in_run_s": used_steps,
+    }
+
+
+def true_states(signals: dict, rig) -> dict:
+    """True values of the estimated states from plant signals (arrays (n,))."""
+    scale = float(rig.actuator.displacement) / float(rig.actuator.inertia)
+    return {
+        "theta": np.asarray(signals["theta"], float),
+        "omega": np.asarray(signals["omega"], float),
+        "a34": scale * (np.asarray(signals["p1"], float) - np.asarray(signals["p2"], float)),
+    }
+
+
+def claim_estimation(signals: dict, rig, skip_s: float) -> dict:
+    """Claim 2: ``max |est - true| / max |true|`` over ``t > skip_s`` per estimated state.
+
+    The estimate recorded at control step ``k`` (after the controller's update with the
+    measurement of ``t_k``) is compared with the true state at ``t_k``.
+
+    Returns
+    -------
+    dict
+        ``{state: {"max_abs_err", "max_abs_true", "pct", "unit"}}`` for every state of
+        :data:`ESTIMATED_STATES` whose diagnostic signal is present (empty if none).
+    """
+    t = np.asarray(signals["t"], float)
+    mask = t > skip_s + 1e-12
+    truth = true_states(signals, rig)
+    out = {}
+    for state, (sig, _, unit) in ESTIMATED_STATES.items():
+        if sig not in signals or not np.any(mask):
+            continue
+        err = np.abs(np.asarray(signals[sig], float) - truth[state])[mask]
+        ref = float(np.max(np.abs(truth[state][mask])))
+        m = float(np.max(err))
+        out[state] = {
+            "max_abs_err": m,
+            "max_abs_true": ref,
+            "pct": 100.0 * m / ref if ref > 0 else math.inf,
+            "unit": unit,
+        }
+    return out
+
+
+def rmse_per_iteration(t, ref, theta, period) -> dict:
+    """RMSE of each full iteration (period) of a periodic reference.
+
+    Returns
+    -------
+    dict
+        ``period_s`` and ``rmse_rad`` (list, one per complete period; empty if the
+        reference is not periodic or no period fits in the run).
+    """
+    if period is None or not period > 0:
+        return {"period_s": None, "rmse_rad": []}
+    t = np.asarray(t, float)
+    e = np.asarray(ref, float) - np.asarray(theta, float)
+    dt = float(t[1] - t[0]) if t.size > 1 else 1.0
+    n_per = int(round(period / dt))
+    n_iter = t.size // n_per if n_per > 0 else 0
+    vals = [float(np.sqrt(np.mean(e[i * n_per : (i + 1) * n_per] ** 2))) for i in range(n_iter)]
+    return {"period_s": float(period), "rmse_rad": vals}
+
+
+def _decimate(x, stride):
+    return np.asarray(x, float)[::stride].copy()
+
+
+# ---------------------------------------------------------------------------
+# One run (executed in a worker process or in-process)
+# ---------------------------------------------------------------------------
+
+
+def run_cell(study: Study, case: str, controller: str, keep_signals: bool = False) -> dict:
+    """Simulate one (case, controller) of ``study`` and analyse it.
+
+    Returns
+    -------
+    dict
+        ``case, controller, seed, success, message, metrics`` (every score of
+        :mod:`ehra.metrics`), ``claim1`` and (if the controller estimates states)
+        ``claim2``, ``convergence`` (RMSE per iteration), ``plot`` (decimated signals for
+        the figures), ``wall_s``; ``signals`` (every signal at full rate) if
+        ``keep_signals``.
+    """
+    from ..controllers import get_controller
+    from ..sim import simulate
+
+    t0 = time.perf_counter()
+    spec = get_controller(controller)
+    rig = study.rig()
+    cs = study.case(case)
+    reference = cs.reference()
+    dist = study.disturbance_obj()
+    seed = study.case_seeds()[case]
+    res = simulate(
+        rig,
+        controller,
+        reference,
+        dist,
+        plant=study.plant,
+        gains=study.gains.get(controller) or None,
+        duration=float(study.duration),
+        seed=seed,
+    )
+    sig = res.signals
+    cl = study.claims
+    claim1 = claim_position(
+        sig["t"], sig["ref"], sig["theta"], cl.position_skip_s, dist.step_times, cl.load_step_exclusion_s,
+        duration=study.duration,
+    )
+    claim2 = claim_estimation(sig, rig, cl.estimation_skip_s)
+    period = getattr(reference, "period", None)
+    conv = rmse_per_iteration(sig["t"], sig["ref"], sig["theta"], None if period is None else float(period))
+    n = sig["t"].shape[0]
+    stride = max(1, n // _PLOT_POINTS)
+    plot = {k: _decimate(sig[k], stride) for k in ("t", "ref", "theta", "u", "motor_speed", "p1", "p2", "load_torque")}
+    plot["err"] = _decimate(np.asarray(sig["ref"]) - np.asarray(sig["theta"]), stride)
+    truth = true_states(sig, rig)
+    for state, (name, _, _) in ESTIMATED_STATES.items():
+        if name in sig:
+            plot[f"est_err_{state}"] = _decimate(np.asarray(sig[name]) - truth[state], stride)
+    if "ctrl_d_hat" in sig:
+        plot["d_hat"] = _decimate(sig["ctrl_d_hat"], stride)
+        plot["d_nominal"] = _decimate(-np.asarray(sig["load_torque"]) / float(rig.actuator.inertia), stride)
+    out = {
+        "case": case,
+        "controller": controller,
+        "learns": bool(spec.learns),
+        "seed": int(seed),
+        "success": bool(res.success),
+        "message": res.message,
+        "metrics": {k: float(v) for k, v in res.metrics.items()},
+        "claim1": claim1,
+        "claim2": claim2,
+        "convergence": conv,
+        "plot": plot,
+        "plot_stride": stride,
+        "wall_s": time.perf_counter() - t0,
+    }
+    if keep_signals:
+        out["signals"] = {k: np.asarray(v) for k, v in sig.items()}
+    return out
+
+
+def _init_worker(cache_dir):
+    enable_compilation_cache(cache_dir)
+
+
+def enable_compilation_cache(cache_dir) -> str | None:
+    """Turn on JAX's persistent compilation cache in ``cache_dir`` (None: leave as is).
+
+    Must run before the first compilation of the process; a cache directory configured
+    already (e.g. by the CLI or ``JAX_COMPILATION_CACHE_DIR``) is kept.
+    """
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    if cache_dir is None:
+        return None
+    Path(cache_dir).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return str(cache_dir)
+
+
+def default_cache_dir() -> Path:
+    """``$EHRA_CACHE_DIR`` or ``~/.cache/ehra/jax``."""
+    env = os.environ.get("EHRA_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "ehra" / "jax"
+
+
+# ---------------------------------------------------------------------------
+# The study
+# ---------------------------------------------------------------------------
+
+
+def check_controllers(study: Study) -> None:
+    """Raise :class:`ConfigError` naming every controller of ``study`` that is not registered."""
+    from ..controllers import list_controllers
+
+    have = list_controllers()
+    missing = [c for c in study.controllers if c not in have]
+    if missing:
+        raise ConfigError(
+            f"study {study.id!r} needs controller(s) {missing} that are not registered "
+            f"(registered: {have}); expected modules ehra.controllers.<name> to register them"
+        )
+
+
+def _progress(total, enabled):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        tqdm = None
+    if tqdm is None or not enabled:
+        return None
+    return tqdm(total=total, unit="run", desc="ehra reproduce", file=sys.stderr, dynamic_ncols=True)
+
+
+def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None) -> list:
+    """Run every (case, controller) of ``study``; results in study order.
+
+    ``jobs > 1`` runs the cells in that many ``spawn`` worker processes.
+    """
+    check_controllers(study)
+    tasks = [(c.name, k) for c in study.cases for k in study.controllers]
+    bar = _progress(len(tasks), progress)
+    results: dict = {}
+    if jobs <= 1:
+        enable_compilation_cache(cache_dir)
+        for case, ctrl in tasks:
+            if bar is not None:
+                bar.set_postfix_str(f"running {case}/{ctrl}")
+            results[(case, ctrl)] = run_cell(study, case, ctrl, keep_signals)
+            if bar is not None:
+                bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cache_dir,)) as pool:
+            futs = {pool.submit(run_cell, study, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
+            if bar is not None:
+                bar.set_postfix_str(f"{jobs} workers")
+            for fut in as_completed(futs):
+                case, ctrl = futs[fut]
+                results[(case, ctrl)] = fut.result()
+                if bar is not None:
+                    bar.set_postfix_str(f"done {case}/{ctrl}")
+                    bar.update(1)
+    if bar is not None:
+        bar.close()
+    return [results[t] for t in tasks]
+
+
+def _ranks(values: list[float]) -> list[int]:
+    """Rank 1 = smallest; non-finite values rank last."""
+    keyed = [(v if math.isfinite(v) else math.inf, i) for i, v in enumerate(values)]
+    order = sorted(keyed)
+    ranks = [0] * len(values)
+    for r, (_, i) in enumerate(order, start=1):
+        ranks[i] = r
+    return ranks
+
+
+def table_rows(study: Study, cells: list) -> list[dict]:
+    """Rows of table1.csv (study order) with ``rank`` by RMSE within each case."""
+    rows = []
+    for case in study.case_names:
+        group = [c for c in cells if c["case"] == case]
+        ranks = _ranks([c["metrics"]["rmse_rad"] for c in group])
+        for c, r in zip(group, ranks):
+            row = {"case": case, "controller": c["controller"]}
+            for k in TABLE_COLUMNS:
+                row[k] = c["metrics"][k]
+            row["rank_rmse"] = r
+            row["success"] = c["success"]
+            rows.append(row)
+    return rows
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    cols = list(rows[0].keys())
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(cols)
+        for row in rows:
+            w.writerow([repr(v) if isinstance(v, float) else v for v in row.values()])
+
+
+def table_markdown(study: Study, rows: list[dict]) -> str:
+    """The paper's Table 1 layout: per case a row of ours and a row of the paper's."""
+    ctrls = list(study.controllers)
+    head = "| case | source | " + " | ".join(c.upper() for c in ctrls) + " | best |"
+    sep = "|---|---|" + "---|" * (len(ctrls) + 1)
+    lines = [
+        f"# Table 1: RMSE [rad] / ARE [%] (rank by RMSE) -- study {study.id}, {study.duration:g} s runs",
+        "",
+        "Ours: ehra, plant `" + study.plant + "`, rig `" + study.rig().preset + "`, seed "
+        + str(study.seed) + ". Paper: Table 1 of the paper (AMESim co-simulation, a different rig: "
+        "absolute values do not carry over, ranks do).",
+        "",
+        head,
+        sep,
+    ]
+    for case in study.case_names:
+        group = {r["controller"]: r for r in rows if r["case"] == case}
+        cells = []
+        for c in ctrls:
+            r = group.get(c)
+            cells.append("n/a" if r is None else f"{r['rmse_rad']:.6f} / {r['are_pct']:.4f} (#{r['rank_rmse']})")
+        best = min(group.values(), key=lambda r: r["rank_rmse"])["controller"].upper() if group else "n/a"
+        lines.append(f"| {case} | ours | " + " | ".join(cells) + f" | {best} |")
+        paper = study.paper_table1.get(case, {})
+        if paper:
+            vals = [paper.get(c, (math.nan, math.nan)) for c in ctrls]
+            pr = _ranks([v[0] for v in vals])
+            pcells = [
+                "n/a" if not math.isfinite(v[0]) else f"{v[0]:.6f} / {v[1]:.6f} (#{r})" for v, r in zip(vals, pr)
+            ]
+            pbest = ctrls[pr.index(1)].upper()
+            lines.append(f"| {case} | paper | " + " | ".join(pcells) + f" | {pbest} |")
+    lines += [
+        "",
+        "ARE (paper eq. 45) excludes samples where |r| < 1 % of the peak reference; the fraction "
+        "excluded is `are_excluded_frac` in table1.csv. The paper's ARE column is reproduced as printed.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def build_claims(study: Study, cells: list, rows: list[dict]) -> dict:
+    """claims.json: the paper's two claims for the featured controller, per case."""
+    cl = study.claims
+    feat = study.featured
+    by = {(c["case"], c["controller"]): c for c in cells}
+    row_by = {(r["case"], r["controller"]): r for r in rows}
+    c1_cases, c2_cases = {}, {}
+    for case in study.case_names:
+        cell = by[(case, feat)]
+        p = cell["claim1"]
+        strict_met = p["strict_pct"] is not None and p["strict_pct"] < cl.position_error_pct
+        excl_met = p["excluding_load_steps_pct"] is not None and p["excluding_load_steps_pct"] < cl.position_error_pct
+        c1_cases[case] = {
+            **p,
+            "met_strict": bool(strict_met),
+            "met_excluding_load_steps": bool(excl_met),
+            "table": {k: row_by[(case, feat)][k] for k in ("rmse_rad", "max_abs_err_rad", "max_abs_err_last20_rad")},
+            "all_controllers_strict_pct": {k: by[(case, k)]["claim1"]["strict_pct"] for k in study.controllers},
+        }
+        states = cell["claim2"]
+        c2_cases[case] = {
+            "states": {s: {**v, "met": bool(v["pct"] < cl.estimation_error_pct)} for s, v in states.items()},
+            "met": bool(states) and all(v["pct"] < cl.estimation_error_pct for v in states.values()),
+        }
+    expected_states = sorted(ESTIMATED_STATES)
+    missing_states = {
+        case: [s for s in expected_states if s not in c2_cases[case]["states"]] for case in study.case_names
+    }
+    return {
+        "study": study.id,
+        "controller": feat,
+        "duration_s": study.duration,
+        "claim_1": {
+            "text": "position error below 0.5 %",
+            "definition": (
+                f"max |r - theta| over t >= {cl.position_skip_s:g} s divided by the peak |r|, in %; "
+                f"strictly, and excluding {cl.load_step_exclusion_s:g} s after each load step"
+            ),
+            "threshold_pct": cl.position_error_pct,
+            "cases": c1_cases,
+            "met_strict": all(v["met_strict"] for v in c1_cases.values()),
+            "met_excluding_load_steps": all(v["met_excluding_load_steps"] for v in c1_cases.values()),
+            "met": all(v["met_strict"] for v in c1_cases.values()),
+        },
+        "claim_2": {
+            "text": "state estimation errors within 1 % after 0.2 s",
+            "definition": (
+                f"for each estimated state (theta, omega, a34 = (D_a/J)(P1 - P2)), max |estimate - true| "
+                f"over t > {cl.estimation_skip_s:g} s divided by max |true| over the same samples, in %"
+            ),
+            "threshold_pct": cl.estimation_error_pct,
+            "cases": c2_cases,
+            "missing_estimates": {k: v for k, v in missing_states.items() if v},
+            "met": all(v["met"] for v in c2_cases.values()) and not any(missing_states.values()),
+        },
+    }
+
+
+def honesty_notes(study: Study, rows: list[dict]) -> list[str]:
+    """Sentences on who wins each case, with the figures that bear on why."""
+    feat = study.featured
+    notes = []
+    for case in study.case_names:
+        group = {r["controller"]: r for r in rows if r["case"] == case}
+        win = min(group.values(), key=lambda r: r["rank_rmse"])
+        f = group[feat]
+        if win["controller"] == feat:
+            second = sorted(group.values(), key=lambda r: r["rank_rmse"])[1:2]
+            extra = f"; next {second[0]['controller'].upper()} {second[0]['rmse_rad']:.4g} rad" if second else ""
+            notes.append(f"{case}: {feat.upper()} has the lowest RMSE ({f['rmse_rad']:.4g} rad{extra}).")
+            continue
+        why = [
+            f"{case}: {feat.upper()} does not win -- {win['controller'].upper()} has the lowest RMSE "
+            f"({win['rmse_rad']:.4g} rad against {f['rmse_rad']:.4g} rad, rank {f['rank_rmse']})."
+        ]
+        facts = []
+        if f["rmse_last20_rad"] < f["rmse_rad"] * 0.8:
+            facts.append(
+                f"its error is still falling (last-window RMSE {f['rmse_last20_rad']:.4g} rad vs "
+                f"{f['rmse_rad']:.4g} rad over the whole run), so learning had not converged"
+            )
+        if win["rmse_last20_rad"] < f["rmse_last20_rad"]:
+            facts.append(
+                f"over the last window {win['controller'].upper()} is still better "
+                f"({win['rmse_last20_rad']:.4g} vs {f['rmse_last20_rad']:.4g} rad)"
+            )
+        else:
+            facts.append(
+                f"over the last window {feat.upper()} is better ({f['rmse_last20_rad']:.4g} vs "
+                f"{win['rmse_last20_rad']:.4g} rad): the whole-run figure is set by the early iterations"
+            )
+        if f["saturated_frac"] > 0.01:
+            facts.append(f"its command is saturated {100 * f['saturated_frac']:.2g} % of the time")
+        if f["chatter_p99_rad_s"] > 2 * max(win["chatter_p99_rad_s"], 1e-12):
+            facts.append(
+                f"its command is noisier (p99 |du| {f['chatter_p99_rad_s']:.3g} vs "
+                f"{win['chatter_p99_rad_s']:.3g} rad/s per step): sensor noise reaches it through the observer"
+            )
+        why.append(
+            "Measured facts: " + "; ".join(facts) + ". Every controller runs with its documented default gains, "
+            "the same for every case, on a rig with sensor noise, quantisation, friction, valves and a motor lag "
+            "that the paper's models do not share; the study was not tuned to reproduce the paper's ranking."
+        )
+        notes.append(" ".join(why))
+    return notes
+
+
+def _git_commit() -> dict:
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True,
+            timeout=10, check=True,
+        ).stdout.strip()
+        return {"commit": sha or None, "dirty": bool(dirty)}
+    except Exception:
+        return {"commit": None, "dirty": None}
+
+
+def provenance(study: Study, jobs: int, wall_s: float, started: str) -> dict:
+    """ehra version, git commit, seed, platform and run time of a reproduction."""
+    import jax
+
+    from .. import __version__
+
+    return {
+        "ehra_version": __version__,
+        "git": _git_commit(),
+        "study": study.id,
+        "study_version": study.version,
+        "study_source": study.source,
+        "seed": study.seed,
+        "case_seeds": study.case_seeds(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "jax_backend": jax.default_backend(),
+        "jobs": jobs,
+        "started_utc": started,
+        "run_time_s": round(wall_s, 3),
+        "command": " ".join(["ehra"] + sys.argv[1:]) if sys.argv and "ehra" in Path(sys.argv[0]).name else None,
+    }
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def _write_json(path: Path, data) -> None:
+    path.write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
+
+
+def reproduce(
+    study: Study | str = "ehra-paper-v1",
+    out="out/reproduce",
+    *,
+    jobs: int = 1,
+    progress: bool = True,
+    save_signals: bool = False,
+    cache_dir=None,
+) -> dict:
+    """Run ``study`` and write table, figures, claims, report and manifest into ``out``.
+
+    Parameters
+    ----------
+    study : Study or str
+        A study or a packaged id / TOML path.
+    out : path
+        Output folder (created).
+    jobs : int
+        Worker processes (1: run in this process).
+    progress : bool
+        Show a progress bar on stderr.
+    save_signals : bool
+        Also write every signal of every run at full rate (``signals/<case>_<controller>.npz``).
+    cache_dir : path, optional
+        JAX persistent compilation cache (None: leave the process's setting).
+
+    Returns
+    -------
+    dict
+        ``rows`` (table1 rows), ``claims``, ``files`` (written, relative to ``out``),
+        ``provenance``.
+    """
+    from ..report import figures as figs
+    from ..report import html as html_report
+
+    if not isinstance(study, Study):
+        study = load_study(study)
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"jobs = {jobs!r}: expected a positive integer")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    t0 = time.perf_counter()
+    cells = run_study(study, jobs=jobs, progress=progress, keep_signals=save_signals, cache_dir=cache_dir)
+    sim_s = time.perf_counter() - t0
+    bad = [f"{c['case']}/{c['controller']}: {c['message']}" for c in cells if not c["success"]]
+    rows = table_rows(study, cells)
+    files: list[str] = []
+
+    def wrote(name):
+        files.append(name)
+
+    write_csv(out / "table1.csv", rows)
+    wrote("table1.csv")
+    (out / "table1.md").write_text(table_markdown(study, rows))
+    wrote("table1.md")
+    claims = build_claims(study, cells, rows)
+    _write_json(out / "claims.json", claims)
+    wrote("claims.json")
+    if save_signals:
+        (out / "signals").mkdir(exist_ok=True)
+        for c in cells:
+            name = f"signals/{c['case']}_{c['controller']}.npz"
+            np.savez_compressed(out / name, **c["signals"])
+            wrote(name)
+    figures = figs.study_figures(study, cells, out)
+    for f in figures:
+        wrote(f["file"])
+    notes = honesty_notes(study, rows)
+    wall = time.perf_counter() - t0
+    prov = provenance(study, jobs, wall, started)
+    prov["simulation_s"] = round(sim_s, 3)
+    prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
+    prov["failed_runs"] = bad
+    html = html_report.render(
+        study=study, rows=rows, claims=claims, figures=figures, notes=notes, provenance=prov, out=out,
+        table_md=(out / "table1.md").read_text(),
+    )
+    (out / "report.html").write_text(html, encoding="utf-8")
+    wrote("report.html")
+    manifest = {
+        "ehra_reproduce": 1,
+        "study": study.resolved(),
+        "provenance": prov,
+        "files": [{"path": f, "bytes": (out / f).stat().st_size, "sha256": _sha256(out / f)} for f in files],
+    }
+    _write_json(out / "manifest.json", manifest)
+    return {"rows": rows, "claims": claims, "files": files + ["manifest.json"], "provenance": prov, "notes": notes}
+
+
+# ---------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    """Options of ``ehra reproduce``."""
+    p.add_argument("--out", default="out/reproduce", help="output folder (default: out/reproduce)")
+    p.add_argument(
+        "--study", default="ehra-paper-v1", metavar="PATH_OR_ID",
+        help="study TOML file or packaged study id (default: ehra-paper-v1)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="master seed (default: the study's)")
+    p.add_argument("--duration", type=float, default=None, help="override the run duration [s] (e.g. 5 for a quick look)")
+    p.add_argument(
+        "--jobs", type=int, default=None,
+        help="worker processes for independent runs (default: number of CPUs, at most 4; 1 = in-process)",
+    )
+    p.add_argument("--save-signals", action="store_true", help="also write every run's signals (npz, full rate)")
+    p.add_argument("--cache-dir", default=None, help="JAX compilation cache (default: $EHRA_CACHE_DIR or ~/.cache/ehra/jax)")
+    p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache (cold run)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+
+
+def main(args) -> int:
+    """Entry point of ``ehra reproduce``."""
+    study = load_study(args.study)
+    changes: dict[str, Any] = {}
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if args.duration is not None:
+        changes["duration"] = args.duration
+    if changes:
+        study = study.replace(**changes)
+    jobs = args.jobs if args.jobs is not None else max(1, min(os.cpu_count() or 1, 4))
+    cache = None if args.no_cache else (args.cache_dir or default_cache_dir())
+    t0 = time.perf_counter()
+    summary = reproduce(study, args.out, jobs=jobs, progress=not args.quiet, save_signals=args.save_signals, cache_dir=cache)
+    if not args.quiet:
+        print((Path(args.out) / "table1.md").read_text())
+        for n in summary["notes"]:
+            print("-", n)
+        c = summary["claims"]
+        print(f"claim 1 ({c['claim_1']['text']}): met strictly = {c['claim_1']['met_strict']}, "
+              f"excluding load steps = {c['claim_1']['met_excluding_load_steps']}")
+        print(f"claim 2 ({c['claim_2']['text']}): met = {c['claim_2']['met']}")
+        print(f"wrote {len(summary['files'])} files to {args.out} in {time.perf_counter() - t0:.1f} s "
+              f"(open {Path(args.out) / 'report.html'})")
+    if summary["provenance"]["failed_runs"]:
+        print("ehra reproduce: some runs failed: " + "; ".join(summary["provenance"]["failed_runs"]), file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,454 @@
+"""Study files: a benchmark study as versioned, validated data (TOML).
+
+A study fixes everything a reproduction needs: the rig preset (and optional overrides),
+the plant model, the run duration, the master seed, the controllers, the reference of
+every case, the disturbances, the thresholds of the paper's claims and the paper's
+Table 1 for comparison. The packaged study ``ehra-paper-v1``
+(``ehra/data/studies/ehra-paper-v1.toml``) is the study of ``shared/reference-rig.md``;
+users copy and edit it and pass the path to ``ehra reproduce --study``.
+
+Every key is validated: an unknown key raises :class:`ehra.errors.ConfigError` naming the
+key (with its dotted path) and the keys that are allowed; a wrong type or an out-of-range
+value names the key, the value and what was expected.
+
+Layout (``schema = 1``)::
+
+    schema, id, version, title, rig, plant, duration, seed, controllers, featured
+    [rig_overrides]        nested tables of ehra.params.Rig fields
+    [gains.<controller>]   fields of the controller's gains dataclass
+    [[cases]]              name, kind (sine | chirp | multistep | sawtooth), fields of the class
+    [disturbance]          fields of ehra.disturbances.Disturbance (leakage_ramp_time
+                           defaults to the duration)
+    [claims]               thresholds and windows of the paper's two claims
+    [paper_table1.<case>]  <controller> = [rmse_rad, are_pct]
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ..disturbances import Disturbance
+from ..errors import ConfigError
+from ..params import Rig, from_dict, to_dict
+from ..references import Chirp, MultiStep, Sawtooth, Sine
+
+__all__ = [
+    "Study",
+    "CaseSpec",
+    "ClaimSpec",
+    "REFERENCE_KINDS",
+    "load_study",
+    "parse_study",
+    "list_studies",
+    "study_path",
+]
+
+SCHEMA = 1
+
+#: reference kind in a study file -> reference class of :mod:`ehra.references`
+REFERENCE_KINDS = {"sine": Sine, "chirp": Chirp, "multistep": MultiStep, "sawtooth": Sawtooth}
+
+_TOP_KEYS = {
+    "schema", "id", "version", "title", "rig", "plant", "duration", "seed", "controllers",
+    "featured", "rig_overrides", "gains", "cases", "disturbance", "claims", "paper_table1",
+}
+_REQUIRED = ("schema", "id", "version", "rig", "plant", "duration", "seed", "controllers", "cases")
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """One case of a study: a named reference.
+
+    Attributes
+    ----------
+    name : str
+        Case name (``sinusoidal``, ``chirp``, ...), used in tables and file names.
+    kind : str
+        Key of :data:`REFERENCE_KINDS`.
+    params : dict
+        Fields of the reference class (rad, s, Hz).
+    """
+
+    name: str
+    kind: str
+    params: dict
+
+    def reference(self):
+        """The reference object (a validated :mod:`ehra.references` dataclass)."""
+        cls = REFERENCE_KINDS[self.kind]
+        kwargs = {k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in self.params.items()}
+        return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class ClaimSpec:
+    """Thresholds and windows of the paper's two claims (see ``shared/reference-rig.md``).
+
+    Attributes
+    ----------
+    position_error_pct : float
+        Claim 1 threshold on max|e| / peak|r| [%].
+    position_skip_s : float
+        Claim 1 ignores the first ``position_skip_s`` seconds [s].
+    load_step_exclusion_s : float
+        Claim 1 is also reported excluding this long after each load step [s].
+    estimation_error_pct : float
+        Claim 2 threshold on max|est - true| / max|true| [%].
+    estimation_skip_s : float
+        Claim 2 considers t > ``estimation_skip_s`` only [s].
+    """
+
+    position_error_pct: float = 0.5
+    position_skip_s: float = 10.0
+    load_step_exclusion_s: float = 1.0
+    estimation_error_pct: float = 1.0
+    estimation_skip_s: float = 0.2
+
+
+@dataclass(frozen=True)
+class Study:
+    """A resolved, validated study (see the module docstring for the file layout).
+
+    Attributes
+    ----------
+    id : str
+    version : int
+    title : str
+    rig_preset : str
+    rig_overrides : dict
+        Nested dict of :class:`ehra.params.Rig` fields applied on top of the preset.
+    plant : str
+    duration : float
+        Duration of every run [s].
+    seed : int
+        Master seed; case ``i`` runs with ``ehra.sim.scenario_seeds(seed, n_cases)[i]``
+        for every controller.
+    controllers : tuple of str
+    featured : str
+        Controller of the pump, pressure and estimation figures and of the claims.
+    gains : dict
+        Per-controller gain overrides (``{}``: documented defaults).
+    cases : tuple of CaseSpec
+    disturbance : dict
+        Fields of :class:`ehra.disturbances.Disturbance`; ``leakage_ramp_time`` missing
+        means the run duration.
+    claims : ClaimSpec
+    paper_table1 : dict
+        ``{case: {controller: (rmse_rad, are_pct)}}``.
+    source : str
+        Where the study came from (packaged id or file path).
+    """
+
+    id: str
+    version: int
+    title: str
+    rig_preset: str
+    rig_overrides: dict
+    plant: str
+    duration: float
+    seed: int
+    controllers: tuple
+    featured: str
+    gains: dict
+    cases: tuple
+    disturbance: dict
+    claims: ClaimSpec = field(default_factory=ClaimSpec)
+    paper_table1: dict = field(default_factory=dict)
+    source: str = ""
+
+    # -- derived objects -------------------------------------------------------------
+
+    def rig(self) -> Rig:
+        """The rig: the preset with the overrides applied (validated)."""
+        from ..presets import get_preset
+
+        rig = get_preset(self.rig_preset)
+        if self.rig_overrides:
+            rig = from_dict(Rig, self.rig_overrides, base=rig, prefix="rig_overrides")
+            rig = dataclasses.replace(rig, preset=f"{self.rig_preset}+overrides")
+        return rig
+
+    def disturbance_obj(self) -> Disturbance:
+        """The disturbance of every run (the ramp spans the run unless set)."""
+        d = dict(self.disturbance)
+        d.setdefault("leakage_ramp_time", float(self.duration))
+        kwargs = {k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in d.items()}
+        return Disturbance(**kwargs)
+
+    def case(self, name: str) -> CaseSpec:
+        for c in self.cases:
+            if c.name == name:
+                return c
+        raise ConfigError(f"unknown case {name!r} in study {self.id!r}: expected one of {self.case_names}")
+
+    @property
+    def case_names(self) -> list[str]:
+        return [c.name for c in self.cases]
+
+    def case_seeds(self) -> dict[str, int]:
+        """Seed of each case (the same for every controller)."""
+        from ..sim import scenario_seeds
+
+        seeds = scenario_seeds(self.seed, len(self.cases))
+        return {c.name: int(s) for c, s in zip(self.cases, seeds)}
+
+    def replace(self, **changes) -> "Study":
+        """A copy with fields replaced (``duration``, ``seed``, ...), re-validated."""
+        data = self.to_dict()
+        mapping = {"rig_preset": "rig"}
+        for k, v in changes.items():
+            key = mapping.get(k, k)
+            if key not in data:
+                raise ConfigError(f"unknown study field {k!r}: expected one of {sorted(data)}")
+            data[key] = v
+        return parse_study(data, source=self.source)
+
+    def to_dict(self) -> dict:
+        """The study as a plain dict in the file layout (round-trips through :func:`parse_study`)."""
+        return {
+            "schema": SCHEMA,
+            "id": self.id,
+            "version": self.version,
+            "title": self.title,
+            "rig": self.rig_preset,
+            "plant": self.plant,
+            "duration": self.duration,
+            "seed": self.seed,
+            "controllers": list(self.controllers),
+            "featured": self.featured,
+            "rig_overrides": copy.deepcopy(self.rig_overrides),
+            "gains": copy.deepcopy(self.gains),
+            "cases": [{"name": c.name, "kind": c.kind, **copy.deepcopy(c.params)} for c in self.cases],
+            "disturbance": copy.deepcopy(self.disturbance),
+            "claims": dataclasses.asdict(self.claims),
+            "paper_table1": {c: {k: list(v) for k, v in row.items()} for c, row in self.paper_table1.items()},
+        }
+
+    def resolved(self) -> dict:
+        """The study plus everything derived from it (rig, references, disturbance, seeds)."""
+        out = self.to_dict()
+        out["source"] = self.source
+        out["resolved"] = {
+            "rig": to_dict(self.rig()),
+            "references": {c.name: {"kind": type(c.reference()).__name__, **to_dict(c.reference())} for c in self.cases},
+            "disturbance": to_dict(self.disturbance_obj()),
+            "case_seeds": self.case_seeds(),
+        }
+        return out
+
+
+# ---------------------------------------------------------------------------
+# Loading and validation
+# ---------------------------------------------------------------------------
+
+
+def _studies_dir():
+    return resources.files("ehra").joinpath("data", "studies")
+
+
+def list_studies() -> list[str]:
+    """Ids of the packaged studies."""
+    return sorted(p.name[: -len(".toml")] for p in _studies_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def study_path(study_id: str) -> Path:
+    """Path of a packaged study file."""
+    p = _studies_dir().joinpath(f"{study_id}.toml")
+    if not p.is_file():
+        raise ConfigError(f"unknown study {study_id!r}: expected a file path or one of {list_studies()}")
+    return Path(str(p))
+
+
+def load_study(path_or_id: str | Path = "ehra-paper-v1") -> Study:
+    """Load and validate a study from a TOML file path or a packaged study id.
+
+    Raises
+    ------
+    ConfigError
+        If the file does not exist, is not valid TOML, or any key is unknown, missing,
+        of the wrong type or out of range (the message names the key).
+    """
+    text_path = Path(path_or_id)
+    if text_path.suffix == ".toml" or text_path.is_file():
+        if not text_path.is_file():
+            raise ConfigError(f"study file {str(text_path)!r} does not exist")
+        path, source = text_path, str(text_path)
+    else:
+        path, source = study_path(str(path_or_id)), str(path_or_id)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"study file {str(path)!r} is not valid TOML: {exc}") from None
+    return parse_study(data, source=source)
+
+
+def _unknown(keys, allowed, where: str):
+    for k in keys:
+        if k not in allowed:
+            path = f"{where}.{k}" if where else k
+            raise ConfigError(f"unknown key {path!r} in study: expected one of {sorted(allowed)}")
+
+
+def _number(value, path: str, lo=None, lo_open=True, integer=False) -> float:
+    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type:
+        raise ConfigError(f"{path} = {value!r}: expected {'an integer' if integer else 'a number'}")
+    v = int(value) if integer else float(value)
+    if not integer and not math.isfinite(v):
+        raise ConfigError(f"{path} = {value!r}: expected a finite number")
+    if lo is not None and ((v <= lo) if lo_open else (v < lo)):
+        raise ConfigError(f"{path} = {value!r}: expected {'>' if lo_open else '>='} {lo}")
+    return v
+
+
+def _string(value, path: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{path} = {value!r}: expected a non-empty string")
+    return value
+
+
+def _case(entry, i: int) -> CaseSpec:
+    where = f"cases[{i}]"
+    if not isinstance(entry, dict):
+        raise ConfigError(f"{where}: expected a table, got {entry!r}")
+    for k in ("name", "kind"):
+        if k not in entry:
+            raise ConfigError(f"{where}: missing key {k!r}")
+    name = _string(entry["name"], f"{where}.name")
+    kind = _string(entry["kind"], f"{where}.kind")
+    if kind not in REFERENCE_KINDS:
+        raise ConfigError(f"{where}.kind = {kind!r}: expected one of {sorted(REFERENCE_KINDS)}")
+    cls = REFERENCE_KINDS[kind]
+    fields = {f.name for f in dataclasses.fields(cls) if not f.metadata.get("static")}
+    params = {k: v for k, v in entry.items() if k not in ("name", "kind")}
+    _unknown(params, fields, f"cases.{name}")
+    for k, v in params.items():
+        if isinstance(v, list):
+            for j, x in enumerate(v):
+                _number(x, f"cases.{name}.{k}[{j}]")
+        else:
+            _number(v, f"cases.{name}.{k}")
+    spec = CaseSpec(name=name, kind=kind, params=copy.deepcopy(params))
+    try:
+        spec.reference()  # range checks of the reference class
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"cases.{name}: {exc}") from None
+    return spec
+
+
+def parse_study(data: dict[str, Any], source: str = "") -> Study:
+    """Validate a study given as a dict (the parsed TOML) and return a :class:`Study`."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"study: expected a table, got {data!r}")
+    _unknown(data, _TOP_KEYS, "")
+    for k in _REQUIRED:
+        if k not in data:
+            raise ConfigError(f"study {source!r}: missing key {k!r}")
+    schema = _number(data["schema"], "schema", integer=True)
+    if schema != SCHEMA:
+        raise ConfigError(f"schema = {schema!r}: this version of ehra reads schema {SCHEMA}")
+    sid = _string(data["id"], "id")
+    version = _number(data["version"], "version", lo=0, integer=True)
+    title = data.get("title", "")
+    if not isinstance(title, str):
+        raise ConfigError(f"title = {title!r}: expected a string")
+    rig_preset = _string(data["rig"], "rig")
+    from ..plant import get_plant
+    from ..presets import list_presets
+
+    if rig_preset not in list_presets():
+        raise ConfigError(f"rig = {rig_preset!r}: expected one of {list_presets()}")
+    plant = _string(data["plant"], "plant")
+    get_plant(plant)
+    duration = _number(data["duration"], "duration", lo=0.0)
+    seed = _number(data["seed"], "seed", lo=0, lo_open=False, integer=True)
+    ctrls = data["controllers"]
+    if not isinstance(ctrls, list) or not ctrls or not all(isinstance(c, str) and c for c in ctrls):
+        raise ConfigError(f"controllers = {ctrls!r}: expected a non-empty list of controller names")
+    if len(set(ctrls)) != len(ctrls):
+        raise ConfigError(f"controllers = {ctrls!r}: a controller is listed twice")
+    featured = data.get("featured", ctrls[-1])
+    if featured not in ctrls:
+        raise ConfigError(f"featured = {featured!r}: expected one of the study's controllers {ctrls}")
+    overrides = data.get("rig_overrides", {}) or {}
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"rig_overrides = {overrides!r}: expected a table")
+    from ..presets import get_preset
+
+    if overrides:
+        from_dict(Rig, overrides, base=get_preset(rig_preset), prefix="rig_overrides")
+    gains = data.get("gains", {}) or {}
+    if not isinstance(gains, dict):
+        raise ConfigError(f"gains = {gains!r}: expected a table of per-controller tables")
+    _unknown(gains, set(ctrls), "gains")
+    for c, g in gains.items():
+        if not isinstance(g, dict):
+            raise ConfigError(f"gains.{c} = {g!r}: expected a table")
+    cases_raw = data["cases"]
+    if not isinstance(cases_raw, list) or not cases_raw:
+        raise ConfigError(f"cases = {cases_raw!r}: expected a non-empty array of tables [[cases]]")
+    cases = tuple(_case(e, i) for i, e in enumerate(cases_raw))
+    names = [c.name for c in cases]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"cases: names {names} are not unique")
+    dist = data.get("disturbance", {}) or {}
+    if not isinstance(dist, dict):
+        raise ConfigError(f"disturbance = {dist!r}: expected a table")
+    _unknown(dist, {f.name for f in dataclasses.fields(Disturbance)}, "disturbance")
+    for k, v in dist.items():
+        if isinstance(v, list):
+            for j, x in enumerate(v):
+                _number(x, f"disturbance.{k}[{j}]")
+        else:
+            _number(v, f"disturbance.{k}")
+    claims_raw = data.get("claims", {}) or {}
+    if not isinstance(claims_raw, dict):
+        raise ConfigError(f"claims = {claims_raw!r}: expected a table")
+    _unknown(claims_raw, {f.name for f in dataclasses.fields(ClaimSpec)}, "claims")
+    claims = ClaimSpec(**{k: _number(v, f"claims.{k}", lo=0.0, lo_open=False) for k, v in claims_raw.items()})
+    paper = data.get("paper_table1", {}) or {}
+    if not isinstance(paper, dict):
+        raise ConfigError(f"paper_table1 = {paper!r}: expected a table")
+    paper_t: dict = {}
+    for case, row in paper.items():
+        if not isinstance(row, dict):
+            raise ConfigError(f"paper_table1.{case} = {row!r}: expected a table")
+        paper_t[case] = {}
+        for ctrl, pair in row.items():
+            if not (isinstance(pair, list) and len(pair) == 2):
+                raise ConfigError(f"paper_table1.{case}.{ctrl} = {pair!r}: expected [rmse_rad, are_pct]")
+            paper_t[case][ctrl] = tuple(_number(x, f"paper_table1.{case}.{ctrl}") for x in pair)
+    study = Study(
+        id=sid,
+        version=version,
+        title=title,
+        rig_preset=rig_preset,
+        rig_overrides=copy.deepcopy(overrides),
+        plant=plant,
+        duration=duration,
+        seed=seed,
+        controllers=tuple(ctrls),
+        featured=featured,
+        gains=copy.deepcopy(gains),
+        cases=cases,
+        disturbance=copy.deepcopy(dist),
+        claims=claims,
+        paper_table1=paper_t,
+        source=source,
+    )
+    try:
+        study.disturbance_obj()
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"disturbance: {exc}") from None
+    dt = float(study.rig().control.sample_time)
+    n = duration / dt
+    if abs(n - round(n)) > 1e-9 * max(1.0, n):
+        raise ConfigError(f"duration = {duration!r} s: expected a multiple of the sample time {dt} s")
+    return study
