@@ -206,6 +206,29 @@ def _step_function(spec, stochastic: bool):
     return step
 
 
+_STEP_CACHE: dict = {}
+_STEP_CACHE_SIZE = 16
+
+
+def _closed_step(spec, stochastic: bool, constants):
+    """The step jit-compiled with the run's constants closed over (compiled in).
+
+    A call then passes only the small carry, ``k`` and ``y``, which keeps the dispatch
+    overhead per control step low. Compiled steps are cached by the exact values of
+    the constants (their bytes), so repeated runs of one configuration compile once.
+    """
+    leaves, treedef = jax.tree.flatten(constants)
+    key = (spec, stochastic, treedef, tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in leaves))
+    fn = _STEP_CACHE.get(key)
+    if fn is None:
+        raw = _step_function(spec, stochastic)
+        fn = jax.jit(lambda c, k, y: raw(c, k, y, *constants))
+        if len(_STEP_CACHE) >= _STEP_CACHE_SIZE:
+            _STEP_CACHE.pop(next(iter(_STEP_CACHE)))
+        _STEP_CACHE[key] = fn
+    return fn
+
+
 @lru_cache(maxsize=None)
 def _compiled_init(spec, stochastic: bool):
     def init(rig, cparams, disturbance, key, theta0):
@@ -503,7 +526,6 @@ def simulate_fmu(
 
     info = inspect_fmu(fmu_path, map_path)
     md = info.model_description
-    step_fn = _step_function(spec, stochastic)
     init = _compiled_init(spec, stochastic)
     diag_names = [f"ctrl_{k}" for k in spec.diagnostics(spec.init(cparams), cparams)]
 
@@ -518,9 +540,7 @@ def simulate_fmu(
         plant = _Plant(info, unzipdir, dt)
         key = jax.random.PRNGKey(int(seed))
         carry, key_steps, tl_lf0 = init(rig, cparams, dist, key, jnp.asarray(0.0))
-        # the run's constants are closed over (compiled in): a call then passes only the
-        # small carry, k and y, which keeps the dispatch overhead per step low
-        step = jax.jit(lambda c_, k_, y_: step_fn(c_, k_, y_, rig, cparams, reference, dist, key_steps))
+        step = _closed_step(spec, stochastic, (rig, cparams, reference, dist, key_steps))
         inputs0 = _input_vector(plant.in_roles, 0.0, *np.asarray(tl_lf0))
         plant.initialize(inputs0)
         col = {r: i for i, r in enumerate(plant.out_roles)}

@@ -1,0 +1,370 @@
+"""Gymnasium environments: position tracking on ehra's plant (extra ``ehra[gym]``).
+
+Importing :mod:`ehra.gym` registers one environment id per case of study
+``ehra-paper-v1`` (:data:`ehra.references.CASES`)::
+
+    ehra/PositionTracking-Sinusoidal-v0    ehra/PositionTracking-Chirp-v0
+    ehra/PositionTracking-Multistep-v0     ehra/PositionTracking-Sawtooth-v0
+
+``gymnasium.make("ehra.gym:ehra/PositionTracking-Sinusoidal-v0")`` imports the module
+itself; ``gymnasium.make_vec(id, num_envs=n)`` builds :class:`PositionTrackingVectorEnv`,
+the same pure step ``vmap``-ped over ``n`` environments in one compiled call.
+
+The physics is ehra's own: the plant's ``rhs`` (:func:`ehra.plant.get_plant`,
+high-fidelity by default) integrated over each control period by
+:func:`ehra.sim.integrators.integrate` (the rig's method and substeps), the load torque
+and leakage drift of :mod:`ehra.disturbances`, the sensors of :func:`ehra.sensors.measure`,
+the reference of :func:`ehra.references.evaluate` -- the same functions as
+:mod:`ehra.sim.loop`, so an episode driven by a controller's commands reproduces
+:func:`ehra.sim.simulate` (tested).
+
+Spaces (one control period ``dt`` = ``rig.control.sample_time`` per step)
+
+=========== ===== ========= ==========================================================
+space       index unit      meaning
+=========== ===== ========= ==========================================================
+observation 0     rad       measured angle (encoder)
+observation 1     rad/s     measured speed (encoder-derived, filtered)
+observation 2     Pa        measured chamber-1 pressure (gauge)
+observation 3     Pa        measured chamber-2 pressure (gauge)
+observation 4     rad       reference angle r(t)
+observation 5     rad/s     reference speed r'(t)
+action      0     -         pump-speed command normalised to [-1, 1]: u = a w_max
+=========== ===== ========= ==========================================================
+
+``w_max`` is the drive speed limit (314 rad/s for ``ehra-rig-v1``); actions outside
+[-1, 1] are clipped. Observations are in SI units, unbounded (wrap them in
+``gymnasium.wrappers.NormalizeObservation`` for learning).
+
+Reward after the step from ``t_k`` to ``t_{k+1}``::
+
+    reward = -((r(t_{k+1}) - theta(t_{k+1})) / e_scale)^2 - effort_weight * a_k^2
+
+with the *true* angle ``theta``, ``e_scale`` = 0.01 rad and ``effort_weight`` = 1e-3 by
+default: an error of 0.01 rad costs 1 per step, a full-scale command 0.001 per step, so
+tracking dominates and the effort term only penalises needless pumping. A step into a
+non-finite state is rewarded -1e6 and terminates the episode.
+
+Episodes end with ``terminated`` when the plant state becomes non-finite, and are
+truncated by Gymnasium's ``TimeLimit`` after ``max_episode_steps`` (10 s = 10000 steps by
+default). ``reset(seed=s)`` seeds the sensor and disturbance noise; the initial state is
+at rest at ``r(0)`` holding the load (``options={"theta0": x}`` to start elsewhere).
+
+Version history: v0 -- first version.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any, NamedTuple
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from . import disturbances as dist_mod
+from .errors import ConfigError
+from .plant import PlantInput, get_plant
+from .presets import get_preset
+from .references import CASES, evaluate, paper_case
+from .sensors import measure, sensor_init
+from .sim.integrators import integrate
+
+__all__ = ["PositionTrackingEnv", "PositionTrackingVectorEnv", "env_id", "ENV_IDS", "OBS_NAMES"]
+
+OBS_NAMES = ("meas_theta", "meas_omega", "meas_p1", "meas_p2", "ref", "ref_d")
+DEFAULT_EPISODE_STEPS = 10_000
+
+
+class EnvParams(NamedTuple):
+    """Data of an environment (a pytree; batched along a leading axis for the vector env)."""
+
+    rig: Any
+    reference: Any
+    disturbance: Any
+    e_scale: float
+    effort_weight: float
+
+
+class EnvState(NamedTuple):
+    """Explicit state of one environment."""
+
+    x: jax.Array  # plant state, (n_x,)
+    sensor: Any  # SensorState
+    noise: jax.Array  # band-limited load-noise filter state [N m]
+    k: jax.Array  # control step index
+    key: jax.Array  # PRNG key of this episode's noise
+
+
+def env_id(case: str) -> str:
+    """Registered id of ``case`` (``"sinusoidal"`` -> ``ehra/PositionTracking-Sinusoidal-v0``)."""
+    return f"ehra/PositionTracking-{case.capitalize()}-v0"
+
+
+ENV_IDS = tuple(env_id(c) for c in CASES)
+
+
+def _stochastic(rig, disturbance) -> bool:
+    noisy_sensor = rig.sensors.noise and np.any(np.asarray(rig.sensors.pressure_noise) > 0)
+    return bool(noisy_sensor or np.any(np.asarray(disturbance.noise_std) > 0))
+
+
+@lru_cache(maxsize=None)
+def _functions(plant_name: str, stochastic: bool):
+    """Pure ``reset`` and ``step`` of one environment for a plant and randomness switch."""
+    plant = get_plant(plant_name)
+
+    def observe(p: EnvParams, x, sensor, k, key, u_held, tl, lf):
+        rig = p.rig
+        t = k * rig.control.sample_time
+        ref = evaluate(p.reference, t)
+        z = jax.random.normal(jax.random.fold_in(key, k), (3,)) if stochastic else jnp.zeros(3)
+        true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
+        obs, sensor = measure(t, true, sensor, z[:2], rig)
+        vec = jnp.stack([obs.theta, obs.omega, obs.p1, obs.p2, ref.r, ref.r1]).astype(float)
+        return vec, sensor, true, ref, z
+
+    def reset(p: EnvParams, key, theta0):
+        rig = p.rig
+        key_init, key_steps = jax.random.split(key)
+        tl0 = dist_mod.torque(p.disturbance, 0.0, rig.load.torque, 0.0)
+        x0 = plant.initial_state(rig, theta0, tl0)
+        noise0 = (
+            dist_mod.noise_initial(jax.random.normal(key_init, ()), p.disturbance) if stochastic else jnp.asarray(0.0)
+        )
+        s0 = sensor_init(jnp.asarray(theta0, float), rig)
+        k0 = jnp.asarray(0)
+        tl = dist_mod.torque(p.disturbance, 0.0, rig.load.torque, noise0)
+        lf = dist_mod.leakage_factor(p.disturbance, 0.0)
+        obs, s0, _, _, _ = observe(p, x0, s0, k0, key_steps, jnp.asarray(0.0), tl, lf)
+        return EnvState(x0, s0, noise0, k0, key_steps), jnp.nan_to_num(obs)
+
+    def step(p: EnvParams, state: EnvState, action):
+        rig = p.rig
+        dt = rig.control.sample_time
+        a = jnp.clip(jnp.reshape(jnp.asarray(action, float), ()), -1.0, 1.0)
+        u = a * rig.drive.speed_limit
+        k = state.k
+        t = k * dt
+        z = jax.random.normal(jax.random.fold_in(state.key, k), (3,)) if stochastic else jnp.zeros(3)
+        tl = dist_mod.torque(p.disturbance, t, rig.load.torque, state.noise)
+        lf = dist_mod.leakage_factor(p.disturbance, t)
+        x = integrate(plant.rhs, t, state.x, PlantInput(u, tl, lf), rig, dt, rig.control.substeps, rig.control.method)
+        noise = dist_mod.noise_update(state.noise, z[2], p.disturbance, dt) if stochastic else state.noise
+        k1 = k + 1
+        tl1 = dist_mod.torque(p.disturbance, k1 * dt, rig.load.torque, noise)
+        lf1 = dist_mod.leakage_factor(p.disturbance, k1 * dt)
+        obs, sensor, true, ref, _ = observe(p, x, state.sensor, k1, state.key, u, tl1, lf1)
+        err = ref.r - true["theta"]
+        reward = -((err / p.e_scale) ** 2) - p.effort_weight * a * a
+        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(obs))
+        reward = jnp.where(finite, reward, -1e6)
+        info = {"t": k1 * dt, "theta": true["theta"], "ref": ref.r, "u": u, "load_torque": tl}
+        return EnvState(x, sensor, noise, k1, state.key), jnp.nan_to_num(obs), reward, ~finite, info
+
+    return jax.jit(reset), jax.jit(step), reset, step
+
+
+def _make_params(case, rig, disturbance, e_scale, effort_weight, reference=None):
+    if isinstance(rig, str) or rig is None:
+        rig = get_preset(rig or "ehra-rig-v1")
+    if reference is None:
+        if case not in CASES:
+            raise ConfigError(f"case = {case!r}: expected one of {list(CASES)}")
+        reference = paper_case(case)
+    if disturbance is None:
+        disturbance = dist_mod.Disturbance()
+    elif disturbance == "paper":
+        disturbance = dist_mod.paper_disturbance(float(rig.load.torque), 100.0)
+    elif not isinstance(disturbance, dist_mod.Disturbance):
+        raise ConfigError(f"disturbance = {disturbance!r}: expected None, 'paper' or a Disturbance")
+    for name, value in (("e_scale", e_scale), ("effort_weight", effort_weight)):
+        if not (isinstance(value, (int, float)) and np.isfinite(value)) or value < 0 or (name == "e_scale" and value == 0):
+            raise ConfigError(f"{name} = {value!r}: expected a {'positive' if name == 'e_scale' else 'non-negative'} number")
+    return EnvParams(rig, reference, disturbance, float(e_scale), float(effort_weight))
+
+
+def _spaces():
+    obs = spaces.Box(low=-np.inf, high=np.inf, shape=(len(OBS_NAMES),), dtype=np.float64)
+    act = spaces.Box(low=-1.0, high=1.0, shape=(1,), dtype=np.float64)
+    return obs, act
+
+
+def _seed_key(rng: np.random.Generator):
+    return jax.random.PRNGKey(int(rng.integers(0, 2**31 - 1)))
+
+
+class PositionTrackingEnv(gymnasium.Env):
+    """Track a reference with the pump-speed command (see the module docstring).
+
+    Parameters
+    ----------
+    case : str
+        Case of study (``sinusoidal``, ``chirp``, ``multistep``, ``sawtooth``).
+    rig : Rig or str
+        Rig or preset (default ``ehra-rig-v1``).
+    plant : {'hifi', 'design'}
+        Plant model integrated between steps.
+    disturbance : None, 'paper' or Disturbance
+        Load torque and leakage drift (default: the nominal load only).
+    e_scale : float
+        Error scale of the reward [rad].
+    effort_weight : float
+        Weight of the squared normalised command in the reward [-].
+    reference : reference, optional
+        Any ehra reference instead of the case's.
+    render_mode : None
+        No rendering.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None, e_scale=0.01,
+                 effort_weight=1e-3, reference=None, render_mode=None):
+        if render_mode is not None:
+            raise ConfigError(f"render_mode = {render_mode!r}: this environment does not render (expected None)")
+        self.params = _make_params(case, rig, disturbance, e_scale, effort_weight, reference)
+        self.plant_name = get_plant(plant).name
+        self._reset_fn, self._step_fn, _, _ = _functions(self.plant_name, _stochastic(self.params.rig, self.params.disturbance))
+        self.observation_space, self.action_space = _spaces()
+        self.render_mode = None
+        self._state = None
+        self._closed = False
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"theta0"}
+        if unknown:
+            raise ConfigError(f"unknown reset options {sorted(unknown)}: expected 'theta0'")
+        theta0 = options.get("theta0")
+        if theta0 is None:
+            theta0 = float(evaluate(self.params.reference, 0.0).r)
+        self._state, obs = self._reset_fn(self.params, _seed_key(self.np_random), jnp.asarray(float(theta0)))
+        return np.asarray(obs, dtype=np.float64), {"t": 0.0}
+
+    def step(self, action):
+        if self._state is None:
+            raise gymnasium.error.ResetNeeded("call reset() before step()")
+        self._state, obs, reward, terminated, info = self._step_fn(self.params, self._state, np.asarray(action, float))
+        info = {k: float(v) for k, v in info.items()}
+        return np.asarray(obs, dtype=np.float64), float(reward), bool(terminated), False, info
+
+    def close(self):
+        """Release the episode state; safe to call any number of times."""
+        self._state = None
+        self._closed = True
+
+
+class PositionTrackingVectorEnv(VectorEnv):
+    """``num_envs`` copies of :class:`PositionTrackingEnv` stepped by one ``vmap``-ped,
+    compiled call of the same pure step (autoreset mode ``NEXT_STEP``; truncation after
+    ``max_episode_steps``). ``reset(seed=s)`` seeds environment ``i`` with ``s + i``."""
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None,
+                 e_scale=0.01, effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS,
+                 render_mode=None):
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ConfigError(f"num_envs = {num_envs!r}: expected a positive integer")
+        if render_mode is not None:
+            raise ConfigError(f"render_mode = {render_mode!r}: this environment does not render (expected None)")
+        self.num_envs = num_envs
+        self.max_episode_steps = int(max_episode_steps)
+        one = _make_params(case, rig, disturbance, e_scale, effort_weight, reference)
+        self.params = jax.tree.map(lambda v: np.stack([np.asarray(v)] * num_envs), one)
+        self._theta0 = float(evaluate(one.reference, 0.0).r)
+        plant_name = get_plant(plant).name
+        _, _, reset, step = _functions(plant_name, _stochastic(one.rig, one.disturbance))
+        self._vreset = jax.jit(jax.vmap(reset))
+        max_steps = self.max_episode_steps
+
+        def vstep(params, state, actions, autoreset, reset_keys, theta0):
+            stepped, obs, reward, terminated, info = jax.vmap(step)(params, state, actions)
+            fresh, obs0 = jax.vmap(reset)(params, reset_keys, theta0)
+            pick = lambda a, b: jnp.where(jnp.reshape(autoreset, autoreset.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+            new_state = jax.tree.map(pick, fresh, stepped)
+            obs = pick(obs0, obs)
+            reward = jnp.where(autoreset, 0.0, reward)
+            terminated = jnp.where(autoreset, False, terminated)
+            truncated = jnp.where(autoreset, False, stepped.k >= max_steps)
+            return new_state, obs, reward, terminated, truncated, info
+
+        self._vstep = jax.jit(vstep)
+        self.single_observation_space, self.single_action_space = _spaces()
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.render_mode = None
+        self._state = None
+        self._autoreset = np.zeros(num_envs, dtype=bool)
+        self._rngs = None
+        self._closed = False
+
+    def _keys(self, mask=None):
+        idx = range(self.num_envs) if mask is None else np.nonzero(mask)[0]
+        keys = np.zeros((self.num_envs, 2), dtype=np.uint32)
+        for i in idx:
+            keys[i] = np.asarray(_seed_key(self._rngs[i]))
+        return jnp.asarray(keys)
+
+    def reset(self, *, seed=None, options=None):
+        options = options or {}
+        unknown = set(options) - {"theta0"}
+        if unknown:
+            raise ConfigError(f"unknown reset options {sorted(unknown)}: expected 'theta0'")
+        if seed is None:
+            seeds = [None] * self.num_envs
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ConfigError(f"seed has {len(seeds)} entries: expected {self.num_envs}")
+        if seed is not None or self._rngs is None:
+            self._rngs = [np.random.default_rng(s) for s in seeds]
+        theta0 = jnp.full(self.num_envs, float(options.get("theta0", self._theta0)))
+        self._theta0_b = theta0
+        self._state, obs = self._vreset(self.params, self._keys(), theta0)
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        return np.asarray(obs, dtype=np.float64), {}
+
+    def step(self, actions):
+        if self._state is None:
+            raise gymnasium.error.ResetNeeded("call reset() before step()")
+        actions = np.asarray(actions, float).reshape(self.num_envs, 1)
+        keys = self._keys(self._autoreset) if self._autoreset.any() else jnp.zeros((self.num_envs, 2), jnp.uint32)
+        self._state, obs, reward, terminated, truncated, info = self._vstep(
+            self.params, self._state, actions, jnp.asarray(self._autoreset), keys, self._theta0_b
+        )
+        terminated = np.asarray(terminated, dtype=bool)
+        truncated = np.asarray(truncated, dtype=bool)
+        self._autoreset = terminated | truncated
+        info = {k: np.asarray(v) for k, v in info.items()}
+        return np.asarray(obs, dtype=np.float64), np.asarray(reward, dtype=np.float64), terminated, truncated, info
+
+    def close(self, **kwargs):
+        """Release the state; safe to call any number of times."""
+        self._state = None
+        self._closed = True
+
+
+def _register():
+    for case in CASES:
+        eid = env_id(case)
+        if eid in gymnasium.registry:
+            continue
+        gymnasium.register(
+            id=eid,
+            entry_point="ehra.gym:PositionTrackingEnv",
+            vector_entry_point="ehra.gym:PositionTrackingVectorEnv",
+            max_episode_steps=DEFAULT_EPISODE_STEPS,
+            kwargs={"case": case},
+        )
+
+
+_register()
