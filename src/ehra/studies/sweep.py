@@ -405,6 +405,10 @@ def _parse_item(table, where, is_axis, controllers):
     keys = {"name", "path", "op"} | ({"values", "linspace"} if is_axis else {"dist"} | _DIST_OPTIONAL | {
         a for args in DISTS.values() for a in args
     })
+    if not isinstance(table, dict):
+        raise _err(where, f"expected a table, got {table!r}")
+    if not is_axis and table.get("dist") not in DISTS:
+        raise _err(f"{where}.dist", f"{table.get('dist')!r}: expected one of {list(DISTS)}")
     _check_keys(table, keys, where)
     path = table.get("path")
     if not isinstance(path, str) or not path:
