@@ -1,0 +1,123 @@
+"""Gymnasium environments: API checks, ehra's physics, seeding, truncation, vector env."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+gymnasium = pytest.importorskip("gymnasium", reason="Gymnasium is not installed (extra ehra[gym])")
+
+import jax  # noqa: E402
+
+import ehra  # noqa: E402
+import ehra.gym as eg  # noqa: E402
+from ehra.controllers import get_controller, make_gains  # noqa: E402
+from ehra.references import evaluate  # noqa: E402
+from ehra.sensors import Obs  # noqa: E402
+from ehra.sim import simulate  # noqa: E402
+
+ID = "ehra/PositionTracking-Sinusoidal-v0"
+
+
+def _quiet_rig():
+    rig = ehra.get_preset("ehra-rig-v1")
+    return dataclasses.replace(rig, sensors=dataclasses.replace(rig.sensors, noise=False))
+
+
+def test_ids_registered_one_per_case():
+    assert eg.ENV_IDS == tuple(f"ehra/PositionTracking-{c}-v0" for c in ("Sinusoidal", "Chirp", "Multistep", "Sawtooth"))
+    for eid in eg.ENV_IDS:
+        spec = gymnasium.spec(eid)
+        assert spec.max_episode_steps == 10_000
+        assert spec.vector_entry_point == "ehra.gym:PositionTrackingVectorEnv"
+
+
+def test_check_env_passes_and_close_is_idempotent():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make(ID)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*Box observation space (minimum|maximum) value is.*infinity")
+        check_env(env.unwrapped)
+    env.close()
+    env.close()
+    with pytest.raises(gymnasium.error.ResetNeeded):
+        env.unwrapped.step(np.zeros(1))
+
+
+def test_episode_driven_by_pid_reproduces_simulate():
+    """The env integrates ehra's hifi plant with ehra's sensors: PID commands computed
+    from its observations reproduce ehra.sim.simulate."""
+    rig = _quiet_rig()
+    n = 300
+    ref_run = simulate(rig, "pid", "sinusoidal", plant="hifi", duration=n * 1e-3)
+    env = eg.PositionTrackingEnv("sinusoidal", rig=rig)
+    spec = get_controller("pid")
+    cp = spec.make_params(rig, make_gains(spec, {}), 2.0)
+    step = jax.jit(spec.step)
+    ev = jax.jit(evaluate)
+    c = spec.init(cp)
+    obs, _ = env.reset(seed=0)
+    wmax = float(rig.drive.speed_limit)
+    thetas, us, rewards = [], [], []
+    for k in range(n):
+        t = k * 1e-3
+        u, c = step(c, Obs(t, obs[0], obs[1], obs[2], obs[3]), ev(env.params.reference, t), cp)
+        np.testing.assert_allclose(obs[4], ref_run.signals["ref"][k], atol=1e-12)
+        np.testing.assert_allclose(obs[0], ref_run.signals["meas_theta"][k], atol=1e-12)
+        us.append(float(u))
+        obs, reward, terminated, truncated, info = env.step(np.array([float(u) / wmax]))
+        assert not terminated and not truncated
+        thetas.append(info["theta"])
+        rewards.append(reward)
+    np.testing.assert_allclose(us, ref_run.signals["u"], rtol=0, atol=1e-9 * wmax)
+    np.testing.assert_allclose(thetas[:-1], ref_run.signals["theta"][1:], rtol=0, atol=1e-10)
+    # documented reward: -(e/e_scale)^2 - effort_weight a^2 with the true angle
+    e = ref_run.signals["ref"][1:] - ref_run.signals["theta"][1:]
+    a = np.asarray(us[:-1]) / wmax
+    np.testing.assert_allclose(rewards[:-1], -((e / 0.01) ** 2) - 1e-3 * a**2, rtol=1e-7, atol=1e-12)
+
+
+def test_seeding_action_clipping_and_time_limit():
+    env = gymnasium.make(ID, max_episode_steps=4)  # the ehra-rig-v1 sensors are noisy
+    o1, _ = env.reset(seed=5)
+    r1 = [env.step(np.array([0.3]))[0] for _ in range(3)]
+    o2, _ = env.reset(seed=5)
+    r2 = [env.step(np.array([0.3]))[0] for _ in range(3)]
+    o3, _ = env.reset(seed=6)
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(np.array(r1), np.array(r2))
+    assert not np.array_equal(o1[2:4], o3[2:4])  # pressure noise differs with the seed
+    flags = [env.step(np.array([0.3]))[3] for _ in range(4)]
+    assert flags == [False, False, False, True]  # TimeLimit truncation after 4 steps
+    a, b = eg.PositionTrackingEnv(), eg.PositionTrackingEnv()
+    a.reset(seed=1), b.reset(seed=1)
+    oa = a.step(np.array([5.0]))
+    ob = b.step(np.array([1.0]))
+    np.testing.assert_array_equal(oa[0], ob[0])
+    assert oa[4]["u"] == pytest.approx(float(ehra.get_preset().drive.speed_limit))
+
+
+def test_vector_env_equals_single_envs_and_autoresets():
+    venv = gymnasium.make_vec(ID, num_envs=2, max_episode_steps=5)
+    assert isinstance(venv, eg.PositionTrackingVectorEnv)
+    singles = [gymnasium.make(ID, max_episode_steps=5) for _ in range(2)]
+    ov, _ = venv.reset(seed=10)
+    os_ = [s.reset(seed=10 + i)[0] for i, s in enumerate(singles)]
+    np.testing.assert_allclose(ov, np.stack(os_), rtol=0, atol=1e-9)
+    actions = np.array([[0.2], [-0.4]])
+    for k in range(5):
+        ov, rv, tev, trv, _ = venv.step(actions)
+        outs = [s.step(actions[i]) for i, s in enumerate(singles)]
+        np.testing.assert_allclose(ov, np.stack([o[0] for o in outs]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(rv, [o[1] for o in outs], rtol=1e-9)
+        assert list(trv) == [o[3] for o in outs] == [k == 4] * 2
+    # next step: autoreset (NEXT_STEP mode) -> zero reward, start observation
+    ov, rv, tev, trv, _ = venv.step(actions)
+    assert np.all(rv == 0.0) and not trv.any() and not tev.any()
+    np.testing.assert_allclose(ov[:, 4], 0.0, atol=1e-15)  # reference at t = 0
+    venv.close()
+    venv.close()
