@@ -280,7 +280,7 @@ def load_csv(path, smoothing: float | None = None, period: float = 0.0) -> Splin
     if bad.size:
         i = int(bad[0]) + 1
         raise ReferenceSpecError(
-            f"{path}:{rows[i][2]}: time must be strictly increasing, got t = {t[i]!r} s after {t[i - 1]!r} s"
+            f"{path}:{rows[i][2]}: time must be strictly increasing, got t = {float(t[i])!r} s after {float(t[i - 1])!r} s"
         )
     spl = make_smoothing_spline(t, y, lam=smoothing)
     pp = PPoly.from_spline(spl)
