@@ -319,3 +319,42 @@ def test_keyboard_interrupt_frees_the_instance(design_fmu, free_counter, monkeyp
         with pytest.raises(KeyboardInterrupt):
             simulate_fmu(design_fmu, _with(MAP, fmu={"interface": interface}), "pid", rig=RIG, duration=0.1)
     assert len(free_counter) == 2
+
+
+# ---------------------------------------------------------------------------
+# FMU export (pythonfmu) round trip
+# ---------------------------------------------------------------------------
+
+HIFI_MAP = _with(
+    {k: v for k, v in MAP.items() if k != "fmu"},
+    outputs={"motor_speed": {"name": "motor_speed"}},
+)
+
+
+def test_export_fmu_round_trip_against_native_hifi(tmp_path, capsys):
+    pytest.importorskip("pythonfmu", reason="pythonfmu is not installed (needed only by ehra export-fmu)")
+    from fmpy.validation import validate_fmu
+
+    from ehra.cli import main
+
+    out = tmp_path / "rig.fmu"
+    assert main(["export-fmu", "--preset", "ehra-rig-v1", "--out", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    assert validate_fmu(str(out)) == []
+    # the paper's disturbance and noisy sensors, same seed: the FMU is ehra's own plant
+    res = simulate_fmu(out, HIFI_MAP, "pid", "sinusoidal", "paper", rig="ehra-rig-v1", duration=0.3, seed=3)
+    ref = simulate("ehra-rig-v1", "pid", "sinusoidal", "paper", plant="hifi", duration=0.3, seed=3)
+    assert res.meta["fmu"]["generation_tool"].startswith("PythonFMU")
+    assert np.ptp(ref.signals["theta"]) > 0.2
+    np.testing.assert_allclose(res.signals["theta"], ref.signals["theta"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.signals["p1"], ref.signals["p1"], rtol=1e-9)
+    np.testing.assert_allclose(res.signals["motor_speed"], ref.signals["motor_speed"], rtol=0, atol=1e-9)
+
+
+def test_export_fmu_errors(tmp_path, capsys):
+    from ehra.cli import main
+
+    assert main(["export-fmu", "--preset", "no-such-rig", "--out", str(tmp_path / "x.fmu")]) == 2
+    assert "unknown preset 'no-such-rig'" in capsys.readouterr().err
+    assert main(["export-fmu", "--out", str(tmp_path / "x.zip")]) == 2
+    assert "expected a file name ending in .fmu" in capsys.readouterr().err
