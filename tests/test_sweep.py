@@ -301,3 +301,22 @@ def test_bootstrap_and_wilson_intervals():
     assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
     lo, hi = wilson_interval(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+
+
+def test_chunks_split_by_controller_structure():
+    """IBSOC's learning memory is sized by the reference period (a static field), so the
+    0.1 Hz and 1 Hz scenarios cannot share a compiled program; PID's can."""
+    from ehra.controllers import list_controllers
+
+    if "ibsoc" not in list_controllers():
+        pytest.skip("ibsoc not installed")
+    s = parse_study(_study(controllers=["pid", "ibsoc"], axis=[
+        {"name": "f", "path": "reference.frequency", "values": [0.1, 1.0]}]))
+    chunks = plan_chunks(s, scenario_table(s))
+    by_ctrl = {c: [ch for ch in chunks if ch.controller == c] for c in ("pid", "ibsoc")}
+    assert {len({r["f"] for r in ch.rows}) for ch in by_ctrl["ibsoc"]} == {1}
+    assert len({ch.id.split("-")[2] for ch in by_ctrl["ibsoc"]}) == 2
+    assert len({ch.id.split("-")[2] for ch in by_ctrl["pid"]}) == 1
+    # a period that is no multiple of the sample time is refused at load time
+    with pytest.raises(ConfigError, match="reference.frequency"):
+        parse_study(_study(controllers=["ibsoc"], axis=[{"path": "reference.frequency", "values": [0.3]}]))

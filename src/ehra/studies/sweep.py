@@ -652,6 +652,14 @@ def _validate_values(study: Study, check_controllers: bool) -> None:
             if it.path.startswith("reference."):
                 try:
                     check_feasible(sc["reference"], base_rig, study.duration)
+                    if check_controllers:
+                        from ..controllers import get_controller
+
+                        period = getattr(sc["reference"], "period", None)
+                        for c in study.controllers:
+                            get_controller(c).make_params(
+                                base_rig, study.base_gains(c), None if period is None else float(period)
+                            )
                 except EhraError as exc:
                     raise ConfigError(f"{where} ({it.path}) value {v!r}: {exc}") from None
 
@@ -702,8 +710,9 @@ def _get_path(obj, path):
 
 
 def _apply(op, base, v):
-    if isinstance(base, (bool, str)) or dataclasses.is_dataclass(base) or isinstance(base, tuple):
-        raise ConfigError(f"not a numeric parameter (value {base!r})")
+    if isinstance(base, (bool, str, int)) or dataclasses.is_dataclass(base) or isinstance(base, tuple):
+        raise ConfigError(f"not a float parameter (value {base!r}): switches, sizes and names are compile-time "
+                          "constants and cannot vary within a study")
     base = float(base)
     if op == "set":
         return float(v)
@@ -833,7 +842,7 @@ class Chunk:
     Attributes
     ----------
     id : str
-        ``<controller>-d<delay>-<k>``; also the file name of its results.
+        ``<controller>-d<delay>-s<structure>-<k>``; also the file name of its results.
     controller : str
     delay_steps : int
     rows : tuple of dict
@@ -849,21 +858,60 @@ class Chunk:
     shape: int
 
 
+def _structure_key(study: Study, ctrl: str, row: dict, cache: dict) -> str:
+    """Pytree structure of the controller parameters of a scenario (static fields such as
+    a learning memory sized by the reference period differ between scenarios that
+    cannot share a compiled program)."""
+    import jax
+
+    from ..controllers import get_controller
+
+    items = tuple(it for it in study.items if it.path.startswith(("reference.", "gains.")))
+    sig = tuple(row[it.name] for it in items)
+    if sig not in cache:
+        sc = build_scenario(study, {it.name: row[it.name] for it in items}, only=items)
+        spec = get_controller(ctrl)
+        gains = sc["gains"].get(ctrl) or study.base_gains(ctrl)
+        period = getattr(sc["reference"], "period", None)
+        cparams = spec.make_params(sc["design_rig"], gains, None if period is None else float(period))
+        cache[sig] = str(jax.tree_util.tree_structure((cparams, sc["reference"], sc["disturbance"])))
+    return cache[sig]
+
+
 def plan_chunks(study: Study, table) -> list[Chunk]:
-    """Cut the scenario table into chunks (deterministic order: controller, delay, id)."""
+    """Cut the scenario table into chunks.
+
+    Scenarios are grouped per controller by delay and by the static structure of the
+    controller parameters (e.g. a learning memory sized by the reference period); each
+    group is cut into chunks of ``chunk_size`` in scenario order. Deterministic: the
+    same study gives the same chunks.
+    """
     chunks = []
     records = table.to_dict("records")
-    by_delay: dict[int, list] = {}
-    for r in records:
-        by_delay.setdefault(int(r["delay_steps"]), []).append(r)
     for ctrl in study.controllers:
-        for delay in sorted(by_delay):
-            group = by_delay[delay]
+        cache: dict = {}
+        keys: dict[tuple, list] = {}
+        order: list[tuple] = []
+        for r in records:
+            try:
+                skey = _structure_key(study, ctrl, r, cache)
+            except EhraError:
+                skey = "invalid"  # recorded as failed by run_chunk
+            key = (int(r["delay_steps"]), skey)
+            if key not in keys:
+                keys[key] = []
+                order.append(key)
+            keys[key].append(r)
+        struct_ids: dict[str, int] = {}
+        for key in sorted(order, key=lambda k: (k[0], order.index(k))):
+            delay, skey = key
+            sid = struct_ids.setdefault((delay, skey), sum(1 for d, _ in struct_ids if d == delay))
+            group = keys[key]
             shape = min(study.chunk_size, len(group))
             for k in range(0, len(group), shape):
                 chunks.append(
                     Chunk(
-                        id=f"{ctrl}-d{delay}-{k // shape:05d}",
+                        id=f"{ctrl}-d{delay}-s{sid}-{k // shape:05d}",
                         controller=ctrl,
                         delay_steps=delay,
                         rows=tuple(group[k : k + shape]),
