@@ -7,7 +7,11 @@ scenarios and under ``jax.grad``.
 
 from __future__ import annotations
 
-import jax
+from ._cache import configure_xla_cpu as _configure_xla_cpu
+
+_configure_xla_cpu()  # XLA:CPU compiles each simulation loop into one kernel (docs/performance.md)
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

@@ -53,7 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from ._cache import enable_compilation_cache
     from .errors import EhraError
+
+    enable_compilation_cache()  # a second invocation loads compiled loops from disk
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -135,6 +135,18 @@ def _check_refs(stats, rig: Rig, allow: bool):
         warnings.warn(msg, stacklevel=3)
 
 
+def _check_x0(x0, model):
+    if x0 is None:
+        return None
+    x0 = np.asarray(x0, float)
+    n = len(model.state_names)
+    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
+        raise ConfigError(
+            f"x0 = {x0.tolist()!r}: expected {n} finite values {list(model.state_names)} for plant {model.name!r}"
+        )
+    return x0
+
+
 def _gains_for(spec, gains):
     if gains is None or isinstance(gains, dict):
         return make_gains(spec, gains)
@@ -168,6 +180,7 @@ def simulate(
     duration: float = 10.0,
     seed: int = 0,
     theta0: float | None = None,
+    x0=None,
     store_every: int = 1,
     delay_steps: int = 0,
     allow_infeasible: bool = False,
@@ -194,6 +207,10 @@ def simulate(
         Seed of all randomness of the run.
     theta0 : float, optional
         Initial angle [rad] (default: the reference at t = 0).
+    x0 : array_like, shape (n_x,), optional
+        Initial plant state in the order of the plant's ``state_names`` (SI units).
+        Default: at rest at ``theta0``, pressures holding the load. When given,
+        ``theta0`` defaults to ``x0[0]``.
     store_every : int
         Store every n-th sample (scores still use every sample).
     delay_steps : int
@@ -220,10 +237,13 @@ def simulate(
     stats = _reference_stats(stack([reference]), duration, dt)
     stats = [s[0] for s in stats]
     _check_refs(stats, rig, allow_infeasible)
+    x0 = _check_x0(x0, model)
+    if theta0 is None and x0 is not None:
+        theta0 = float(x0[0])
     th0 = float(stats[4]) if theta0 is None else float(theta0)
     cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, _is_stochastic(rig, dist), float(duration))
     key = jax.random.PRNGKey(int(seed))
-    out = run(cfg, rig, cparams, reference, dist, key, jnp.asarray(th0), jnp.asarray(float(stats[0])))
+    out = run(cfg, rig, cparams, reference, dist, key, jnp.asarray(th0), jnp.asarray(float(stats[0])), x0)
     res = Result(
         signals={k: np.asarray(v) for k, v in out["signals"].items()},
         metrics={k: float(v) for k, v in out["metrics"].items()},
@@ -256,16 +276,22 @@ def simulate_batch(
     gains=None,
     duration: float = 10.0,
     theta0s=None,
+    x0s=None,
     store_every: int = 1,
     delay_steps: int = 0,
     allow_infeasible: bool = False,
+    design_rigs=None,
 ) -> Result:
     """Simulate a batch of scenarios in one vmapped, compiled program.
 
     ``rigs``, ``references``, ``disturbances``, ``gains`` and ``theta0s`` are each
-    either one value (shared) or a list of the batch size; the batch size is
+    either one value (shared) or a list of the batch size (``x0s``, initial plant
+    states as in :func:`simulate`, too); the batch size is
     ``len(seeds)``, or ``n``, or the length of the first list given. Members must
     share their static structure (switches, reference kind, number of load steps).
+    ``design_rigs`` (one rig or a list, default: ``rigs``) are the rigs the controllers
+    are designed on (``spec.make_params``): pass the nominal rig to run controllers tuned
+    on nominal values against perturbed plants (Monte Carlo).
 
     Returns
     -------
@@ -296,17 +322,24 @@ def simulate_batch(
     _check_options(store_every, delay_steps, n_steps)
     dist_list = [_resolve_disturbance(d, r, duration) for d, r in zip(_as_list(disturbances, size, "disturbances"), rig_list)]
     gain_list = [_gains_for(spec, g) for g in _as_list(gains, size, "gains")]
-    cparams = stack([spec.make_params(r, g, _period(ref)) for r, g, ref in zip(rig_list, gain_list, ref_list)])
+    design_list = rig_list if design_rigs is None else [_resolve_rig(r) for r in _as_list(design_rigs, size, "design_rigs")]
+    cparams = stack([spec.make_params(r, g, _period(ref)) for r, g, ref in zip(design_list, gain_list, ref_list)])
     rig_b = stack(rig_list)
     ref_b = stack(ref_list)
     dist_b = stack(dist_list)
     stats = _reference_stats(ref_b, duration, dt)
     _check_refs(stats, rig_b, allow_infeasible)
+    x0_b = None
+    if x0s is not None:
+        shared = np.ndim(x0s) == 1  # one state for every member, else one per member
+        x0_b = np.stack([_check_x0(x, model) for x in ([x0s] * size if shared else _as_list(list(x0s), size, "x0s"))])
+        if theta0s is None:
+            theta0s = [float(x[0]) for x in x0_b]
     th0 = stats[4] if theta0s is None else np.asarray(_as_list(theta0s, size, "theta0s"), float)
     stochastic = any(_is_stochastic(r, d) for r, d in zip(rig_list, dist_list))
     cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, stochastic, float(duration))
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    out = run_batch(cfg, rig_b, cparams, ref_b, dist_b, keys, jnp.asarray(th0, float), jnp.asarray(stats[0]))
+    out = run_batch(cfg, rig_b, cparams, ref_b, dist_b, keys, jnp.asarray(th0, float), jnp.asarray(stats[0]), x0_b)
     meta = _meta(rig_list[0], spec, gain_list[0], model, ref_list[0], dist_list[0], duration, dt, store_every, delay_steps)
     meta["seeds"] = seeds
     meta["batch_size"] = size

@@ -54,4 +54,4 @@ def integrate(rhs, t0, x, u, params, dt, substeps: int, method: str = "rk4"):
     def body(j, xj):
         return stepper(rhs, t0 + j * h, xj, u, params, h)
 
-    return jax.lax.fori_loop(0, substeps, body, x, unroll=True)
+    return jax.lax.fori_loop(0, substeps, body, x)

@@ -51,7 +51,7 @@ class LoopConfig(NamedTuple):
     duration: float = 0.0
 
 
-def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak):
+def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None):
     plant, ctrl = cfg.plant, cfg.controller
     dt = rig.control.sample_time
     n_sub = rig.control.substeps
@@ -62,7 +62,7 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
 
     key_init, key_steps = jax.random.split(key)
     tl0 = dist_mod.torque(disturbance, 0.0, rig.load.torque, 0.0)
-    x0 = plant.initial_state(rig, theta0, tl0)
+    x0 = plant.initial_state(rig, theta0, tl0) if x0 is None else jnp.asarray(x0, float)
     noise0 = (
         dist_mod.noise_initial(jax.random.normal(key_init, ()), disturbance)
         if cfg.stochastic
@@ -142,7 +142,7 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
 
 
 @partial(jax.jit, static_argnums=0)
-def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak):
+def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None):
     """One closed-loop run (jit-compiled per static ``cfg``).
 
     Parameters
@@ -157,6 +157,9 @@ def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_
         Initial angle [rad].
     ref_peak : float
         Peak |r| over the run [rad] (for the ARE exclusion threshold).
+    x0 : array, shape (n_x,), optional
+        Initial plant state (default: the plant's ``initial_state`` at ``theta0``, at
+        rest, pressures holding the load).
 
     Returns
     -------
@@ -164,10 +167,10 @@ def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_
         ``signals`` (dict of arrays (n_store,)), ``metrics`` (dict of scalars),
         ``final_state`` (n_x,), ``first_bad_step`` (-1 if every state stayed finite).
     """
-    return _loop(cfg, rig, cparams, reference, disturbance, key, theta0, ref_peak)
+    return _loop(cfg, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
 
 
 @partial(jax.jit, static_argnums=0)
-def run_batch(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak):
+def run_batch(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None):
     """:func:`run` vmapped over a leading batch axis of every argument after ``cfg``."""
-    return jax.vmap(partial(_loop, cfg))(rig, cparams, reference, disturbance, key, theta0, ref_peak)
+    return jax.vmap(partial(_loop, cfg))(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)

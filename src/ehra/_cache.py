@@ -1,0 +1,91 @@
+"""Compilation settings: JAX's persistent compilation cache and the XLA:CPU loop setting.
+
+* :func:`enable_compilation_cache` points JAX's persistent compilation cache at a user
+  cache directory, so that a second ``ehra`` invocation loads the compiled closed loop
+  from disk instead of compiling it again. The CLI calls it (``ehra.cli.main``);
+  library users may call it themselves.
+* :func:`configure_xla_cpu` asks XLA:CPU to compile each ``while`` loop (the closed loop's
+  ``lax.scan`` and the integrator's ``fori_loop``) into one native kernel instead of
+  dispatching every fused operation of the loop body separately. ``import ehra`` calls
+  it. On a simulation loop of a few hundred scalar operations per step this is the
+  difference between ~40x and ~1.5x the time of the same loop in C (measurements in
+  ``docs/performance.md``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["cache_dir", "enable_compilation_cache", "configure_xla_cpu", "SMALL_LOOP_BYTES"]
+
+#: Loops whose HLO cost analysis accesses fewer bytes than this are compiled into one
+#: kernel by XLA:CPU (its default is 1 kB, which excludes every closed loop of ehra).
+SMALL_LOOP_BYTES = 1_000_000_000
+_SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+
+
+def cache_dir() -> Path:
+    """Directory of the persistent compilation cache: ``$EHRA_CACHE_DIR`` if set, else
+    ``$XDG_CACHE_HOME/ehra/jax`` (``~/.cache/ehra/jax``)."""
+    env = os.environ.get("EHRA_CACHE_DIR")
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "ehra" / "jax"
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Enable JAX's persistent compilation cache in ``path`` (default :func:`cache_dir`).
+
+    Every compiled program is cached, however small or quick to compile (the minimum
+    compile time and entry size thresholds are set to zero), because the CLI compiles
+    a handful of loops whose compile time (1-5 s each) dominates a short run.
+
+    Returns
+    -------
+    Path or None
+        The cache directory, or ``None`` if it cannot be created (the cache then stays
+        off and everything still works, only slower to start).
+    """
+    import jax
+
+    directory = Path(path).expanduser() if path is not None else cache_dir()
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return directory
+
+
+def configure_xla_cpu(threshold: int = SMALL_LOOP_BYTES) -> bool:
+    """Add ``xla_cpu_small_while_loop_byte_threshold`` to ``XLA_FLAGS`` (unless the user
+    set it already), so XLA:CPU compiles each ehra loop into one kernel.
+
+    XLA reads ``XLA_FLAGS`` once, when JAX's backend starts; this has no effect if a JAX
+    computation already ran in the process (results are identical either way, only
+    slower). Set ``EHRA_XLA_DEFAULTS=1`` to leave ``XLA_FLAGS`` untouched.
+
+    Returns
+    -------
+    bool
+        Whether ``XLA_FLAGS`` was changed.
+    """
+    if os.environ.get("EHRA_XLA_DEFAULTS", "") not in ("", "0"):
+        return False
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _SMALL_LOOP_OPTION in flags:
+        return False
+    option = f"{_SMALL_LOOP_OPTION}={int(threshold)}"
+    parts = flags.split()
+    for i, part in enumerate(parts):
+        if part.startswith("--xla_backend_extra_options="):
+            parts[i] = f"{part},{option}" if not part.endswith("=") else f"{part}{option}"
+            break
+    else:
+        parts.append(f"--xla_backend_extra_options={option}")
+    os.environ["XLA_FLAGS"] = " ".join(parts)
+    return True
