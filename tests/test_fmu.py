@@ -358,3 +358,30 @@ def test_export_fmu_errors(tmp_path, capsys):
     assert "unknown preset 'no-such-rig'" in capsys.readouterr().err
     assert main(["export-fmu", "--out", str(tmp_path / "x.zip")]) == 2
     assert "expected a file name ending in .fmu" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# docs/interop.md: every python block runs as written (one session, in order)
+# ---------------------------------------------------------------------------
+
+
+def test_docs_examples_run(tmp_path, monkeypatch, capsys):
+    import re
+
+    if build.compiler() is None:
+        pytest.skip("gcc not found: the docs' FMU example needs the fixture FMU")
+    pytest.importorskip("pythonfmu", reason="pythonfmu is not installed (docs section 3 exports an FMU)")
+    text = (HERE.parent / "docs" / "interop.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= 6
+    (tmp_path / "tests").symlink_to(HERE)  # the docs run from the repository root
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    namespace: dict = {"__name__": "__docs__"}
+    for i, code in enumerate(blocks):
+        exec(compile(code, f"docs/interop.md[python block {i}]", "exec"), namespace)
+    out = capsys.readouterr().out
+    # the documented error output is what the code prints
+    shown = re.search(r"prints\n\n```text\n(.*?)```", text, flags=re.S).group(1)
+    assert shown.strip() in out
+    assert (tmp_path / "fmu-run" / "metrics.json").is_file()
