@@ -1,0 +1,109 @@
+"""Iterative learning laws: filter algebra, robust-form convergence, paper-form behaviour."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import signal
+
+import ehra  # noqa: F401
+from ehra.controllers import ilc
+from ehra.presets import get_preset
+from ehra.references import Sine
+from ehra.sim import simulate, simulate_batch
+
+
+def test_advance_is_an_exact_circular_shift_and_q_is_zero_phase():
+    rng = np.random.default_rng(0)
+    n, dt = 400, 1e-3
+    ff, e = rng.normal(size=n), rng.normal(size=n)
+    ones = jnp.ones(n // 2 + 1)
+    got = ilc.robust_update(jnp.asarray(ff), jnp.asarray(e), 2.5, ones, ilc.advance_phasor(n, 7))
+    np.testing.assert_allclose(np.asarray(got), ff + 2.5 * np.roll(e, -7), atol=1e-12)
+    # Q = |H|^2 of a 2nd-order Butterworth (what filtfilt does), real and non-negative
+    q = np.asarray(ilc.q_response(n, dt, 20.0))
+    f = np.arange(n // 2 + 1) / (n * dt)
+    bb, aa = signal.butter(2, 2 * np.pi * 20.0, analog=True)
+    _, h = signal.freqs(bb, aa, 2 * np.pi * f)
+    np.testing.assert_allclose(q, np.abs(h) ** 2, rtol=1e-10)
+    # a symmetric (even) signal stays symmetric: no phase shift
+    x = np.cos(2 * np.pi * 3 * np.arange(n) / n) + np.cos(2 * np.pi * 90 * np.arange(n) / n)
+    y = np.asarray(ilc.robust_update(jnp.zeros(n), jnp.asarray(x), 1.0, jnp.asarray(q), ilc.advance_phasor(n, 0)))
+    np.testing.assert_allclose(y, y[(-np.arange(n)) % n], atol=1e-12)
+
+
+def test_boundary_update_happens_once_per_iteration():
+    n = 5
+    st = ilc.ilc_init(n)
+    q = jnp.ones(n // 2 + 1)
+    ph = ilc.advance_phasor(n, 0)
+    for k in range(n - 1):
+        st = ilc.ilc_step(st, 1.0, "robust", 2.0, 0.5, q, ph)
+        assert float(jnp.abs(st.ff).sum()) == 0.0
+    st = ilc.ilc_step(st, 1.0, "robust", 2.0, 0.5, q, ph)
+    np.testing.assert_allclose(np.asarray(st.ff), 2.0 * np.ones(n), atol=1e-12)
+    st = ilc.ilc_step(st, 3.0, "paper", 2.0, 0.5, q, ph)
+    assert float(ilc.ilc_current(st, True)) == pytest.approx(2.0)
+
+
+# --- learning on a repeatable plant ----------------------------------------------
+
+
+def _quiet_rig():
+    rig = get_preset("ehra-rig-v1")
+    return dataclasses.replace(rig, sensors=dataclasses.replace(rig.sensors, noise=False))
+
+
+# period 1 s; starts at rest (r' = 0 at t = 0) so that iteration 1 is not dominated by
+# a start-up transient that would shrink without any learning
+REF = Sine(amplitude=0.5, frequency=1.0, phase=-0.5 * np.pi)
+N_IT = 10
+NO_LEARNING = {"ilc_rate": 1e-12}  # same compiled program as the robust form, learning ~ 0
+
+
+def _per_iteration_rmse(sig):
+    e = sig["ref"] - sig["theta"]
+    n = int(round(1.0 / 1e-3))
+    return np.sqrt(np.mean(e[..., : N_IT * n].reshape(*e.shape[:-1], N_IT, n) ** 2, axis=-1))
+
+
+@functools.lru_cache(maxsize=None)
+def _robust_and_off():
+    res = simulate_batch(_quiet_rig(), "ibsoc", REF, None, plant="hifi", duration=float(N_IT), gains=[{}, NO_LEARNING])
+    return _per_iteration_rmse(res.signals)
+
+
+def test_robust_ilc_rmse_falls_5x_in_10_iterations():
+    rm, off = _robust_and_off()
+    print("robust", rm, "off", off)
+    assert rm[0] / rm[-1] >= 5.0, f"per-iteration RMSE {rm}"
+    # the fall is due to learning: without it the error stays at its first-iteration level
+    assert off[-1] > 0.5 * off[0]
+    assert rm[-1] < 0.2 * off[-1]
+
+
+# measured behaviour of the paper's eq. 43 (see docs/controllers-backstepping.md):
+# Gamma < 1 stalls after one iteration at an error well above that of no learning,
+# growing with Gamma; Gamma = 1 (pure accumulation across iterations) diverges
+PAPER_GAMMAS = [0.3, 0.8, 1.0]
+
+
+def test_paper_ilc_behaviour():
+    res = simulate_batch(
+        _quiet_rig(), "ibsoc", REF, None, plant="hifi", duration=float(N_IT),
+        gains=[{"ilc": "paper", "ilc_gamma": g} for g in PAPER_GAMMAS],
+    )
+    rm = _per_iteration_rmse(res.signals)
+    _, off = _robust_and_off()
+    print("paper", rm, "off", off)
+    low, high, one = rm
+    for row in (low, high):  # stalls: flat over the last iterations, far above no learning
+        assert np.max(np.abs(row[3:] / row[-1] - 1.0)) < 0.05
+        assert row[-1] > 3.0 * off[-1]
+    assert high[-1] > 2.0 * low[-1]
+    assert one[-1] > 1.3 * one[4]  # grows
+    assert one[-1] > high[-1]
