@@ -81,6 +81,8 @@ def _toml(d: dict) -> str:
 
 def _study(**changes):
     d = copy.deepcopy(BASE)
+    if changes.get("kind") == "montecarlo":
+        d.pop("repeats")
     d.update(changes)
     return d
 
@@ -113,6 +115,8 @@ def baseline(tmp_path_factory):
         ({"axis": [{"path": "rig.actuator.inertia", "op": "times", "values": [1.0]}]}, "axis[0].op"),
         ({"axis": [{"path": "reference.frequency", "values": [0.5, 8.0]}]}, "pump limit"),
         ({"gains": {"pid": {"kq": 1.0}}}, "kq"),
+        ({"n": 10}, "repeats"),
+        ({"axis": [{"path": "rig.sensors.encoder_bits", "values": [12.0]}]}, "compile-time"),
     ],
 )
 def test_invalid_sweep_is_a_config_error_naming_the_field(change, needle):

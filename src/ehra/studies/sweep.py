@@ -568,6 +568,10 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
                 "remove them from the study or install the controller modules",
             )
     duration = float(_number(data.get("duration", 20.0), "duration", 0.0))
+    if kind == "sweep" and "n" in data:
+        raise ConfigError("n: applies to Monte Carlo studies; a sweep takes 'repeats' (draws per grid point)")
+    if kind == "montecarlo" and "repeats" in data:
+        raise ConfigError("repeats: applies to sweeps; a Monte Carlo study takes 'n' (number of draws)")
     chunk_size = _number(data.get("chunk_size", 64), "chunk_size", 1, None, lo_open=False, integer=True)
     repeats = _number(data.get("repeats", 1), "repeats", 1, None, lo_open=False, integer=True)
     n = _number(data.get("n", 100), "n", 1, None, lo_open=False, integer=True)
