@@ -230,12 +230,20 @@ def _run(study_path_, out, cache):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    base = tmp_path_factory.mktemp("reproduce")
-    study = _short_study(base)
-    _run(study, base / "a", base / "cache")
-    _run(study, base / "b", base / "cache")
-    return base / "a", base / "b", load_study(study).replace(duration=5.0)
+def runs():
+    # A private folder (not pytest's numbered tmp dirs, which a concurrent pytest session
+    # may rotate away during this long-running fixture).
+    import shutil
+    import tempfile
+
+    base = Path(tempfile.mkdtemp(prefix="ehra-test-reproduce-"))
+    try:
+        study = _short_study(base)
+        _run(study, base / "a", base / "cache")
+        _run(study, base / "b", base / "cache")
+        yield base / "a", base / "b", load_study(study).replace(duration=5.0)
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
 
 
 def _read_table(path):

@@ -162,6 +162,7 @@ def _convergence(study, cells, out):
     rows = (n + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(10, 3.2 * rows), layout="constrained", squeeze=False)
     for ax, case in zip(axes.flat, study.case_names):
+        drawn = 0
         for i, k in enumerate(study.controllers):
             if k not in learners:
                 continue
@@ -170,13 +171,17 @@ def _convergence(study, cells, out):
             if y.size:
                 st = style_of(k, i)
                 ax.plot(np.arange(1, y.size + 1), y, marker="o", markersize=3, **st)
+                drawn += 1
         period = by[(case, learners[0])]["convergence"]["period_s"]
-        ax.set_yscale("log")
         ax.set_xlabel(f"iteration (period {period:g} s)" if period else "iteration")
         ax.set_ylabel("RMSE per iteration [rad]")
         ax.set_title(case, fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        if drawn:
+            ax.set_yscale("log")
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no complete period in this run", ha="center", va="center", transform=ax.transAxes)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     name = _save(fig, out, "fig_learning_convergence.png")

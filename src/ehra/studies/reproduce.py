@@ -291,32 +291,32 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
 
 
 def _init_worker(cache_dir):
-    enable_compilation_cache(cache_dir)
+    set_compilation_cache(cache_dir)
 
 
-def enable_compilation_cache(cache_dir) -> str | None:
-    """Turn on JAX's persistent compilation cache in ``cache_dir`` (None: leave as is).
+def set_compilation_cache(cache_dir) -> str | None:
+    """Point JAX's persistent compilation cache at ``cache_dir``, or turn it off (None, False).
 
-    Must run before the first compilation of the process; a cache directory configured
-    already (e.g. by the CLI or ``JAX_COMPILATION_CACHE_DIR``) is kept.
+    Uses :func:`ehra._cache.enable_compilation_cache`. Takes effect only before the first
+    compilation of the process (the CLI's own default is replaced, since nothing has been
+    compiled when a command starts).
     """
     import jax
 
-    current = jax.config.jax_compilation_cache_dir
-    if current:
-        return current
-    if cache_dir is None:
+    if cache_dir is None or cache_dir is False:
+        jax.config.update("jax_compilation_cache_dir", None)
         return None
-    Path(cache_dir).mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(cache_dir))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    return str(cache_dir)
+    from .._cache import enable_compilation_cache
+
+    got = enable_compilation_cache(cache_dir)
+    return None if got is None else str(got)
 
 
 def default_cache_dir() -> Path:
-    """``$EHRA_CACHE_DIR`` or ``~/.cache/ehra/jax``."""
-    env = os.environ.get("EHRA_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "ehra" / "jax"
+    """The CLI's cache directory (``$EHRA_CACHE_DIR`` or ``~/.cache/ehra/jax``)."""
+    from .._cache import cache_dir
+
+    return cache_dir()
 
 
 # ---------------------------------------------------------------------------
@@ -350,14 +350,20 @@ def _progress(total, enabled):
 def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None) -> list:
     """Run every (case, controller) of ``study``; results in study order.
 
-    ``jobs > 1`` runs the cells in that many ``spawn`` worker processes.
+    ``jobs > 1`` runs the cells in that many ``spawn`` worker processes. ``cache_dir``:
+    persistent compilation cache folder, ``False`` for none, ``None`` to keep the
+    setting of this process.
     """
     check_controllers(study)
+    if cache_dir is None:  # keep this process's setting, and hand it to the workers
+        import jax
+
+        cache_dir = jax.config.jax_compilation_cache_dir or False
     tasks = [(c.name, k) for c in study.cases for k in study.controllers]
     bar = _progress(len(tasks), progress)
     results: dict = {}
     if jobs <= 1:
-        enable_compilation_cache(cache_dir)
+        set_compilation_cache(cache_dir)
         for case, ctrl in tasks:
             if bar is not None:
                 bar.set_postfix_str(f"running {case}/{ctrl}")
@@ -525,6 +531,15 @@ def honesty_notes(study: Study, rows: list[dict]) -> list[str]:
         group = {r["controller"]: r for r in rows if r["case"] == case}
         win = min(group.values(), key=lambda r: r["rank_rmse"])
         f = group[feat]
+        paper = study.paper_table1.get(case, {})
+        if paper and all(k in paper for k in group):
+            ks = list(group)
+            pr = dict(zip(ks, _ranks([paper[k][0] for k in ks])))
+            notes.append(
+                f"{case} ranks by RMSE, ours (paper): "
+                + ", ".join(f"{k.upper()} {group[k]['rank_rmse']} ({pr[k]})" for k in ks)
+                + "."
+            )
         if win["controller"] == feat:
             second = sorted(group.values(), key=lambda r: r["rank_rmse"])[1:2]
             extra = f"; next {second[0]['controller'].upper()} {second[0]['rmse_rad']:.4g} rad" if second else ""
@@ -661,8 +676,9 @@ def reproduce(
         Show a progress bar on stderr.
     save_signals : bool
         Also write every signal of every run at full rate (``signals/<case>_<controller>.npz``).
-    cache_dir : path, optional
-        JAX persistent compilation cache (None: leave the process's setting).
+    cache_dir : path or False, optional
+        JAX persistent compilation cache folder; ``False``: none (a cold run); ``None``:
+        the setting of this process.
 
     Returns
     -------
@@ -763,7 +779,7 @@ def main(args) -> int:
     if changes:
         study = study.replace(**changes)
     jobs = args.jobs if args.jobs is not None else max(1, min(os.cpu_count() or 1, 4))
-    cache = None if args.no_cache else (args.cache_dir or default_cache_dir())
+    cache = False if args.no_cache else (args.cache_dir or default_cache_dir())
     t0 = time.perf_counter()
     summary = reproduce(study, args.out, jobs=jobs, progress=not args.quiet, save_signals=args.save_signals, cache_dir=cache)
     if not args.quiet:

@@ -253,9 +253,23 @@ def _studies_dir():
     return resources.files("ehra").joinpath("data", "studies")
 
 
+def _is_reproduce_study(data) -> bool:
+    return isinstance(data, dict) and "schema" in data and "cases" in data and "kind" not in data
+
+
 def list_studies() -> list[str]:
-    """Ids of the packaged studies."""
-    return sorted(p.name[: -len(".toml")] for p in _studies_dir().iterdir() if p.name.endswith(".toml"))
+    """Ids of the packaged reproduction studies (files of other kinds, e.g. sweeps, are skipped)."""
+    ids = []
+    for p in _studies_dir().iterdir():
+        if not p.name.endswith(".toml"):
+            continue
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError:
+            continue
+        if _is_reproduce_study(data):
+            ids.append(p.name[: -len(".toml")])
+    return sorted(ids)
 
 
 def study_path(study_id: str) -> Path:
@@ -286,6 +300,11 @@ def load_study(path_or_id: str | Path = "ehra-paper-v1") -> Study:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"study file {str(path)!r} is not valid TOML: {exc}") from None
+    if isinstance(data, dict) and "kind" in data and "schema" not in data:
+        raise ConfigError(
+            f"study file {str(path)!r} is a {data['kind']!r} study, not a reproduction study "
+            f"(run it with 'ehra {data['kind']}'); reproduction studies: {list_studies()}"
+        )
     return parse_study(data, source=source)
 
 
