@@ -33,6 +33,7 @@ initialises "at rest holding the load" (as ehra's plants do) starts like ehra's.
 
 from __future__ import annotations
 
+import math
 import shutil
 import tempfile
 import time
@@ -279,10 +280,10 @@ class _Plant:
         self.in_roles = [r for r in ("pump_speed", "load_torque", "leakage_factor") if r in fmap.inputs]
         outs = [fmap.outputs[r] for r in self.out_roles]
         ins = [fmap.inputs[r] for r in self.in_roles]
-        self.out_scale = np.array([v.scale for v in outs])
-        self.out_offset = np.array([v.offset for v in outs])
-        self.in_scale = np.array([v.scale for v in ins])
-        self.in_offset = np.array([v.offset for v in ins])
+        self._out_scale_l = [v.scale for v in outs]
+        self._out_offset_l = [v.offset for v in outs]
+        self._in_scale_l = [v.scale for v in ins]
+        self._in_offset_l = [v.offset for v in ins]
         self._out_vr = (fmi2ValueReference * len(outs))(*[variables[v.name].valueReference for v in outs])
         self._out_val = (fmi2Real * len(outs))()
         self._in_vr = (fmi2ValueReference * len(ins))(*[variables[v.name].valueReference for v in ins])
@@ -350,19 +351,17 @@ class _Plant:
                 raise FmuError(self.info.path, "the FMU requested termination during an event update")
             self.next_event = t_next if defined else float("inf")
 
-    def read(self) -> np.ndarray:
-        """Mapped outputs in SI, order of ``out_roles``."""
+    def read(self) -> list:
+        """Mapped outputs in SI (Python floats), order of ``out_roles``."""
         t0 = time.perf_counter()
-        status = self.fmu.fmi2GetReal(self.fmu.component, self._out_vr, self._n_out, self._out_val)
+        self.fmu.fmi2GetReal(self.fmu.component, self._out_vr, self._n_out, self._out_val)
         self.fmu_seconds += time.perf_counter() - t0
-        del status
-        return self.out_scale * np.ctypeslib.as_array(self._out_val) + self.out_offset
+        return [a * v + b for a, v, b in zip(self._out_scale_l, self._out_val, self._out_offset_l)]
 
-    def write(self, values: np.ndarray):
+    def write(self, values):
         """Mapped inputs from SI values in the order of ``in_roles``."""
-        fmu_vals = (np.asarray(values, float) - self.in_offset) / self.in_scale
-        for i, v in enumerate(fmu_vals):
-            self._in_val[i] = v
+        for i, (v, a, b) in enumerate(zip(values, self._in_scale_l, self._in_offset_l)):
+            self._in_val[i] = (v - b) / a
         t0 = time.perf_counter()
         try:
             self.fmu.fmi2SetReal(self.fmu.component, self._in_vr, self._n_in, self._in_val)
@@ -542,40 +541,41 @@ def simulate_fmu(
         carry, key_steps, tl_lf0 = init(rig, cparams, dist, key, jnp.asarray(0.0))
         step = _closed_step(spec, stochastic, (rig, cparams, reference, dist, key_steps))
         inputs0 = _input_vector(plant.in_roles, 0.0, *np.asarray(tl_lf0))
+        nan = float("nan")
         plant.initialize(inputs0)
         col = {r: i for i, r in enumerate(plant.out_roles)}
-        y_full = np.full(4, np.nan)
         t_compile0 = time.perf_counter()
-        jax.block_until_ready(step(carry, 0, y_full))  # compile before timing (pure: result unused)
+        jax.block_until_ready(step(carry, 0, np.full(4, np.nan)))  # compile before timing (pure: result unused)
         compile_s = time.perf_counter() - t_compile0
         plant.fmu_seconds = 0.0
         t_loop0 = time.perf_counter()
+        idx4 = [col.get(role) for role in ("theta", "omega", "p1", "p2")]
+        i_motor = col.get("motor_speed")
+        in_roles = plant.in_roles
         for k in range(n_steps):
             t = k * dt
             y = plant.read()
-            bad = ~np.isfinite(y)
-            if bad.any():
-                i = int(np.argmax(bad))
-                raise FmuError(
-                    info.path,
-                    f"non-finite output {plant.out_roles[i]} = {y[i]!r} (FMU variable "
-                    f"{info.fmu_map.outputs[plant.out_roles[i]].name!r}) at t = {t:.9g} s",
-                )
-            for j, role in enumerate(("theta", "omega", "p1", "p2")):
-                y_full[j] = y[col[role]] if role in col else np.nan
+            for i, v in enumerate(y):
+                if not math.isfinite(v):
+                    raise FmuError(
+                        info.path,
+                        f"non-finite output {plant.out_roles[i]} = {v!r} (FMU variable "
+                        f"{info.fmu_map.outputs[plant.out_roles[i]].name!r}) at t = {t:.9g} s",
+                    )
+            y4 = [nan if j is None else y[j] for j in idx4]
             if k == 0:
-                carry = (carry[0], sensor_init(jnp.asarray(y_full[0]), rig), carry[2])
-            carry, out = step(carry, k, y_full)
+                carry = (carry[0], sensor_init(jnp.asarray(y4[0]), rig), carry[2])
+            carry, out = step(carry, k, np.array(y4))
             out = np.asarray(out)
             u = float(out[0])
-            if not np.isfinite(u):
+            if not math.isfinite(u):
                 missing = [r for r in ("omega", "p1", "p2") if r not in col]
                 hint = f" (the map provides no {', '.join(missing)}: NaN to the controller)" if missing else ""
                 raise FmuError(info.path, f"controller {spec.name!r} returned a non-finite command u = {u!r} at t = {t:.9g} s{hint}")
             outs[k] = out
-            trues[k, :4] = y_full
-            trues[k, 4] = y[col["motor_speed"]] if "motor_speed" in col else u_prev
-            plant.write(_input_vector(plant.in_roles, u, out[1], out[2]))
+            trues[k] = (*y4, u_prev if i_motor is None else y[i_motor])
+            values = {"pump_speed": u, "load_torque": float(out[1]), "leakage_factor": float(out[2])}
+            plant.write([values[r] for r in in_roles])
             plant.advance(t)
             u_prev = u
         loop_s = time.perf_counter() - t_loop0
