@@ -28,33 +28,36 @@ def _reference_run(rig, plant_name, reference, n_steps):
     plant = get_plant(plant_name)
     spec = get_controller("pid")
     params = spec.make_params(rig, make_gains(spec), None)
-    step = jax.jit(spec.step)
+    step = spec.step
     dt = float(rig.control.sample_time)
     tl = float(rig.load.torque)
 
-    def f(t, x, u):
-        return np.asarray(plant.rhs(t, jnp.asarray(x), PlantInput(u, tl, 1.0), rig))
-
     jac_fn = jax.jit(jax.jacfwd(lambda x, u: plant.rhs(0.0, x, PlantInput(u, tl, 1.0), rig)))
     rhs_fn = jax.jit(lambda x, u: plant.rhs(0.0, x, PlantInput(u, tl, 1.0), rig))
+    @jax.jit
+    def control(state, x, t):
+        true = plant.outputs(x, PlantInput(0.0, tl, 1.0), rig)
+        obs = Obs(t, true["theta"], true["omega"], true["p1"], true["p2"])
+        return step(state, obs, evaluate(reference, t), params)
+
+    def f(t, y, u):
+        return np.asarray(rhs_fn(y, u))
+
+    def jac(t, y, u):
+        return np.asarray(jac_fn(y, u))
+
     x = np.asarray(plant.initial_state(rig, 0.0, tl), float)
+    # absolute tolerance: 1e-10 of each state's scale (rad, rad/s, Pa or rad/s^2, rad/s)
+    scales = {"design": [1.0, 10.0, 1e4], "hifi": [1.0, 10.0, 1e7, 1e7, 300.0]}[plant_name]
+    atol = 1e-10 * np.asarray(scales)
     state = spec.init(params)
     xs = [x]
     for k in range(n_steps):
         t = k * dt
-        true = plant.outputs(jnp.asarray(x), PlantInput(0.0, tl, 1.0), rig)
-        obs = Obs(t, true["theta"], true["omega"], true["p1"], true["p2"])
-        u, state = step(state, obs, evaluate(reference, t), params)
+        u, state = control(state, x, t)
         u = float(u)
-        sol = solve_ivp(
-            lambda t, y: np.asarray(rhs_fn(jnp.asarray(y), u)),
-            (t, t + dt),
-            x,
-            method="Radau",
-            rtol=1e-10,
-            atol=1e-12 * np.maximum(np.abs(x), 1.0),
-            jac=lambda t, y: np.asarray(jac_fn(jnp.asarray(y), u)),
-        )
+        sol = solve_ivp(f, (t, t + dt), x, method="Radau", rtol=1e-10, atol=atol,
+                        jac=jac, args=(u,))
         assert sol.success, sol.message
         x = sol.y[:, -1]
         xs.append(x)

@@ -85,5 +85,6 @@ def test_delay_steps_shift_command(design_rig):
     a = simulate(design_rig, "pid", "sinusoidal", plant="design", duration=0.5)
     b = simulate(design_rig, "pid", "sinusoidal", plant="design", duration=0.5, delay_steps=1)
     # with ideal drive the design model's 'motor_speed' is the held (applied) command
-    np.testing.assert_allclose(b.signals["motor_speed"][2:], b.signals["u"][:-2][1:], atol=0)
+    np.testing.assert_allclose(b.signals["motor_speed"][2:], b.signals["u"][:-2], atol=0)
+    np.testing.assert_allclose(a.signals["motor_speed"][1:], a.signals["u"][:-1], atol=0)
     assert not np.allclose(a.signals["theta"], b.signals["theta"])

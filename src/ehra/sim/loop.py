@@ -71,10 +71,10 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
     c0 = ctrl.init(cparams)
     s0 = sensor_init(jnp.asarray(theta0, float), rig)
     ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
-    carry0 = (x0, c0, s0, noise0, ubuf0, jnp.asarray(0.0), met.init(), jnp.asarray(-1))
+    carry0 = (x0, c0, s0, noise0, ubuf0, jnp.asarray(0.0), jnp.asarray(0.0), met.init(), jnp.asarray(-1))
 
     def step(carry, k):
-        x, c, s, noise, ubuf, u_prev, ms, bad_k = carry
+        x, c, s, noise, ubuf, u_prev, u_held, ms, bad_k = carry
         t = k * dt
         ref = evaluate(reference, t)
         if cfg.stochastic:
@@ -83,8 +83,8 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
             z = jnp.zeros(3)
         tl = dist_mod.torque(disturbance, t, rig.load.torque, noise)
         lf = dist_mod.leakage_factor(disturbance, t)
-        held = ubuf[0] if cfg.delay_steps > 0 else u_prev
-        true = plant.outputs(x, PlantInput(held, tl, lf), rig)
+        # the command applied over the last interval (for outputs such as an ideal drive's speed)
+        true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
         obs, s = measure(t, true, s, z[:2], rig)
         u, c = ctrl.step(c, obs, ref, cparams)
         u = jnp.asarray(u, float)
@@ -124,7 +124,7 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
             noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
         finite = jnp.all(jnp.isfinite(x_new)) & jnp.isfinite(u)
         bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
-        return (x_new, c, s, noise, ubuf, u, ms, bad_k), record
+        return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k), record
 
     n_blocks = cfg.n_steps // cfg.store_every
     if cfg.store_every == 1:

@@ -53,6 +53,11 @@ class Result:
     first_bad_step: Any = -1
     final_state: Any = None
 
+    def __post_init__(self):
+        order = [k for k in SIGNAL_UNITS if k in self.signals]
+        order += sorted(k for k in self.signals if k not in SIGNAL_UNITS)
+        self.signals = {k: self.signals[k] for k in order}
+
     @property
     def batched(self) -> bool:
         return np.ndim(self.first_bad_step) > 0
