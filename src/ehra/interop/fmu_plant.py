@@ -148,9 +148,13 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
     problems = []
     platforms = fmpy.supported_platforms(path)
     if fmpy.platform not in platforms:
-        have = ", ".join(platforms) if platforms else "none"
+        have = ", ".join(p for p in platforms if p != "c-code") or "none"
+        hint = (
+            " (it ships C sources: build a binary with fmpy.util.compile_platform_binary)"
+            if "c-code" in platforms else ""
+        )
         problems.append(
-            f"the FMU has no binary for this platform ({fmpy.platform}): it has binaries for {have}"
+            f"the FMU has no binary for this platform ({fmpy.platform}): it has binaries for {have}{hint}"
         )
     available = []
     if md.coSimulation is not None:
@@ -302,8 +306,12 @@ class _Plant:
         try:
             self.fmu.instantiate()
         except Exception as exc:
-            self.fmu = None  # nothing to free
+            self.fmu.freeLibrary()
+            self.fmu = None  # no instance to free
             raise FmuError(info.path, f"fmi2Instantiate failed: {exc}") from None
+        except BaseException:  # Ctrl-C while instantiating: free whatever was created
+            self.close()
+            raise
         self.start_vr = {n: variables[n].valueReference for n in fmap.start}
 
     def _call(self, what: str, fn, *args):
@@ -425,7 +433,10 @@ class _Plant:
             pass  # the instance is freed below whatever terminate said
         finally:
             self.solver = None
-            fmu.freeInstance()
+            if getattr(fmu, "component", None) is None:
+                fmu.freeLibrary()  # never instantiated: only the library to unload
+            else:
+                fmu.freeInstance()  # fmi2FreeInstance + unload the library
 
 
 # ---------------------------------------------------------------------------
