@@ -39,7 +39,7 @@ import tempfile
 import time
 import zipfile
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 
 import jax
@@ -180,21 +180,18 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
 def _step_function(spec, stochastic: bool):
     """The controller-side step for one controller and randomness switch (pure JAX).
 
-    ``step(carry, k, y, rig, cparams, reference, disturbance, key_steps) -> (carry, out)``
-    with ``y = [theta, omega, p1, p2]`` (true, SI) and ``out`` one flat vector
-    ``[u, load_torque, leakage_factor, ref, ref_d, meas_theta, meas_omega, meas_p1,
-    meas_p2, *diagnostics]``.
+    ``step(carry, k, y, rig, cparams, reference, disturbance) -> (carry, out)`` with
+    ``y = [theta, omega, p1, p2, z0, z1, z2]``: the true outputs (SI) and the step's three
+    standard normals (:func:`_normals`), and ``out`` one flat vector ``[u, load_torque,
+    leakage_factor, ref, ref_d, meas_theta, meas_omega, meas_p1, meas_p2, *diagnostics]``.
     """
 
-    def step(carry, k, y, rig, cparams, reference, disturbance, key_steps):
+    def step(carry, k, y, rig, cparams, reference, disturbance):
         c, s, noise = carry
         dt = rig.control.sample_time
         t = k * dt
         ref = evaluate(reference, t)
-        if stochastic:
-            z = jax.random.normal(jax.random.fold_in(key_steps, k), (3,))
-        else:
-            z = jnp.zeros(3)
+        z = y[4:7] if stochastic else jnp.zeros(3)
         tl = dist_mod.torque(disturbance, t, rig.load.torque, noise)
         lf = dist_mod.leakage_factor(disturbance, t)
         true = {"theta": y[0], "omega": y[1], "p1": y[2], "p2": y[3]}
@@ -232,6 +229,14 @@ def _closed_step(spec, stochastic: bool, constants):
             _STEP_CACHE.pop(next(iter(_STEP_CACHE)))
         _STEP_CACHE[key] = fn
     return fn
+
+
+@partial(jax.jit, static_argnums=1)
+def _normals(key_steps, n_steps: int):
+    """The normals of every step, ``(n_steps, 3)``: row ``k`` is
+    ``normal(fold_in(key_steps, k), (3,))``, exactly the draw of :mod:`ehra.sim.loop`,
+    made in one vectorised call instead of one per step."""
+    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(key_steps, k), (3,)))(jnp.arange(n_steps))
 
 
 @lru_cache(maxsize=None)
@@ -550,13 +555,14 @@ def simulate_fmu(
         plant = _Plant(info, unzipdir, dt)
         key = jax.random.PRNGKey(int(seed))
         carry, key_steps, tl_lf0 = init(rig, cparams, dist, key, jnp.asarray(0.0))
-        step = _closed_step(spec, stochastic, (rig, cparams, reference, dist, key_steps))
+        step = _closed_step(spec, stochastic, (rig, cparams, reference, dist))
+        normals = np.asarray(_normals(key_steps, n_steps)) if stochastic else np.zeros((n_steps, 3))
         inputs0 = _input_vector(plant.in_roles, 0.0, *np.asarray(tl_lf0))
         nan = float("nan")
         plant.initialize(inputs0)
         col = {r: i for i, r in enumerate(plant.out_roles)}
         t_compile0 = time.perf_counter()
-        jax.block_until_ready(step(carry, 0, np.full(4, np.nan)))  # compile before timing (pure: result unused)
+        jax.block_until_ready(step(carry, 0, np.full(7, np.nan)))  # compile before timing (pure: result unused)
         compile_s = time.perf_counter() - t_compile0
         plant.fmu_seconds = 0.0
         t_loop0 = time.perf_counter()
@@ -576,7 +582,7 @@ def simulate_fmu(
             y4 = [nan if j is None else y[j] for j in idx4]
             if k == 0:
                 carry = (carry[0], sensor_init(jnp.asarray(y4[0]), rig), carry[2])
-            carry, out = step(carry, k, np.array(y4))
+            carry, out = step(carry, k, np.array([*y4, *normals[k]]))
             out = np.asarray(out)
             u = float(out[0])
             if not math.isfinite(u):
