@@ -99,7 +99,7 @@ def test_projection_keeps_kl_hat_in_bounds(seq, gamma):
             obs = Obs(t=0.0, theta=row[0] * 1e-9, omega=row[1] * 1e-9, p1=row[2], p2=row[3])
             ref = Ref(r=row[4] * 1e-9, r1=row[5] * 1e-9, r2=row[4], r3=row[5])
             u, state = spec.step(state, obs, ref, params)
-            return state, state.diag["kl_hat"] * 0 + state.eta * params.kl_nom
+            return state, state.eta * params.kl_nom
 
         _, kl = jax.lax.scan(body, spec.init(params), arr)
         return kl

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -106,7 +103,7 @@ def estimation_errors(gains=None, duration=3.0, rig=RIG):
         "theta": s["theta"],
         "omega": s["omega"],
         "a34": DESIGN.scale * (s["p1"] - s["p2"]),
-        "d": -(s["load_torque"] + np.asarray(jax.vmap(lambda w: hifi.friction_torque(w, RIG))(s["omega"]))
+        "d": -(s["load_torque"] + np.asarray(jax.vmap(lambda w: hifi.friction_torque(w, rig))(s["omega"]))
                - DESIGN.viscous * s["omega"]) / DESIGN.inertia,
     }
     est = {"theta": s["ctrl_theta_hat"], "omega": s["ctrl_omega_hat"], "a34": s["ctrl_a34_hat"], "d": s["ctrl_d_hat"]}

@@ -116,10 +116,10 @@ class BSState(NamedTuple):
     diag: dict
 
 
-def dc_gain(g):
-    """Closed-loop DC gain from ``u_ff`` to theta of the nominal error dynamics [rad/(rad/s)]
-    (``g.k*`` gains, ``g0 = f(0) D_p`` passed in ``g`` as a tuple ``(k1, k2, k3, g0)``)."""
-    k1, k2, k3, g0 = g
+def dc_gain(k1, k2, k3, g0):
+    """DC gain from a constant ``u_ff`` [rad/s] to theta [rad] of the nominal error
+    dynamics ``z1' = z2 - k1 z1, z2' = z3 - z1 - k2 z2, z3' = -z2 - k3 z3 + g0 u_ff``:
+    ``g0 / (k1 + k3 (1 + k1 k2))`` with ``g0 = f(0) D_p`` [1/s^2]."""
     return g0 / (k1 + k3 * (1.0 + k1 * k2))
 
 
@@ -154,7 +154,7 @@ def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
     else:
         n = 2
     g0 = design.f(0.0) * design.pump_displacement
-    ilc_gain = gains.ilc_rate / dc_gain((gains.k1, gains.k2, gains.k3, g0))
+    ilc_gain = gains.ilc_rate / dc_gain(gains.k1, gains.k2, gains.k3, g0)
     adv = jnp.where(gains.ilc_advance > 0, gains.ilc_advance, 2.0 / jnp.minimum(jnp.minimum(gains.k1, gains.k2), gains.k3))
     adv_samples = jnp.round(adv / dt)
     return BSParams(

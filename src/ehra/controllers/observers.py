@@ -237,7 +237,8 @@ def eso_step(state: EsoState, theta_m, x3_m, design, kl, gain, h_p, dt, use_pres
         Measured ``(D_a/J)(P1 - P2)`` [rad/s^2] (used only with ``use_pressure``).
     design : DesignParams
     kl : float
-        Leakage coefficient used by the model (the adaptive estimate) [m^3/rad ... k_l units].
+        Scaled leakage coefficient ``k_l = C J / D_a`` used by the model (the adaptive
+        estimate) [m^3 s/rad].
     gain : array, shape (4,) or (3,)
         Angle-innovation gain (:func:`observer_gain`).
     h_p : float
@@ -249,8 +250,8 @@ def eso_step(state: EsoState, theta_m, x3_m, design, kl, gain, h_p, dt, use_pres
     Returns
     -------
     array, shape (4,)
-        Corrected estimate ``[theta, omega, x3, d]`` at this sample; the state is
-        returned by :func:`eso_commit` once the command is known.
+        Corrected estimate ``[theta, omega, x3, d]`` at this sample; the new
+        :class:`EsoState` is made by :func:`eso_commit` once the command is known.
     """
     pred = rk4_predict(state.xh, state.u_prev, design, kl, dt)
     innov = theta_m - pred[0]
