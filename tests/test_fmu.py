@@ -19,7 +19,7 @@ import pytest
 pytest.importorskip("fmpy", reason="FMPy is not installed (extra ehra[fmi])")
 
 import ehra  # noqa: E402
-from ehra.interop import FmuError, FmuMapError, inspect_fmu, load_map, parse_map, simulate_fmu  # noqa: E402
+from ehra.interop import FmuError, FmuMapError, inspect_fmu, load_map, simulate_fmu  # noqa: E402
 from ehra.sim import simulate  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
