@@ -218,9 +218,11 @@ def test_fsmc_rejects_unknown_switching():
 def test_fsmc_fuzzy_switching_chatters_less_than_sign_at_similar_error():
     """Hifi plant, sensor noise, the study's disturbances, sinusoidal case, 4 s, seed 0.
 
-    Measured (default gains, K = 2000 rad/s^3): sign  rmse 1.21e-3 rad, chatter p99
-    10.1 rad/s; fuzzy rmse 1.30e-3 rad, chatter p99 3.3 rad/s. Asserted: fuzzy chatter
-    below 60 % of sign's, with an RMSE within 25 % of sign's.
+    Measured (default gains, K = 2000 rad/s^3): sign: rmse 5.37e-3 rad, chatter p99
+    15.3 rad/s; fuzzy: rmse 5.73e-3 rad, chatter p99 7.33 rad/s (sat, for comparison:
+    5.69e-3 rad, 7.00 rad/s; without any switching term, K = 0: 6.27e-3 rad, 5.43 rad/s,
+    the floor set by sensor noise). Asserted: fuzzy chatter below 60 % of sign's, with an RMSE
+    within 15 % of sign's.
     """
     out = {}
     for kind in ("sign", "fuzzy"):
@@ -232,7 +234,7 @@ def test_fsmc_fuzzy_switching_chatters_less_than_sign_at_similar_error():
     cs, cf = out["sign"]["chatter_p99_rad_s"], out["fuzzy"]["chatter_p99_rad_s"]
     es, ef = out["sign"]["rmse_rad"], out["fuzzy"]["rmse_rad"]
     assert cf < 0.6 * cs, (cf, cs)
-    assert ef < 1.25 * es, (ef, es)
+    assert ef < 1.15 * es, (ef, es)
 
 
 # ---------------------------------------------------------------------------
