@@ -370,7 +370,7 @@ def test_docs_examples_run(tmp_path, monkeypatch, capsys):
 
     if build.compiler() is None:
         pytest.skip("gcc not found: the docs' FMU example needs the fixture FMU")
-    pytest.importorskip("pythonfmu", reason="pythonfmu is not installed (docs section 3 exports an FMU)")
+    have_pythonfmu = importlib.util.find_spec("pythonfmu") is not None
     text = (HERE.parent / "docs" / "interop.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
     assert len(blocks) >= 6
@@ -378,10 +378,16 @@ def test_docs_examples_run(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "path", list(sys.path))
     namespace: dict = {"__name__": "__docs__"}
+    skipped = []
     for i, code in enumerate(blocks):
+        if "export_fmu" in code and not have_pythonfmu:
+            skipped.append(i)  # section 3 needs pythonfmu; the other sections still run
+            continue
         exec(compile(code, f"docs/interop.md[python block {i}]", "exec"), namespace)
     out = capsys.readouterr().out
     # the documented error output is what the code prints
     shown = re.search(r"prints\n\n```text\n(.*?)```", text, flags=re.S).group(1)
     assert shown.strip() in out
     assert (tmp_path / "fmu-run" / "metrics.json").is_file()
+    if skipped:
+        pytest.skip(f"docs python blocks {skipped} not run: pythonfmu is not installed (the others passed)")
