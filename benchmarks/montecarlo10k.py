@@ -10,10 +10,14 @@ Usage::
 It runs :func:`ehra.studies.sweep.run_study` exactly as ``ehra montecarlo`` does
 (chunks of ``--chunk-size`` scenarios, ``--jobs`` worker processes, one Parquet file
 per chunk) in a fresh temporary directory. With ``--n`` below 10,000 the figure is
-extrapolated, and reported as such: ``montecarlo10k_s = t_setup + (t_n - t_setup) *
-10000 / n``, where ``t_setup`` is the wall time of a one-chunk run of the same shape
-(start-up and compilation, measured first, in the same way) and ``t_n`` the wall time of
-the ``n``-scenario run.
+extrapolated, and reported as such: with ``--jobs 1`` the chunks run one after the other,
+so the first chunk of each compiled program gives the set-up (start-up + compilation) and
+the others the steady time per scenario (from the chunk files' modification times); with
+more jobs, the time until every worker has finished its first chunk plus the remaining
+scenarios at the steady rate after it. ``linear_upper_s`` is the plain
+``t_n * 10000 / n``. The CPU seconds of the run (this process and its workers) are
+reported too, with ``idle_estimate_10k_s = cpu_s / n * 10000 / jobs``: on a machine
+shared with other work the wall time overstates what an idle machine needs.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import shutil
 import tempfile
 import time
@@ -42,15 +47,27 @@ def _study(n: int, chunk: int, duration: float):
 
 
 def _timed_run(study, jobs):
+    """Run ``study`` in a fresh directory; wall time, rows, failures, chunk finish times
+    (s after the start, from the files' modification times) and the CPU seconds used by
+    this process and its (joined) worker processes."""
     out = Path(tempfile.mkdtemp(prefix="ehra-mc10k-"))
+    ru0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0_wall = time.time()
     t0 = time.perf_counter()
     try:
         df = run_study(study, out, jobs=jobs, progress=True, log=lambda m: None)
-    finally:
         elapsed = time.perf_counter() - t0
+        ru1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = sum((b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime) for a, b in zip(ru0, ru1))
+        files = sorted((out / "results").glob("chunk-*.parquet"), key=lambda f: f.stat().st_mtime)
+        import pandas as pd
+
+        finish = [(f.stat().st_mtime - t0_wall, len(pd.read_parquet(f, columns=["scenario"])), f.name)
+                  for f in files]
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
     n_failed = int((df["status"] != "ok").sum())
-    shutil.rmtree(out, ignore_errors=True)
-    return elapsed, len(df), n_failed
+    return elapsed, len(df), n_failed, finish, cpu
 
 
 def main(argv=None) -> int:
@@ -63,24 +80,56 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     chunk = min(args.chunk_size, args.n)
-    setup_s = None
-    if args.n < TARGET:
-        # a run of one chunk per worker: start-up + compilation (+ one chunk of work)
-        setup_s, _, _ = _timed_run(_study(chunk * max(1, args.jobs), chunk, args.duration), args.jobs)
-    t_n, rows, failed = _timed_run(_study(args.n, chunk, args.duration), args.jobs)
+    load0 = os.getloadavg()
+    t_n, rows, failed, finish, cpu = _timed_run(_study(args.n, chunk, args.duration), args.jobs)
+    load1 = os.getloadavg()
+    res = {"measured_n": args.n, "measured_s": round(t_n, 2), "cpu_s": round(cpu, 1)}
     if args.n >= TARGET:
-        figure, how = t_n * TARGET / args.n, "measured"
+        res["montecarlo10k_s"] = round(t_n * TARGET / args.n, 1)
+        res["how"] = "measured"
     else:
-        # setup run = start-up + compile + one chunk per worker; the n-run = same + the rest
-        per_scen = (t_n - setup_s) / max(args.n - chunk * max(1, args.jobs), 1)
-        figure = setup_s + per_scen * (TARGET - chunk * max(1, args.jobs))
-        how = f"extrapolated from a measured {args.n}-scenario run ({t_n:.1f} s) and a one-chunk-per-worker run ({setup_s:.1f} s)"
-    res = {
-        "montecarlo10k_s": round(figure, 1),
-        "how": how,
-        "measured_n": args.n,
-        "measured_s": round(t_n, 2),
-        "setup_s": None if setup_s is None else round(setup_s, 2),
+        # steady state: after the first chunk of every worker (start-up + compilation)
+        k = min(args.jobs, len(finish) - 1)
+        t_k = finish[k - 1][0] if k >= 1 else 0.0
+        done_k = sum(r for _, r, _ in finish[:k])
+        rate = (sum(r for _, r, _ in finish[k:])) / max(finish[-1][0] - t_k, 1e-9) if len(finish) > k else None
+        res["linear_upper_s"] = round(t_n * TARGET / args.n, 1)
+        if rate:
+            res["montecarlo10k_s"] = round(t_k + (TARGET - done_k) / rate, 1)
+        else:
+            res["montecarlo10k_s"] = res["linear_upper_s"]
+        res["how"] = (
+            f"extrapolated from a measured {args.n}-scenario run: time to the first chunk of each worker "
+            f"({t_k:.1f} s, start-up and compilation) + the rest at the steady rate "
+            f"({(rate or 0) * 1.0:.2f} scenarios/s); linear_upper_s = measured x 10000/n"
+        )
+    if args.jobs == 1 and len(finish) > 1:
+        # sequential chunks: chunk i took finish[i] - finish[i-1]; the first chunk of each
+        # program (delay group) includes its compilation, the others are steady state
+        steady, slots, overhead = 0.0, 0, finish[0][0]
+        prev = 0.0
+        for (t, r, name) in finish:
+            dur, prev = t - prev, t
+            if name.endswith("-00000.parquet"):
+                continue
+            steady += dur
+            slots += chunk
+        if slots:
+            per_slot = steady / slots
+            first = [(t - p_, name) for (t, _, name), p_ in zip(finish, [0.0] + [f[0] for f in finish[:-1]])
+                     if name.endswith("-00000.parquet")]
+            setup = sum(d for d, _ in first) - per_slot * chunk * len(first)
+            res["steady_s_per_scenario"] = round(per_slot, 4)
+            res["setup_s"] = round(setup, 1)
+            res["montecarlo10k_s"] = round(setup + per_slot * TARGET, 1)
+            res["how"] = (f"extrapolated from a measured {args.n}-scenario run in one process (jobs=1): "
+                          f"setup (start-up + {len(first)} compilations) {setup:.1f} s + {per_slot:.4f} s per "
+                          f"scenario in steady state x 10000; linear_upper_s = measured x 10000/n")
+    # on a machine shared with other work, the CPU time is the better figure: what the
+    # same run needs on an otherwise idle machine with `jobs` free cores
+    res["cpu_s_per_scenario"] = round(cpu / args.n, 4)
+    res["idle_estimate_10k_s"] = round(cpu / args.n * TARGET / max(1, min(args.jobs, os.cpu_count() or 1)), 1)
+    res.update({
         "failed_runs": failed,
         "rows": rows,
         "jobs": args.jobs,
@@ -88,9 +137,11 @@ def main(argv=None) -> int:
         "duration_s": args.duration,
         "controller": "ibsoc",
         "plant": "hifi",
-        "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} CPUs",
+        "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
+        "load_average_before_after": [round(load0[0], 2), round(load1[0], 2)],
+        "chunk_finish_s": {name: round(t, 1) for t, _, name in finish},
         "ehra_version": ehra.__version__,
-    }
+    })
     print(json.dumps(res, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))

@@ -295,15 +295,18 @@ def _figures(df, info, scores, reference, fig_dir: Path, primary: str) -> list[s
             grids.append(g.to_numpy(float))
         allv = np.concatenate([g[np.isfinite(g)] for g in grids]) if grids else np.array([])
         vmin, vmax = (float(allv.min()), float(allv.max())) if allv.size else (0, 1)
+        from matplotlib.colors import LogNorm, Normalize
+
+        norm = LogNorm(vmin, vmax) if vmin > 0 and vmax / vmin > 20 else Normalize(vmin, vmax)
         for ax, c, g in zip(axs.flat, ctrls, grids):
-            im = ax.imshow(g, origin="lower", aspect="auto", vmin=vmin, vmax=vmax, cmap="viridis")
+            im = ax.imshow(g, origin="lower", aspect="auto", norm=norm, cmap="viridis")
             ax.set_xticks(range(len(v2)), [_fmt(float(x), 3) for x in v2], rotation=60, fontsize=7)
             ax.set_yticks(range(len(v1)), [_fmt(float(x), 3) for x in v1], fontsize=7)
             ax.set_xlabel(a2)
             ax.set_ylabel(a1)
             ax.set_title(c)
         fig.colorbar(im, ax=list(axs.flat), label=f"mean {primary}")
-        fig.suptitle(f"mean {primary} over {a1} x {a2}")
+        fig.suptitle(f"mean {primary} over {a1} x {a2} (common colour scale)", y=1.04)
         fig.savefig(fig_dir / "heatmap_score.png", dpi=110, bbox_inches="tight")
         plt.close(fig)
         made.append("heatmap_score.png")
