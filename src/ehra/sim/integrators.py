@@ -47,7 +47,10 @@ METHODS = {"rk4": step_rk4, "rk2": step_rk2, "euler": step_euler}
 
 
 def integrate(rhs, t0, x, u, params, dt, substeps: int, method: str = "rk4"):
-    """Integrate over ``[t0, t0 + dt]`` with ``substeps`` steps of ``method``, ``u`` held."""
+    """Integrate over ``[t0, t0 + dt]`` with ``substeps`` steps of ``method``, ``u`` held.
+
+    The substeps are a rolled ``fori_loop``: unrolled, XLA:CPU compiles several times
+    longer and runs slower (docs/performance.md)."""
     stepper = METHODS[method]
     h = dt / substeps
 

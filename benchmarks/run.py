@@ -1,0 +1,400 @@
+"""ehra's speed figures, measured against compiled C in the same run.
+
+    python benchmarks/run.py [--quick] [--json FILE] [--only NAME ...]
+
+Prints every figure with the machine and the versions, and writes them as one JSON
+object (figure name -> number, plus ``meta`` and ``notes``) with ``--json``. The C
+reference of benchmark P0 (``../shared/bench-reference/p0.c``) is built with gcc into a
+temporary directory and timed interleaved with ehra, so that every ratio compares the
+two under the same machine load. ``--quick`` shortens every horizon (the ratios keep
+their meaning; the absolute figures do not) and skips the slowest anchors.
+
+Figures (``docs/performance.md`` has the anchors and what limits each one):
+
+====================== ==============================================================
+p0_single_s            one 100-s P0 run through ``ehra.sim.simulate``, after compile,
+                       median of >= 5 (full-rate signals stored)
+p0_compile_s           first call minus a steady call (trace + XLA compile)
+p0_single_vs_c         median over the repetitions of ehra / C, each pair timed back
+                       to back
+p0_batch1000_s         1000 runs (TL uniform in [10, 30] N m), ``simulate_batch``,
+                       scores and final states only, in ``--batch-procs`` processes
+p0_batch1000_vs_c1t    over the C one-thread batch (the C loop over scenarios)
+ibsoc_hifi_single_s    IBSOC on ``ehra-rig-v1``, hifi plant, 100-s sinusoidal case with
+                       the study's disturbances, after compile, median of 3
+reproduce_cold_s       ``ehra reproduce`` in a subprocess with an empty compilation cache
+reproduce_warm_s       the same again with the cache the cold run filled
+python_control_vs_ehra P0 in python-control (10 s, x10) over ``p0_single_s``
+====================== ==============================================================
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import numpy as np  # noqa: E402
+
+import p0  # noqa: E402
+
+TARGETS = {
+    "p0_single_vs_c": 2.0,
+    "p0_batch1000_vs_c1t": 0.2,
+    "ibsoc_hifi_single_s": 0.5,
+    "p0_compile_s": 3.0,
+    "reproduce_cold_s": 60.0,
+}
+ANCHORS = {
+    "p0_single_s": "C -O2 0.041 s, numba 0.038 s, plain jax scan 0.10 s",
+    "p0_batch1000_s": "C 1 thread 46 s, C SIMD 7.4 s (1 core) / 4.5 s (2), jax vmap 11.8 s",
+    "python_control_vs_ehra": "python-control 13.5 s per 100-s run",
+}
+FIGURES = (
+    "p0_single",
+    "p0_batch",
+    "ibsoc",
+    "python_control",
+    "reproduce",
+)
+
+
+# ---------------------------------------------------------------------------
+# machine and versions
+# ---------------------------------------------------------------------------
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _version(mod: str) -> str:
+    try:
+        return __import__(mod).__version__
+    except Exception:
+        return "missing"
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True)
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+def machine_info() -> dict:
+    import jax
+    import jaxlib
+
+    import ehra
+
+    gcc = "missing"
+    if shutil.which("gcc"):
+        gcc = subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+    return {
+        "cpu": _cpu_model(),
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "ehra": ehra.__version__,
+        "git_commit": _git_commit(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "jax_backend": jax.default_backend(),
+        "numpy": np.__version__,
+        "control": _version("control"),
+        "gcc": gcc,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "loadavg_start": list(os.getloadavg()),
+    }
+
+
+# ---------------------------------------------------------------------------
+# figures
+# ---------------------------------------------------------------------------
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    out = fn()
+    return time.perf_counter() - t0, time.process_time() - c0, out
+
+
+def fig_p0_single(exe, workdir, horizon: float, reps: int, out: dict, notes: dict):
+    """P0 single run: compile, steady time, ratio to C, and the trajectory check."""
+    wall_first, _, res = _timed(lambda: p0.run_single(horizon))
+    ref = p0.c_trajectory(exe, workdir, horizon)
+    diff = float(np.max(np.abs(res.signals["theta"] - ref["theta"][:-1])))
+    e_wall, e_cpu, c_wall, c_cpu, ratios = [], [], [], [], []
+    for _ in range(reps):
+        w, c, _res = _timed(lambda: p0.run_single(horizon))
+        ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cw = p0.run_c(exe, "single", horizon, 1)["times_s"][0]
+        ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        e_wall.append(w)
+        e_cpu.append(c)
+        c_wall.append(cw)
+        c_cpu.append((ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime))
+        ratios.append(w / cw)
+    steady = statistics.median(e_wall)
+    out["p0_single_s"] = steady
+    out["p0_single_cpu_s"] = statistics.median(e_cpu)
+    out["p0_single_min_s"] = min(e_wall)
+    out["c_single_s"] = statistics.median(c_wall)
+    out["c_single_min_s"] = min(c_wall)
+    out["c_single_cpu_s"] = statistics.median(c_cpu)  # whole process, start-up included
+    out["p0_single_vs_c_cpu"] = out["p0_single_cpu_s"] / out["c_single_cpu_s"]
+    out["p0_compile_s"] = wall_first - steady
+    out["p0_single_vs_c"] = statistics.median(ratios)
+    out["p0_single_vs_c_min"] = min(e_wall) / min(c_wall)
+    out["p0_max_angle_diff_rad"] = diff
+    notes["p0_single"] = f"{reps} interleaved repetitions of a {horizon:g}-s run; trajectory max |dtheta| vs C {diff:.2e} rad"
+    if diff >= 1e-9:
+        notes["p0_single"] += " (ABOVE the 1e-9 rad tolerance)"
+
+
+def _batch_worker(n_procs: int, tl, horizon: float) -> float:
+    """Time one P0 batch split over ``n_procs`` processes (each compiles first, then all
+    start together); returns the wall time of the slowest."""
+    if n_procs <= 1:
+        p0.run_batch(tl, horizon)  # compile (the batch size is part of the program) and warm up
+        w, _, _ = _timed(lambda: p0.run_batch(tl, horizon))
+        return w
+    chunks = np.array_split(np.asarray(tl), n_procs)
+    procs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, ch in enumerate(chunks):
+            f = Path(tmp) / f"tl{i}.npy"
+            np.save(f, ch)
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, str(HERE / "run.py"), "--_batch-worker", str(f), repr(horizon)],
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                )
+            )
+        for p in procs:  # wait until every worker has compiled
+            line = p.stdout.readline()
+            if line.strip() != "ready":
+                raise RuntimeError(f"batch worker failed to start: {line!r}")
+        t0 = time.perf_counter()
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        for p in procs:
+            p.stdout.readline()
+            p.wait()
+        return time.perf_counter() - t0
+
+
+def _worker_main(tl_file: str, horizon: float) -> int:
+    tl = np.load(tl_file)
+    p0.run_batch(tl, horizon)  # compile + warm
+    print("ready", flush=True)
+    sys.stdin.readline()
+    w, _, _ = _timed(lambda: p0.run_batch(tl, horizon))
+    print(f"{w:.6f}", flush=True)
+    return 0
+
+
+def fig_p0_batch(exe, workdir, n: int, horizon: float, n_procs: int, c_n: int, out: dict, notes: dict):
+    tl = p0.batch_torques(n)
+    wall = _batch_worker(n_procs, tl, horizon)
+    if n_procs > 1:
+        out["p0_batch1000_1proc_s"] = _batch_worker(1, tl, horizon)
+    tl_file = Path(workdir) / "tl.bin"
+    tl[:c_n].astype(np.float64).tofile(tl_file)
+    c = p0.run_c(exe, "batch", horizon, 1, tl_file=tl_file)
+    c_total = c["times_s"][0] * n / c_n
+    out["p0_batch1000_s"] = wall
+    out["c_batch1000_1t_s"] = c_total
+    out["p0_batch1000_vs_c1t"] = wall / c_total
+    notes["p0_batch"] = (
+        f"{n} runs of {horizon:g} s in {n_procs} process(es); C one-thread batch timed on {c_n} "
+        f"scenarios and scaled to {n} (the C batch is a plain loop over scenarios)"
+    )
+
+
+def fig_ibsoc(horizon: float, out: dict, notes: dict):
+    from ehra.controllers import get_controller, list_controllers
+    from ehra.sim import simulate
+
+    if "ibsoc" not in list_controllers():
+        out["ibsoc_hifi_single_s"] = None
+        notes["ibsoc"] = "missing: controller 'ibsoc' is not registered (controllers/backstepping.py)"
+        return
+    get_controller("ibsoc")
+
+    def go():
+        return simulate("ehra-rig-v1", "ibsoc", "sinusoidal", "paper", plant="hifi", duration=horizon)
+
+    first, _, _ = _timed(go)
+    walls = [_timed(go)[0] for _ in range(3)]
+    out["ibsoc_hifi_single_s"] = statistics.median(walls)
+    out["ibsoc_compile_s"] = first - out["ibsoc_hifi_single_s"]
+    notes["ibsoc"] = f"{horizon:g}-s sinusoidal case, paper disturbances (noise on), hifi plant, median of 3"
+
+
+def fig_python_control(horizon: float, out: dict, notes: dict):
+    try:
+        import pyctrl_p0
+    except ImportError as exc:  # pragma: no cover
+        out["python_control_vs_ehra"] = None
+        notes["python_control"] = f"missing: {exc}"
+        return
+    _, wall = pyctrl_p0.run(horizon)
+    per_100 = wall * (100.0 / horizon)
+    out["python_control_100s_est_s"] = per_100
+    base = out.get("p0_single_s_100")
+    if base is None:
+        out["python_control_vs_ehra"] = None
+        notes["python_control"] = "missing: needs p0_single_s"
+        return
+    out["python_control_vs_ehra"] = per_100 / base
+    notes["python_control"] = f"python-control P0 run for {horizon:g} s, scaled to 100 s"
+
+
+def _ehra_cmd() -> list[str]:
+    return [sys.executable, "-m", "ehra.cli"]
+
+
+def fig_reproduce(workdir, quick: bool, out: dict, notes: dict):
+    from ehra.cli import _load
+
+    if _load("reproduce") is None:
+        out["reproduce_cold_s"] = None
+        notes["reproduce"] = "missing: `ehra reproduce` is not available (ehra.studies.reproduce)"
+        return
+    cache = Path(workdir) / "jaxcache"
+    cache.mkdir()
+    env = dict(os.environ, EHRA_CACHE_DIR=str(cache))
+    cmd = _ehra_cmd() + ["reproduce", "--out", str(Path(workdir) / "repro"), "--cache-dir", str(cache), "--quiet"]
+    if quick:
+        cmd += ["--duration", "5"]
+    times = []
+    for label in ("cold", "warm"):
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
+        times.append(time.perf_counter() - t0)
+        if proc.returncode != 0:
+            out[f"reproduce_{label}_s"] = None
+            notes["reproduce"] = f"failed ({label}, rc {proc.returncode}): {proc.stderr.strip()[-400:]}"
+            return
+    out["reproduce_cold_s"], out["reproduce_warm_s"] = times
+    n_files = sum(1 for _ in cache.rglob("*") if _.is_file())
+    notes["reproduce"] = (
+        f"`{' '.join(cmd[3:])}` twice; cold: empty cache dir, warm: the {n_files} cache entries of the cold run"
+        + (" (quick: --duration 5)" if quick else "")
+    )
+
+
+# ---------------------------------------------------------------------------
+# report
+# ---------------------------------------------------------------------------
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "missing"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def report(figs: dict, notes: dict, meta: dict) -> str:
+    lines = ["ehra benchmarks", "=" * 15]
+    for k in ("cpu", "cores", "platform", "python", "ehra", "git_commit", "jax", "jaxlib", "numpy", "control", "gcc"):
+        lines.append(f"{k:>12}: {meta.get(k)}")
+    lines.append(f"{'load':>12}: {meta.get('loadavg_start')} -> {meta.get('loadavg_end')} (1/5/15-min load averages)")
+    lines.append(f"{'mode':>12}: {'quick' if meta.get('quick') else 'full'}")
+    lines.append("")
+    lines.append(f"{'figure':<26} {'value':>10}  {'target':>8}  status")
+    for k, v in figs.items():
+        tgt = TARGETS.get(k)
+        status = ""
+        if tgt is not None:
+            status = "missing" if v is None else ("met" if v <= tgt else "NOT met")
+        lines.append(f"{k:<26} {_fmt(v):>10}  {_fmt(tgt) if tgt else '':>8}  {status}")
+    lines.append("")
+    for k, v in notes.items():
+        lines.append(f"- {k}: {v}")
+    for k, v in ANCHORS.items():
+        lines.append(f"- anchor {k}: {v}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--_batch-worker":
+        return _worker_main(argv[1], float(argv[2]))
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="short horizons and small batches (ratios only)")
+    ap.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    ap.add_argument("--only", nargs="+", choices=FIGURES, help="measure only these groups")
+    ap.add_argument("--reps", type=int, default=None, help="repetitions of the single run (default 7, quick 5)")
+    ap.add_argument("--batch-procs", type=int, default=min(2, os.cpu_count() or 1),
+                    help="processes for the batch figure (default: 2, the cores of the reference machine)")
+    ap.add_argument("--c-batch-n", type=int, default=None,
+                    help="scenarios of the timed C batch, scaled to 1000 (default 1000, quick 100)")
+    args = ap.parse_args(argv)
+
+    quick = args.quick
+    only = set(args.only or FIGURES)
+    h_single = 10.0 if quick else 100.0
+    reps = args.reps or (5 if quick else 7)
+    n_batch, h_batch = (1000, 2.0) if quick else (1000, 100.0)
+    c_batch_n = args.c_batch_n or (100 if quick else 1000)
+    meta = machine_info()
+    meta["quick"] = quick
+    meta["horizons_s"] = {"p0_single": h_single, "p0_batch": h_batch, "ibsoc": h_single,
+                          "python_control": 1.0 if quick else 10.0}
+    figs: dict = {}
+    notes: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = None
+        try:
+            exe = p0.build_c(tmp)
+        except (FileNotFoundError, subprocess.CalledProcessError) as exc:
+            notes["c_reference"] = f"missing: {exc}"
+        if "p0_single" in only and exe is not None:
+            fig_p0_single(exe, tmp, h_single, reps, figs, notes)
+            figs["p0_single_s_100"] = figs["p0_single_s"] * (100.0 / h_single)
+        if "p0_batch" in only and exe is not None:
+            fig_p0_batch(exe, tmp, n_batch, h_batch, args.batch_procs, c_batch_n, figs, notes)
+        if "ibsoc" in only:
+            fig_ibsoc(h_single, figs, notes)
+        if "python_control" in only:
+            fig_python_control(1.0 if quick else 10.0, figs, notes)
+        if "reproduce" in only:
+            fig_reproduce(tmp, quick, figs, notes)
+    if not quick:
+        figs.pop("p0_single_s_100", None)
+    meta["loadavg_end"] = list(os.getloadavg())
+    print(report(figs, notes, meta))
+    if args.json:
+        Path(args.json).write_text(json.dumps({**figs, "meta": meta, "notes": notes, "targets": TARGETS}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
