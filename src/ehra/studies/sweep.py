@@ -931,19 +931,16 @@ def plan_chunks(study: Study, table) -> list[Chunk]:
 
 
 def _enable_compile_cache():
-    """Turn on JAX's persistent compilation cache (``$EHRA_JAX_CACHE`` or
-    ``~/.cache/ehra/jax``) so that workers reuse each other's compiled programs."""
+    """Turn on JAX's persistent compilation cache (:func:`ehra._cache.enable_compilation_cache`,
+    ``$EHRA_CACHE_DIR``) unless a cache directory is set already, so that worker processes
+    and later runs reuse each other's compiled programs."""
     import jax
 
     if jax.config.jax_compilation_cache_dir:
         return
-    path = os.environ.get("EHRA_JAX_CACHE") or str(Path.home() / ".cache" / "ehra" / "jax")
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    except Exception:  # pragma: no cover - a read-only home: run without the cache
-        pass
+    from .._cache import enable_compilation_cache
+
+    enable_compilation_cache()
 
 
 def _clean(v):
