@@ -195,6 +195,17 @@ def test_claim_estimation_and_rmse_per_iteration():
     assert rmse_per_iteration(t, err, 0 * t, None)["rmse_rad"] == []
 
 
+def test_error_share_near_a_disturbance_frequency():
+    from ehra.studies.reproduce import error_share_near
+
+    t = np.arange(0, 40.0, 1e-3)
+    e = 0.01 * np.sin(2 * np.pi * 3.17 * t) + 0.001 * np.sin(2 * np.pi * 0.5 * t) + 0.02
+    # variance shares 1e-4 : 1e-6 (the offset is removed)
+    assert error_share_near(t, e, 3.17, skip_s=10.0) == pytest.approx(1e-4 / (1e-4 + 1e-6), rel=1e-3)
+    assert error_share_near(t, e, 1.7, skip_s=10.0) < 1e-3
+    assert error_share_near(t[:100], e[:100], 3.17) is None
+
+
 # ---------------------------------------------------------------------------
 # End to end: a 5-s version of the study
 # ---------------------------------------------------------------------------

@@ -173,6 +173,9 @@ def _convergence(study, cells, out):
                 ax.plot(np.arange(1, y.size + 1), y, marker="o", markersize=3, **st)
                 drawn += 1
         period = by[(case, learners[0])]["convergence"]["period_s"]
+        from matplotlib.ticker import MaxNLocator
+
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel(f"iteration (period {period:g} s)" if period else "iteration")
         ax.set_ylabel("RMSE per iteration [rad]")
         ax.set_title(case, fontsize=10)

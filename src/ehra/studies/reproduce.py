@@ -209,6 +209,36 @@ def rmse_per_iteration(t, ref, theta, period) -> dict:
     return {"period_s": float(period), "rmse_rad": vals}
 
 
+def error_share_near(t, err, frequency, skip_s: float = 0.0, rel_band: float = 0.1):
+    """Fraction of the tracking-error variance within ``frequency (1 +- rel_band)`` [Hz].
+
+    Hann-windowed periodogram of ``err`` (mean removed) over ``t >= skip_s``. Used to say
+    how much of an error comes from a sinusoidal disturbance torque that is not periodic
+    with the reference (so a learning controller cannot remove it).
+
+    Returns
+    -------
+    float or None
+        Share in [0, 1]; None if fewer than 256 samples are left or ``frequency`` is not
+        resolved by the window.
+    """
+    t = np.asarray(t, float)
+    x = np.asarray(err, float)[t >= skip_s]
+    if x.size < 256 or not frequency or frequency <= 0:
+        return None
+    dt = float(t[1] - t[0])
+    if 1.0 / (x.size * dt) > rel_band * frequency:
+        return None
+    x = x - x.mean()
+    p = np.abs(np.fft.rfft(x * np.hanning(x.size))) ** 2
+    f = np.fft.rfftfreq(x.size, dt)
+    total = p[1:].sum()
+    if total <= 0:
+        return None
+    band = (f >= frequency * (1 - rel_band)) & (f <= frequency * (1 + rel_band))
+    return float(p[band].sum() / total)
+
+
 def _decimate(x, stride):
     return np.asarray(x, float)[::stride].copy()
 
@@ -259,6 +289,12 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
     claim2 = claim_estimation(sig, rig, cl.estimation_skip_s)
     period = getattr(reference, "period", None)
     conv = rmse_per_iteration(sig["t"], sig["ref"], sig["theta"], None if period is None else float(period))
+    skip = cl.position_skip_s if study.duration > 2 * cl.position_skip_s else 0.0
+    share = (
+        error_share_near(sig["t"], np.asarray(sig["ref"]) - np.asarray(sig["theta"]), float(dist.sine_frequency), skip)
+        if float(dist.sine_amplitude) != 0.0
+        else None
+    )
     n = sig["t"].shape[0]
     stride = max(1, n // _PLOT_POINTS)
     plot = {k: _decimate(sig[k], stride) for k in ("t", "ref", "theta", "u", "motor_speed", "p1", "p2", "load_torque")}
@@ -281,6 +317,7 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
         "claim1": claim1,
         "claim2": claim2,
         "convergence": conv,
+        "err_share_disturbance_freq": share,
         "plot": plot,
         "plot_stride": stride,
         "wall_s": time.perf_counter() - t0,
@@ -376,13 +413,19 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cache_dir,)) as pool:
             futs = {pool.submit(run_cell, study, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
+
+            def running():
+                # the pool starts tasks in submission order: the first `jobs` unfinished ones run
+                pending = [f"{c}/{k}" for c, k in tasks if (c, k) not in results][:jobs]
+                return "running " + ", ".join(pending) if pending else "writing report"
+
             if bar is not None:
-                bar.set_postfix_str(f"{jobs} workers")
+                bar.set_postfix_str(running())
             for fut in as_completed(futs):
                 case, ctrl = futs[fut]
                 results[(case, ctrl)] = fut.result()
                 if bar is not None:
-                    bar.set_postfix_str(f"done {case}/{ctrl}")
+                    bar.set_postfix_str(running())
                     bar.update(1)
     if bar is not None:
         bar.close()
@@ -523,9 +566,11 @@ def build_claims(study: Study, cells: list, rows: list[dict]) -> dict:
     }
 
 
-def honesty_notes(study: Study, rows: list[dict]) -> list[str]:
+def honesty_notes(study: Study, rows: list[dict], cells: list | None = None) -> list[str]:
     """Sentences on who wins each case, with the figures that bear on why."""
     feat = study.featured
+    share = {(c["case"], c["controller"]): c.get("err_share_disturbance_freq") for c in (cells or [])}
+    fdist = float(study.disturbance_obj().sine_frequency)
     notes = []
     for case in study.case_names:
         group = {r["controller"]: r for r in rows if r["case"] == case}
@@ -564,6 +609,14 @@ def honesty_notes(study: Study, rows: list[dict]) -> list[str]:
             facts.append(
                 f"over the last window {feat.upper()} is better ({f['rmse_last20_rad']:.4g} vs "
                 f"{win['rmse_last20_rad']:.4g} rad): the whole-run figure is set by the early iterations"
+            )
+        sf, sw = share.get((case, feat)), share.get((case, win["controller"]))
+        if sf is not None and sw is not None:
+            facts.append(
+                f"{100 * sf:.0f} % of {feat.upper()}'s error variance ({100 * sw:.0f} % of "
+                f"{win['controller'].upper()}'s) lies within 10 % of the {fdist:g} Hz disturbance torque, which is "
+                "not periodic with the reference, so learning cannot remove it: the case is decided by "
+                "disturbance rejection"
             )
         if f["saturated_frac"] > 0.01:
             facts.append(f"its command is saturated {100 * f['saturated_frac']:.2g} % of the time")
@@ -722,7 +775,7 @@ def reproduce(
     figures = figs.study_figures(study, cells, out)
     for f in figures:
         wrote(f["file"])
-    notes = honesty_notes(study, rows)
+    notes = honesty_notes(study, rows, cells)
     wall = time.perf_counter() - t0
     prov = provenance(study, jobs, wall, started)
     prov["simulation_s"] = round(sim_s, 3)
