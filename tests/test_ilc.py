@@ -63,6 +63,9 @@ def _quiet_rig():
 REF = Sine(amplitude=0.5, frequency=1.0, phase=-0.5 * np.pi)
 N_IT = 10
 NO_LEARNING = {"ilc_rate": 1e-12}  # same compiled program as the robust form, learning ~ 0
+# the top of the paper's range; the default (0.3) is chosen for the disturbed study, where
+# most of the error does not repeat (docs/controllers-backstepping.md)
+FAST = {"ilc_rate": 0.8}
 
 
 def _per_iteration_rmse(sig):
@@ -73,7 +76,7 @@ def _per_iteration_rmse(sig):
 
 @functools.lru_cache(maxsize=None)
 def _robust_and_off():
-    res = simulate_batch(_quiet_rig(), "ibsoc", REF, None, plant="hifi", duration=float(N_IT), gains=[{}, NO_LEARNING])
+    res = simulate_batch(_quiet_rig(), "ibsoc", REF, None, plant="hifi", duration=float(N_IT), gains=[FAST, NO_LEARNING])
     return _per_iteration_rmse(res.signals)
 
 

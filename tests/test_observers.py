@@ -83,9 +83,9 @@ def test_eso_error_map_has_the_placed_poles(use_pressure):
 
 # The paper claims every estimate within 1 % of its peak after 0.2 s. Measured on
 # ehra-rig-v1, hifi, sinusoidal, 40 N m load only, seed 0, default IBSOC gains
-# (docs/controllers-backstepping.md): theta 0.006 %, omega 2.0 %, a34 1.8 %, d 5.3 %
+# (docs/controllers-backstepping.md): theta 0.006 %, omega 1.85 %, a34 1.37 %, d 5.3 %
 # -- met for theta only. The bounds below are the achieved figures with a ~20 % margin.
-ACHIEVED = {"theta": 0.0001, "omega": 0.024, "a34": 0.022, "d": 0.065}
+ACHIEVED = {"theta": 0.0001, "omega": 0.022, "a34": 0.0165, "d": 0.064}
 
 
 # nominal: the 40 N m load only, but with the same structure as the disturbance of

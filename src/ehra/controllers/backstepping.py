@@ -66,7 +66,7 @@ class IBSOCGains:
     gamma_a: float = param(1.0e-4, "s^5/rad^2", 0.0, lo_open=False, doc="adaptation gain of eta = k_l_hat/k_l_nom")
     eta_min: float = param(0.2, "-", 0.0, doc="lower projection bound of k_l_hat / k_l_nom")
     eta_max: float = param(5.0, "-", 1.0, lo_open=False, doc="upper projection bound of k_l_hat / k_l_nom")
-    ilc_rate: float = param(0.8, "-", 0.0, doc="robust ILC learning rate (fraction of the DC inverse; paper 0.3..0.8)")
+    ilc_rate: float = param(0.3, "-", 0.0, doc="robust ILC learning rate (fraction of the DC inverse; paper 0.3..0.8)")
     ilc_gamma: float = param(0.5, "-", 0.0, 1.0, hi_open=False, doc="paper eq. 43 Gamma in (0, 1]")
     ilc_cutoff_hz: float = param(30.0, "Hz", 0.0, doc="zero-phase Q-filter cut-off")
     ilc_advance: float = param(0.0, "s", 0.0, lo_open=False, doc="time advance (0: 2/min(k1, k2, k3))")
