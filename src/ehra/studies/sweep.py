@@ -894,34 +894,26 @@ def plan_chunks(study: Study, table) -> list[Chunk]:
     records = table.to_dict("records")
     for ctrl in study.controllers:
         cache: dict = {}
-        keys: dict[tuple, list] = {}
-        order: list[tuple] = []
+        groups: dict[int, dict[str, list]] = {}  # delay -> structure -> rows (insertion-ordered)
         for r in records:
             try:
                 skey = _structure_key(study, ctrl, r, cache)
             except EhraError:
                 skey = "invalid"  # recorded as failed by run_chunk
-            key = (int(r["delay_steps"]), skey)
-            if key not in keys:
-                keys[key] = []
-                order.append(key)
-            keys[key].append(r)
-        struct_ids: dict[str, int] = {}
-        for key in sorted(order, key=lambda k: (k[0], order.index(k))):
-            delay, skey = key
-            sid = struct_ids.setdefault((delay, skey), sum(1 for d, _ in struct_ids if d == delay))
-            group = keys[key]
-            shape = min(study.chunk_size, len(group))
-            for k in range(0, len(group), shape):
-                chunks.append(
-                    Chunk(
-                        id=f"{ctrl}-d{delay}-s{sid}-{k // shape:05d}",
-                        controller=ctrl,
-                        delay_steps=delay,
-                        rows=tuple(group[k : k + shape]),
-                        shape=shape,
+            groups.setdefault(int(r["delay_steps"]), {}).setdefault(skey, []).append(r)
+        for delay in sorted(groups):
+            for sid, group in enumerate(groups[delay].values()):
+                shape = min(study.chunk_size, len(group))
+                for k in range(0, len(group), shape):
+                    chunks.append(
+                        Chunk(
+                            id=f"{ctrl}-d{delay}-s{sid}-{k // shape:05d}",
+                            controller=ctrl,
+                            delay_steps=delay,
+                            rows=tuple(group[k : k + shape]),
+                            shape=shape,
+                        )
                     )
-                )
     return chunks
 
 
