@@ -81,9 +81,25 @@ _floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 _big = st.floats(min_value=-1e12, max_value=1e12, allow_nan=False)
 
 
-@settings(max_examples=30, deadline=None)
+_N_SEQ = 32  # fixed length: one compiled program for every example
+
+
+@jax.jit
+def _kl_sequence(params, arr):
+    spec = get_controller("ibsoc")
+
+    def body(state, row):
+        obs = Obs(t=0.0, theta=row[0] * 1e-9, omega=row[1] * 1e-9, p1=row[2], p2=row[3])
+        ref = Ref(r=row[4] * 1e-9, r1=row[5] * 1e-9, r2=row[4], r3=row[5])
+        _, state = spec.step(state, obs, ref, params)
+        return state, state.eta * params.kl_nom
+
+    return jax.lax.scan(body, spec.init(params), arr)[1]
+
+
+@settings(max_examples=40, deadline=None)
 @given(
-    seq=st.lists(st.tuples(_big, _big, _floats, _floats, _big, _big), min_size=5, max_size=40),
+    seq=st.lists(st.tuples(_big, _big, _floats, _floats, _big, _big), min_size=_N_SEQ, max_size=_N_SEQ),
     gamma=st.sampled_from([1e-5, 1.0, 1e6]),
 )
 def test_projection_keeps_kl_hat_in_bounds(seq, gamma):
@@ -91,20 +107,7 @@ def test_projection_keeps_kl_hat_in_bounds(seq, gamma):
     gains = make_gains(spec, {"gamma_a": gamma, "ilc": "off"})
     params = spec.make_params(RIG, gains, None)
     lo, hi = float(gains.eta_min * params.kl_nom), float(gains.eta_max * params.kl_nom)
-    arr = np.array(seq, dtype=float)
-
-    @jax.jit
-    def run(arr):
-        def body(state, row):
-            obs = Obs(t=0.0, theta=row[0] * 1e-9, omega=row[1] * 1e-9, p1=row[2], p2=row[3])
-            ref = Ref(r=row[4] * 1e-9, r1=row[5] * 1e-9, r2=row[4], r3=row[5])
-            u, state = spec.step(state, obs, ref, params)
-            return state, state.eta * params.kl_nom
-
-        _, kl = jax.lax.scan(body, spec.init(params), arr)
-        return kl
-
-    kl = np.asarray(run(arr))
+    kl = np.asarray(_kl_sequence(params, jnp.asarray(np.array(seq, dtype=float))))
     assert np.all(np.isfinite(kl))
     assert np.all(kl >= lo * (1 - 1e-12)) and np.all(kl <= hi * (1 + 1e-12))
 
@@ -157,5 +160,29 @@ def test_study_cases_run_within_limits(controller, case):
         assert np.all(np.isfinite(s[k])), k
     assert max(s["p1"].max(), s["p2"].max()) < 22e6
     assert np.max(np.abs(s["u"])) <= RIG.drive.speed_limit * (1 + 1e-12)
+    for k in ("theta_hat", "omega_hat", "a34_hat", "d_hat", "kl_hat", "u_ff"):
+        assert f"ctrl_{k}" in s
     late = s["t"] > 0.5
     assert np.max(np.abs(s["ref"] - s["theta"])[late]) < 0.05
+
+
+@pytest.mark.parametrize("controller", ["ibsc", "ibsoc"])
+def test_step_is_differentiable_and_vmappable(controller):
+    spec = get_controller(controller)
+    gains = make_gains(spec, {})
+    params = spec.make_params(RIG, gains, 2.0)
+    state = spec.init(params)
+    obs = Obs(t=0.0, theta=0.01, omega=0.2, p1=4.6e6, p2=0.5e6)
+    ref = Ref(r=0.0, r1=1.0, r2=0.0, r3=-5.0)
+
+    def u_of(k1):
+        p = dataclasses.replace(params, gains=dataclasses.replace(gains, k1=k1))
+        u, _ = spec.step(state, obs, ref, p)
+        return u
+
+    du = jax.jit(jax.grad(u_of))(100.0)
+    u_of = jax.jit(u_of)
+    fd = (u_of(100.0 + 1e-4) - u_of(100.0 - 1e-4)) / 2e-4
+    assert np.isfinite(float(du)) and float(du) == pytest.approx(float(fd), rel=1e-5)
+    us = jax.vmap(u_of)(jnp.array([50.0, 100.0]))
+    assert us.shape == (2,) and float(us[1]) == pytest.approx(float(u_of(100.0)))
