@@ -96,7 +96,8 @@ def _all_scores(rows) -> str:
 def _claims(claims) -> str:
     c1, c2 = claims["claim_1"], claims["claim_2"]
     feat = escape(claims["controller"].upper())
-    h = [
+    h = [f'<p class="note">{escape(n)}</p>' for n in claims.get("notes", [])]
+    h += [
         f"<h3>Claim 1: &ldquo;{escape(c1['text'])}&rdquo; ({feat})</h3>",
         f"<p>{escape(c1['definition'])}. Threshold {c1['threshold_pct']:g} %. Overall: strictly "
         f"{_met(c1['met_strict'])}; excluding load steps {_met(c1['met_excluding_load_steps'])}.</p>",

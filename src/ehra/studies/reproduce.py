@@ -459,6 +459,7 @@ def table_rows(study: Study, cells: list) -> list[dict]:
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
+    """Write ``rows`` (dicts with the same keys) as CSV; floats with ``repr`` (exact round trip)."""
     cols = list(rows[0].keys())
     with path.open("w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
@@ -536,10 +537,17 @@ def build_claims(study: Study, cells: list, rows: list[dict]) -> dict:
     missing_states = {
         case: [s for s in expected_states if s not in c2_cases[case]["states"]] for case in study.case_names
     }
+    notes = []
+    if study.duration <= cl.position_skip_s:
+        notes.append(
+            f"the runs ({study.duration:g} s) end before the {cl.position_skip_s:g} s that claim 1 skips: "
+            "claim 1 has no samples and counts as not met"
+        )
     return {
         "study": study.id,
         "controller": feat,
         "duration_s": study.duration,
+        "notes": notes,
         "claim_1": {
             "text": "position error below 0.5 %",
             "definition": (
@@ -843,6 +851,8 @@ def main(args) -> int:
         print(f"claim 1 ({c['claim_1']['text']}): met strictly = {c['claim_1']['met_strict']}, "
               f"excluding load steps = {c['claim_1']['met_excluding_load_steps']}")
         print(f"claim 2 ({c['claim_2']['text']}): met = {c['claim_2']['met']}")
+        for n in c["notes"]:
+            print("note:", n)
         print(f"wrote {len(summary['files'])} files to {args.out} in {time.perf_counter() - t0:.1f} s "
               f"(open {Path(args.out) / 'report.html'})")
     if summary["provenance"]["failed_runs"]:
