@@ -36,18 +36,52 @@ def test_advance_is_an_exact_circular_shift_and_q_is_zero_phase():
     np.testing.assert_allclose(y, y[(-np.arange(n)) % n], atol=1e-12)
 
 
-def test_boundary_update_happens_once_per_iteration():
-    n = 5
-    st = ilc.ilc_init(n)
-    q = jnp.ones(n // 2 + 1)
-    ph = ilc.advance_phasor(n, 0)
-    for k in range(n - 1):
-        st = ilc.ilc_step(st, 1.0, "robust", 2.0, 0.5, q, ph)
-        assert float(jnp.abs(st.ff).sum()) == 0.0
-    st = ilc.ilc_step(st, 1.0, "robust", 2.0, 0.5, q, ph)
-    np.testing.assert_allclose(np.asarray(st.ff), 2.0 * np.ones(n), atol=1e-12)
-    st = ilc.ilc_step(st, 3.0, "paper", 2.0, 0.5, q, ph)
-    assert float(ilc.ilc_current(st, True)) == pytest.approx(2.0)
+def _stream(n, values, mode, gain, gamma, taps, delay):
+    """Feed ``values`` sample by sample; return the applied feed-forward per sample."""
+    st = ilc.ilc_init(n, (len(taps) - 1) // 2)
+    applied = []
+    for v in values:
+        applied.append(float(ilc.ilc_current(st, True)))
+        st = ilc.ilc_step(st, v, mode, gain, gamma, jnp.asarray(taps), delay)
+    return np.array(applied)
+
+
+def test_streaming_robust_law_equals_the_batch_law_inside_a_period():
+    rng = np.random.default_rng(1)
+    n, dt, cutoff, delay, gain = 120, 1e-3, 60.0, 4, 2.5
+    taps = ilc.q_kernel(n, dt, cutoff)
+    m = (len(taps) - 1) // 2
+    assert 0 < m < n // 2 and np.allclose(taps, taps[::-1]) and taps.sum() == pytest.approx(1.0)
+    e = rng.normal(size=3 * n)
+    ff = _stream(n, e, "robust", gain, 0.5, taps, delay).reshape(3, n)
+    e = e.reshape(3, n)
+    assert np.all(ff[0] == 0.0)  # no feed-forward in the first iteration
+    q = ilc.q_response(n, dt, cutoff)
+    ph = ilc.advance_phasor(n, delay)
+    inner = slice(m, n - m - delay)  # no sample of a neighbouring iteration involved
+    for j in (0, 1):
+        ref = np.asarray(ilc.robust_update(jnp.asarray(ff[j]), jnp.asarray(e[j]), gain, q, ph))
+        np.testing.assert_allclose(ff[j + 1][inner], ref[inner], atol=1e-7)
+    # everywhere, boundaries included: the repetitive-control form in global sample time,
+    # ff(t + n) = sum_m q_m s(t + m), s(t) = ff(t) + L e(t + delta), ff and e zero before
+    # the first sample (so s(t) = L e(t + delta) for -delta <= t < 0)
+    ffg, eg = ff.ravel(), e.ravel()
+    tau = np.arange(-m, 3 * n - delay)  # s_pad[j] = s(j - m)
+    ff_tau = np.where(tau >= 0, ffg[np.clip(tau, 0, None)], 0.0)
+    e_tau = np.where(tau + delay >= 0, eg[np.clip(tau + delay, 0, None)], 0.0)
+    s_pad = ff_tau + gain * e_tau
+    t = np.arange(0, 2 * n - m - delay)  # s(t + m) known for these t
+    want = np.array([np.dot(taps, s_pad[ti : ti + 2 * m + 1]) for ti in t])
+    np.testing.assert_allclose(ffg[t + n], want, rtol=1e-12, atol=1e-12)
+
+
+def test_paper_law_applies_gamma_times_last_iterations_command():
+    n = 7
+    u = np.arange(1.0, 3 * n + 1)
+    ff = _stream(n, u, "paper", 2.0, 0.5, np.ones(1), 0).reshape(3, n)
+    np.testing.assert_array_equal(ff[0], 0.0)
+    np.testing.assert_allclose(ff[1], 0.5 * u[:n])
+    np.testing.assert_allclose(ff[2], 0.5 * u[n : 2 * n])
 
 
 # --- learning on a repeatable plant ----------------------------------------------

@@ -39,6 +39,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..errors import ConfigError
 from ..params import DesignParams, param, params_dataclass, static
@@ -99,10 +100,11 @@ class BSParams:
     kl_nom: float
     eso_gain: jax.Array
     ilc_gain: float
-    q_resp: jax.Array
-    phasor: jax.Array
+    q_taps: jax.Array
+    ilc_delay: jax.Array
     learn: bool = static(False, doc="learning active (periodic reference)")
     ilc_n: int = static(2, doc="samples per iteration (learning memory length)")
+    ilc_m: int = static(0, doc="half-width of the Q-filter kernel [samples]")
 
 
 class BSState(NamedTuple):
@@ -155,8 +157,19 @@ def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
         n = 2
     g0 = design.f(0.0) * design.pump_displacement
     ilc_gain = gains.ilc_rate / dc_gain(gains.k1, gains.k2, gains.k3, g0)
-    adv = jnp.where(gains.ilc_advance > 0, gains.ilc_advance, 2.0 / jnp.minimum(jnp.minimum(gains.k1, gains.k2), gains.k3))
-    adv_samples = jnp.round(adv / dt)
+    adv = float(gains.ilc_advance) if float(gains.ilc_advance) > 0 else 2.0 / min(float(gains.k1), float(gains.k2), float(gains.k3))
+    delay = int(round(adv / float(dt)))
+    if learn and gains.ilc == "robust":
+        q_taps = ilc_mod.q_kernel(n, dt, gains.ilc_cutoff_hz)
+        m_half = (q_taps.shape[0] - 1) // 2
+        if delay + m_half >= n:
+            raise ConfigError(
+                f"gains.ilc_advance = {gains.ilc_advance!r} ({delay} samples) with a Q kernel of half-width "
+                f"{m_half} samples (ilc_cutoff_hz = {gains.ilc_cutoff_hz!r}): expected advance + half-width "
+                f"below the period, {n} samples"
+            )
+    else:
+        q_taps, m_half = np.ones(1), 0
     return BSParams(
         gains=gains,
         design=design,
@@ -165,10 +178,11 @@ def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
         kl_nom=kl_nom,
         eso_gain=eso_gain,
         ilc_gain=ilc_gain,
-        q_resp=ilc_mod.q_response(n, dt, gains.ilc_cutoff_hz),
-        phasor=ilc_mod.advance_phasor(n, adv_samples),
+        q_taps=jnp.asarray(q_taps),
+        ilc_delay=jnp.asarray(delay, dtype=jnp.int32),
         learn=learn,
         ilc_n=n,
+        ilc_m=m_half,
     )
 
 
@@ -182,7 +196,7 @@ def init(params: BSParams) -> BSState:
         eso=obs_mod.eso_init(),
         p=z,
         eta=jnp.asarray(1.0),
-        ilc=ilc_mod.ilc_init(params.ilc_n),
+        ilc=ilc_mod.ilc_init(params.ilc_n, params.ilc_m),
         started=jnp.asarray(False),
         diag={k: z for k in _DIAG_KEYS},
     )
@@ -250,7 +264,7 @@ def step(state: BSState, obs, ref, params: BSParams):
     u = jnp.clip(u_fb + u_ff, -params.u_max, params.u_max)
     mode = g.ilc if params.learn else "off"
     rec = (ref.r - obs.theta) if mode == "robust" else u
-    ilc_state = ilc_mod.ilc_step(state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_resp, params.phasor)
+    ilc_state = ilc_mod.ilc_step(state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_taps, params.ilc_delay)
 
     # --- observers and adaptation for the next sample
     if g.state_source == "observer":

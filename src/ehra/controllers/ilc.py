@@ -1,42 +1,70 @@
 """Iterative learning laws over the periods of a periodic reference.
 
 One *iteration* is one period of the reference: ``n = period / dt`` samples. The
-learning memory is controller state: two arrays of shape ``(n,)``, the feed-forward
-applied in the current iteration (``ff``) and what is recorded during it (``rec``).
-At sample ``k`` the index in the period is ``i = k mod n``; the controller adds
-``ff[i]`` to its command and stores ``rec[i]``; after the last sample of an iteration
-(``i = n - 1``) the feed-forward of the next iteration is computed from the whole
-stored iteration.
+feed-forward is controller state, a periodic memory ``ff`` of shape ``(n,)``: at sample
+``k`` the controller adds ``ff[k mod n]`` to its command. Both laws update the memory
+*while the iteration runs* (streaming), one sample per control sample, with no
+branch over arrays and no whole-period transform, so that the simulation loop
+stays one native kernel (``docs/performance.md``).
 
 Two laws (``mode``):
 
-``"robust"`` -- standard P-type ILC with a zero-phase Q-filter and a time advance::
+``"robust"`` -- P-type ILC with a zero-phase Q-filter and a time advance
+(the repetitive-control form, in global sample time ``t``)::
 
-    ff_{j+1}(t) = Q[ ff_j(t) + L e_j(t + delta) ]
+    ff(t + n) = sum_{m=-M..M} q_m s(t + m),     s(t) = ff(t) + L e(t + delta)
 
 where ``e = r - theta_meas`` [rad] is recorded, ``L`` [(rad/s)/rad] is the learning
-gain, ``delta`` the advance [samples] and ``Q`` a zero-phase low-pass. Both the advance
-and ``Q`` act on the stored iteration as a *periodic* signal, in the frequency domain
-(real FFT of length ``n``): the advance multiplies by ``exp(+j w delta)`` (an exact
-circular shift), ``Q`` by ``|H(f)|^2 = 1 / (1 + (f/f_c)^4)``, the magnitude-squared of
-a 2nd-order Butterworth, i.e. exactly what forward-backward (``filtfilt``) filtering with
-that Butterworth does to a periodic signal -- real and non-negative, so zero phase.
+gain, ``delta`` the advance [samples] and ``q`` a symmetric (zero-phase) FIR kernel of
+half-width ``M``: the impulse response of ``|H(f)|^2 = 1 / (1 + (f/f_c)^4)`` (the
+magnitude-squared of a 2nd-order Butterworth, i.e. what forward-backward
+(``filtfilt``) filtering with it does) on the ``n``-sample period grid, truncated where
+its taps fall below ``Q_TAP_TOL`` of the central one and scaled to unit DC gain
+(:func:`q_kernel`). At sample ``k`` the newest error ``e(k)`` completes
+``s(k - delta)``, kept in a ring of the last ``2M + 1`` values (``rec``), and the
+ring then holds every input of ``ff(t + n)`` for ``t = k - delta - M``, which is
+written into the memory slot ``t mod n`` (whose value ``ff(t)`` has been applied and
+used already). The new value is needed ``n - delta - M`` samples later, so
+``n > delta + M`` is required. Before the first sample ``e`` and ``ff`` are zero, and
+the first iteration has no feed-forward.
+
+Inside a period this is exactly the batch law ``ff_{j+1} = Q[ff_j + L e_j(. + delta)]``
+of :func:`robust_update` (a circular FFT filter, kept as the reference); within
+``M + delta`` samples of a period boundary the filter reads the neighbouring
+iteration's samples instead of wrapping around the same iteration (identical once the
+iterations repeat).
 
 ``"paper"`` -- the paper's eq. 43, ``u_j(t) = Gamma u_{j-1}(t) + u*_j(t)``: the total
-command of the previous iteration (``rec`` = the applied, saturated command) scaled by
-``Gamma`` is the feed-forward of the next one; ``u*`` is the backstepping feedback.
+command of the previous iteration (the applied, saturated command) scaled by ``Gamma``
+is the feed-forward of the next one; ``u*`` is the backstepping feedback. The slot
+``k mod n`` is overwritten with ``Gamma u(k)`` right after it has been applied.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["IlcState", "ilc_init", "q_response", "advance_phasor", "robust_update", "paper_update", "ilc_step"]
+__all__ = [
+    "IlcState",
+    "ilc_init",
+    "q_response",
+    "q_kernel",
+    "advance_phasor",
+    "robust_update",
+    "paper_update",
+    "ilc_current",
+    "ilc_step",
+]
 
 MODES = ("robust", "paper", "off")
+
+#: Truncation of the Q kernel: every discarded tap is below this fraction of the central one.
+Q_TAP_TOL = 1e-8
 
 
 class IlcState(NamedTuple):
@@ -45,9 +73,12 @@ class IlcState(NamedTuple):
     Attributes
     ----------
     ff : array, shape (n,)
-        Feed-forward of the current iteration [rad/s].
-    rec : array, shape (n,)
-        Signal recorded during the current iteration (error [rad] or command [rad/s]).
+        Periodic feed-forward memory [rad/s]: slot ``i`` holds the value for the next
+        sample ``k`` with ``k mod n = i``.
+    rec : array, shape (2 (2 M + 1),)
+        Ring of the last ``w = 2 M + 1`` filter inputs ``s = ff + L e(. + delta)``
+        [rad/s] (robust form; unused otherwise), ``s(t)`` in slots ``t mod w`` and
+        ``t mod w + w`` (stored twice so that a window is one contiguous slice).
     k : int
         Sample counter since the start of the run.
     """
@@ -57,9 +88,9 @@ class IlcState(NamedTuple):
     k: jax.Array
 
 
-def ilc_init(n: int) -> IlcState:
-    """Empty memory of ``n`` samples per iteration."""
-    return IlcState(jnp.zeros(n), jnp.zeros(n), jnp.asarray(0, dtype=jnp.int32))
+def ilc_init(n: int, halfwidth: int = 0) -> IlcState:
+    """Empty memory of ``n`` samples per iteration and a Q kernel of half-width ``halfwidth``."""
+    return IlcState(jnp.zeros(n), jnp.zeros(2 * (2 * int(halfwidth) + 1)), jnp.asarray(0, dtype=jnp.int32))
 
 
 def q_response(n: int, dt, cutoff_hz):
@@ -74,6 +105,29 @@ def q_response(n: int, dt, cutoff_hz):
     return 1.0 / (1.0 + (freqs / cutoff_hz) ** 4)
 
 
+def q_kernel(n: int, dt: float, cutoff_hz: float, tol: float = Q_TAP_TOL) -> np.ndarray:
+    """Symmetric FIR taps of the Q-filter (host-side, concrete arguments).
+
+    The periodic impulse response of :func:`q_response` on the ``n``-sample grid,
+    truncated to the smallest half-width ``M`` (at most ``(n - 1) // 2``) beyond which
+    every tap is below ``tol`` times the central one, then scaled so the taps sum to 1
+    (the DC gain of ``Q``).
+
+    Returns
+    -------
+    ndarray, shape (2 M + 1,)
+        ``q_{-M} .. q_M`` (even: ``q_{-m} = q_m``).
+    """
+    freqs = np.arange(n // 2 + 1) / (n * float(dt))
+    q = np.fft.irfft(1.0 / (1.0 + (freqs / float(cutoff_hz)) ** 4), n=n)
+    half = (n - 1) // 2
+    mag = np.maximum(np.abs(q[: half + 1]), np.abs(q[(-np.arange(half + 1)) % n]))  # max |q_m|, |q_-m|
+    over = np.nonzero(mag > tol * mag[0])[0]
+    m_half = int(over[-1])
+    taps = q[np.arange(-m_half, m_half + 1) % n]
+    return taps / taps.sum()
+
+
 def advance_phasor(n: int, advance_samples):
     """``exp(+j 2 pi m delta / n)``: a circular advance by ``delta`` samples (shape (n//2+1,))."""
     m = jnp.arange(n // 2 + 1)
@@ -81,7 +135,8 @@ def advance_phasor(n: int, advance_samples):
 
 
 def robust_update(ff, err, gain, q_resp, phasor):
-    """``Q[ff + L e(t + delta)]`` over one stored period.
+    """Batch (whole-period, circular) form ``Q[ff + L e(t + delta)]``: the reference the
+    streaming law of :func:`ilc_step` equals away from period boundaries.
 
     Parameters
     ----------
@@ -107,7 +162,7 @@ def robust_update(ff, err, gain, q_resp, phasor):
 
 
 def paper_update(u_rec, gamma):
-    """Paper eq. 43: next feed-forward ``Gamma u_{j-1}`` (shape (n,)) [rad/s]."""
+    """Paper eq. 43: next feed-forward ``Gamma u_{j-1}`` [rad/s] (any shape)."""
     return gamma * u_rec
 
 
@@ -119,9 +174,10 @@ def ilc_current(state: IlcState, enabled: bool):
     return state.ff[state.k % n]
 
 
-def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_resp, phasor) -> IlcState:
-    """Record ``value`` at the current sample and, after the last sample of an
-    iteration, compute the next iteration's feed-forward.
+def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay) -> IlcState:
+    """Record ``value`` at the current sample and update the memory (streaming).
+
+    Call after :func:`ilc_current` of the same sample.
 
     Parameters
     ----------
@@ -131,25 +187,38 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_resp, phasor) -> 
     mode : {"robust", "paper", "off"}
     gain, gamma : float
         Robust learning gain ``L`` and the paper's ``Gamma``.
-    q_resp, phasor : arrays
-        Q-filter response and advance phasor (robust form).
+    q_taps : array, shape (2 M + 1,)
+        :func:`q_kernel` (robust form; ``M`` must match ``state.rec``).
+    delay : int
+        Advance ``delta`` [samples] (robust form), ``delta + M < n``.
 
     Returns
     -------
     IlcState
     """
+    k = state.k
     if mode == "off":
-        return state._replace(k=state.k + 1)
+        return state._replace(k=k + 1)
     n = state.ff.shape[0]
-    i = state.k % n
-    rec = state.rec.at[i].set(value)
-
-    def boundary(_):
-        if mode == "robust":
-            new = robust_update(state.ff, rec, gain, q_resp, phasor)
-        else:
-            new = paper_update(rec, gamma)
-        return new
-
-    ff = jax.lax.cond(i == n - 1, boundary, lambda _: state.ff, None)
-    return IlcState(ff, rec, state.k + 1)
+    if mode == "paper":
+        ff = state.ff.at[k % n].set(paper_update(value, gamma))
+        return IlcState(ff, state.rec, k + 1)
+    w = state.rec.shape[0] // 2
+    m_half = (w - 1) // 2
+    if q_taps.shape[-1] != w:
+        raise ValueError(f"q_taps has {q_taps.shape[-1]} taps: expected {w} (the ring of the state)")
+    delay = jnp.asarray(delay, dtype=k.dtype)
+    # s(k - delta) = ff(k - delta) + L e(k); ff(k - delta) is still in its slot
+    tau = k - delay
+    s_new = state.ff[tau % n] + gain * value
+    # the ring is stored twice (slots j and j + w) so that any w consecutive samples
+    # are one contiguous slice
+    rec = jax.lax.dynamic_update_slice(state.rec, jnp.stack([s_new]), (tau % w,))
+    rec = jax.lax.dynamic_update_slice(rec, jnp.stack([s_new]), (tau % w + w,))
+    # ff(t + n) = sum_m q_m s(t + m) for t = k - delta - M (the ring holds s(t - M .. t + M))
+    t = tau - m_half
+    window = jax.lax.dynamic_slice(rec, ((t - m_half) % w,), (w,))
+    new = jnp.dot(q_taps, window)
+    slot = t % n
+    ff = state.ff.at[slot].set(jnp.where(t >= 0, new, state.ff[slot]))
+    return IlcState(ff, rec, k + 1)

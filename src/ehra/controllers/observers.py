@@ -256,9 +256,10 @@ def eso_step(state: EsoState, theta_m, x3_m, design, kl, gain, h_p, dt, use_pres
     pred = rk4_predict(state.xh, state.u_prev, design, kl, dt)
     innov = theta_m - pred[0]
     if use_pressure:
-        corr = pred.at[jnp.array([0, 1, 3])].add(gain * innov)
+        # written out element by element (no scatter: it keeps XLA:CPU from compiling
+        # the simulation loop into one kernel, docs/performance.md)
         hd = 1.0 - jnp.exp(-h_p * dt)
-        corr = corr.at[2].add(hd * (x3_m - pred[2]))
+        corr = pred + jnp.stack([gain[0] * innov, gain[1] * innov, hd * (x3_m - pred[2]), gain[2] * innov])
     else:
         corr = pred + gain * innov
     # first sample: at rest at the measured angle; with pressures the disturbance that
