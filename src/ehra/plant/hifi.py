@@ -63,7 +63,8 @@ def check_valve_flow(p, rig):
     v = rig.valves
     dp = v.charge_pressure - p
     opening = _smoothstep((dp - v.check_crack) / (v.check_full_open - v.check_crack))
-    orifice = jnp.sqrt(2.0 / rig.fluid.density) * dp / (dp * dp + v.laminar_pressure**2) ** 0.25
+    # (dp^2 + p_lam^2)^(1/4) as two square roots: the same value, far cheaper than pow
+    orifice = jnp.sqrt(2.0 / rig.fluid.density) * dp / jnp.sqrt(jnp.sqrt(dp * dp + v.laminar_pressure**2))
     return v.discharge_coefficient * v.check_area * opening * orifice
 
 
