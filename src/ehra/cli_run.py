@@ -62,12 +62,10 @@ def build_table(args) -> dict:
 
 def main(args) -> int:
     from . import __version__
-    from ._cache_hook import enable_cache
     from .config import dump_toml, resolve
     from .params import to_dict
     from .sim import simulate
 
-    enable_cache()
     rc = resolve(build_table(args))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
