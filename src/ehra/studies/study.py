@@ -327,6 +327,13 @@ def _number(value, path: str, lo=None, lo_open=True, integer=False) -> float:
     return v
 
 
+
+def _numbers(table: dict, where: str) -> None:
+    """Check that every value of ``table`` is a number or a list of numbers."""
+    for k, v in table.items():
+        for j, x in enumerate(v) if isinstance(v, list) else [(None, v)]:
+            _number(x, f"{where}.{k}" if j is None else f"{where}.{k}[{j}]")
+
 def _string(value, path: str) -> str:
     if not isinstance(value, str) or not value:
         raise ConfigError(f"{path} = {value!r}: expected a non-empty string")
@@ -348,12 +355,7 @@ def _case(entry, i: int) -> CaseSpec:
     fields = {f.name for f in dataclasses.fields(cls) if not f.metadata.get("static")}
     params = {k: v for k, v in entry.items() if k not in ("name", "kind")}
     _unknown(params, fields, f"cases.{name}")
-    for k, v in params.items():
-        if isinstance(v, list):
-            for j, x in enumerate(v):
-                _number(x, f"cases.{name}.{k}[{j}]")
-        else:
-            _number(v, f"cases.{name}.{k}")
+    _numbers(params, f"cases.{name}")
     spec = CaseSpec(name=name, kind=kind, params=copy.deepcopy(params))
     try:
         spec.reference()  # range checks of the reference class
@@ -421,12 +423,7 @@ def parse_study(data: dict[str, Any], source: str = "") -> Study:
     if not isinstance(dist, dict):
         raise ConfigError(f"disturbance = {dist!r}: expected a table")
     _unknown(dist, {f.name for f in dataclasses.fields(Disturbance)}, "disturbance")
-    for k, v in dist.items():
-        if isinstance(v, list):
-            for j, x in enumerate(v):
-                _number(x, f"disturbance.{k}[{j}]")
-        else:
-            _number(v, f"disturbance.{k}")
+    _numbers(dist, "disturbance")
     claims_raw = data.get("claims", {}) or {}
     if not isinstance(claims_raw, dict):
         raise ConfigError(f"claims = {claims_raw!r}: expected a table")
