@@ -142,6 +142,20 @@ def test_cosim_substeps_disturbance_and_output_scale(design_fmu):
     np.testing.assert_allclose(res.signals["p1"], 1e-5 * ref.signals["p1"] + 3.0, rtol=1e-9)
 
 
+def test_timing_compiles_once_outside_the_timed_loop(design_fmu, monkeypatch):
+    """The step of a configuration never seen before is compiled exactly once, before the
+    timed loop (a weakly typed carry used to compile a second time inside it)."""
+    from ehra.interop import fmu_plant
+
+    monkeypatch.setattr(fmu_plant, "_STEP_CACHE", {})
+    res = simulate_fmu(design_fmu, MAP, "pid", "sinusoidal", rig=RIG, duration=0.05)
+    (step,) = fmu_plant._STEP_CACHE.values()
+    assert step._cache_size() == 1
+    timing = res.meta["timing"]
+    assert timing["compile_s"] > 0
+    assert timing["loop_us_per_step"] >= timing["fmu_us_per_step"] > 0
+
+
 def test_model_exchange_with_cvode(design_fmu):
     fmap = _with(MAP, fmu={"interface": "model-exchange", "tolerance": 1e-9})
     res = simulate_fmu(design_fmu, fmap, "pid", "sinusoidal", rig=RIG, duration=0.5)

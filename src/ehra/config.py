@@ -237,42 +237,27 @@ def resolve(table: dict) -> RunConfig:
     )
 
 
-# ---------------------------------------------------------------------------
-# A small TOML writer (the standard library only reads TOML)
-# ---------------------------------------------------------------------------
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v) or math.isinf(v):
-            raise ConfigError(f"cannot write non-finite number {v!r} to TOML")
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+def _plain(v, path: str):
+    """``v`` with ``None`` entries dropped and tuples as lists (what tomli-w writes)."""
+    if isinstance(v, dict):
+        return {k: _plain(x, f"{path}.{k}" if path else k) for k, x in v.items() if x is not None}
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ConfigError(f"cannot write {v!r} ({type(v).__name__}) to TOML")
+        return [_plain(x, f"{path}[{i}]") for i, x in enumerate(v)]
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"{path} = {v!r}: cannot write a non-finite number to TOML")
+    if isinstance(v, (bool, int, float, str)):
+        return v
+    raise ConfigError(f"{path} = {v!r} ({type(v).__name__}): cannot be written to TOML")
 
 
 def dump_toml(table: dict, header: str = "") -> str:
-    """Serialise a nested dict of scalars, arrays and tables as TOML text."""
-    lines: list[str] = [f"# {line}" for line in header.splitlines()] if header else []
+    """Serialise a nested dict of scalars, arrays and tables as TOML text (``tomli-w``).
 
-    def emit(node: dict, prefix: str):
-        scalars = {k: v for k, v in node.items() if not isinstance(v, dict)}
-        tables = {k: v for k, v in node.items() if isinstance(v, dict)}
-        if prefix and (scalars or not tables):
-            lines.append(f"\n[{prefix}]")
-        for k, v in scalars.items():
-            if v is None:
-                continue
-            lines.append(f"{k} = {_toml_value(v)}")
-        for k, v in tables.items():
-            emit(v, f"{prefix}.{k}" if prefix else k)
+    ``None`` entries are left out; ``header`` becomes ``#`` comment lines at the top.
+    Strings with newlines or quotes and keys that need quoting are written as valid TOML
+    (``tomllib.loads(dump_toml(t))`` returns ``t``).
+    """
+    import tomli_w
 
-    emit(table, "")
-    return "\n".join(lines).lstrip("\n") + "\n"
+    lines = "".join(f"# {line}\n" for line in header.splitlines()) if header else ""
+    return lines + tomli_w.dumps(_plain(table, ""))

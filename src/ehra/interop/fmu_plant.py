@@ -224,7 +224,13 @@ def _closed_step(spec, stochastic: bool, constants):
     fn = _STEP_CACHE.get(key)
     if fn is None:
         raw = _step_function(spec, stochastic)
-        fn = jax.jit(lambda c, k, y: raw(c, k, y, *constants))
+
+        def closed(c, k, y):
+            c, out = raw(c, k, y, *constants)
+            # a strongly typed carry out, so feeding it back never retraces
+            return jax.tree.map(lambda a: jax.lax.convert_element_type(a, jnp.result_type(a)), c), out
+
+        fn = jax.jit(closed)
         if len(_STEP_CACHE) >= _STEP_CACHE_SIZE:
             _STEP_CACHE.pop(next(iter(_STEP_CACHE)))
         _STEP_CACHE[key] = fn
@@ -561,8 +567,13 @@ def simulate_fmu(
         nan = float("nan")
         plant.initialize(inputs0)
         col = {r: i for i, r in enumerate(plant.out_roles)}
+        # The carry is made strongly typed (its dtypes fixed) and the warm-up call gets
+        # exactly the argument types of the loop, so the one compilation of ``step``
+        # happens here, outside the timed loop (a weakly typed carry would compile a
+        # second time at k = 0; tested with the jit cache size).
+        carry = _strong(carry)
         t_compile0 = time.perf_counter()
-        jax.block_until_ready(step(carry, 0, np.full(7, np.nan)))  # compile before timing (pure: result unused)
+        jax.block_until_ready(step(carry, 0, np.full(7, np.nan)))  # pure: result unused
         compile_s = time.perf_counter() - t_compile0
         plant.fmu_seconds = 0.0
         t_loop0 = time.perf_counter()
@@ -581,7 +592,7 @@ def simulate_fmu(
                     )
             y4 = [nan if j is None else y[j] for j in idx4]
             if k == 0:
-                carry = (carry[0], sensor_init(jnp.asarray(y4[0]), rig), carry[2])
+                carry = _strong((carry[0], sensor_init(jnp.asarray(y4[0]), rig), carry[2]))
             carry, out = step(carry, k, np.array([*y4, *normals[k]]))
             out = np.asarray(out)
             u = float(out[0])
@@ -650,6 +661,11 @@ def simulate_fmu(
         "compile_s": compile_s,
     }
     return Result(signals=signals, metrics=metrics, meta=meta, first_bad_step=-1, final_state=None)
+
+
+def _strong(tree):
+    """``tree`` with every leaf a strongly typed JAX array of its own dtype."""
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.result_type(a)), tree)
 
 
 def _input_vector(roles, u, tl, lf) -> np.ndarray:
