@@ -191,7 +191,7 @@ pump = { name = "pump_speed" }
 
 [outputs]
 theta = { name = "theta", scale = 0 }
-p1 = { name = "p1", unit = "bar" }
+p1 = { name = "p1", units = "bar" }
 
 [start]
 theta0 = "zero"
@@ -206,7 +206,7 @@ theta0 = "zero"
         "unknown key inputs.'pump'",
         "inputs.pump_speed is missing",
         "outputs.theta.scale = 0",
-        "unknown key outputs.p1.'unit'",
+        "unknown key outputs.p1.'units'",
         "start.theta0 = 'zero'",
     ):
         assert needle in msg, (needle, msg)
@@ -238,7 +238,10 @@ def test_map_that_does_not_fit_the_fmu(design_fmu):
     assert "outputs.omega: FMU variable 'load_torque' has causality 'input': expected 'output'" in msg
     assert "start.p1: FMU variable 'p1' (causality 'output'" in msg
     assert "start.no_such: FMU variable 'no_such' not found" in msg
-    assert len(exc.value.problems) == 5
+    # the declared units say the same: an angle [rad] is no torque, a torque [N.m] no speed
+    assert "inputs.load_torque: FMU variable 'theta' is in 'rad', which does not convert to ehra's 'N m'" in msg
+    assert "outputs.omega: FMU variable 'load_torque' is in 'N.m', which does not convert to ehra's 'rad/s'" in msg
+    assert len(exc.value.problems) == 7
 
 
 def test_corrupt_fmus(design_fmu, tmp_path):
@@ -271,6 +274,70 @@ def test_corrupt_fmus(design_fmu, tmp_path):
     with pytest.raises(FmuError) as exc:
         inspect_fmu(bad, MAP)
     assert "modelDescription.xml" in str(exc.value) and "outlet" in str(exc.value)
+
+
+def _edit_xml(src_fmu, dst, *replacements):
+    """A copy of ``src_fmu`` with byte replacements in its modelDescription.xml."""
+    with zipfile.ZipFile(src_fmu) as src, zipfile.ZipFile(dst, "w") as out:
+        for item in src.infolist():
+            body = src.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                for a, b in replacements:
+                    assert a in body, a
+                    body = body.replace(a, b)
+            out.writestr(item, body)
+    return dst
+
+
+def test_fmu_validation_strict_by_default_or_warn(design_fmu, tmp_path):
+    # p2 left out of <ModelStructure><Outputs>: FMPy's validation objects, the FMU still runs
+    fmu = _edit_xml(design_fmu, tmp_path / "finding.fmu", (b'<Unknown index="7" dependencies=""/>', b""))
+    with pytest.raises(FmuError, match="--fmu-validation warn") as exc:
+        inspect_fmu(fmu, MAP)
+    assert any("modelDescription.xml" in p for p in exc.value.problems)
+    with pytest.warns(UserWarning, match="FMPy's validation found"):
+        info = inspect_fmu(fmu, MAP, validation="warn")
+    assert info.interface == "co-simulation"
+    with pytest.raises(ehra.ConfigError, match="validation = 'lenient'"):
+        inspect_fmu(fmu, MAP, validation="lenient")
+
+
+_DEG = (b'<Unit name="s">', b'<Unit name="deg"><BaseUnit rad="1" factor="0.017453292519943295"/></Unit>\n    <Unit name="s">')
+
+
+def test_declared_units_are_converted_or_rejected(design_fmu, tmp_path):
+    from ehra.interop.fmu_map import KNOWN_UNITS
+
+    # theta declared in deg (with a unit definition), omega in rpm (no definition: built-in table)
+    fmu = _edit_xml(design_fmu, tmp_path / "deg.fmu", _DEG,
+                    (b'description="actuator angle"><Real unit="rad"/>', b'description="actuator angle"><Real unit="deg"/>'),
+                    (b'description="actuator speed"><Real unit="rad/s"/>', b'description="actuator speed"><Real unit="rpm"/>'))
+    with pytest.warns(UserWarning, match='The unit "rpm" of variable "omega"'):  # FMPy: rpm is not defined
+        info = inspect_fmu(fmu, MAP, validation="warn")
+    assert info.fmu_map.outputs["theta"].scale == 0.017453292519943295
+    assert info.fmu_map.outputs["omega"].scale == KNOWN_UNITS["rpm"][1] == pytest.approx(2 * np.pi / 60, rel=1e-15)
+    assert info.fmu_map.outputs["p1"].scale == 1.0  # declared Pa: ehra's unit
+    # a conversion stated in the map wins
+    fmap = _with(MAP, outputs={"theta": {"name": "theta", "scale": 2.0}, "omega": {"name": "omega", "scale": 3.0}})
+    with pytest.warns(UserWarning, match="rpm"):
+        assert inspect_fmu(fmu, fmap, validation="warn").fmu_map.outputs["theta"].scale == 2.0
+    # a unit that is not an angle is an error unless the map states the conversion
+    h = _edit_xml(design_fmu, tmp_path / "h.fmu", (b'<Unit name="s">', b'<Unit name="m"><BaseUnit m="1"/></Unit><Unit name="s">'),
+                  (b'description="actuator angle"><Real unit="rad"/>', b'description="actuator angle"><Real unit="m"/>'))
+    with pytest.raises(FmuError) as exc:
+        inspect_fmu(h, MAP)
+    assert "outputs.theta: FMU variable 'theta' is in 'm', which does not convert to ehra's 'rad'" in str(exc.value)
+    assert inspect_fmu(h, _with(MAP, outputs={"theta": {"name": "theta", "scale": 1.0}})).fmu_map.outputs["theta"].unit is None
+    # the map's own statement of the unit is checked against the FMU's
+    with pytest.raises(FmuError, match="the map says FMU variable 'p1' is in 'bar', the FMU declares 'Pa'"):
+        inspect_fmu(design_fmu, _with(MAP, outputs={"p1": {"name": "p1", "unit": "bar", "scale": 1e5}}))
+
+
+def test_map_error_lists_the_fmus_variables_without_close_match(design_fmu):
+    fmap = _with(MAP, outputs={"theta": {"name": "h"}})
+    with pytest.raises(FmuError) as exc:
+        inspect_fmu(design_fmu, fmap)
+    assert "outputs.theta: FMU variable 'h' not found (the FMU's output variables: theta, omega, p1, p2)" in str(exc.value)
 
 
 def test_fmu_for_another_platform(fmu_dir):

@@ -28,6 +28,8 @@ def configure_parser(p):
     p.add_argument("--reference-csv", help="user reference: CSV of time [s], angle [rad]")
     p.add_argument("--plant-fmu", help="run against an FMU plant instead (needs --map)")
     p.add_argument("--map", help="TOML map of the FMU variables (with --plant-fmu)")
+    p.add_argument("--fmu-validation", choices=["strict", "warn"], default="strict",
+                   help="strict: a finding of FMPy's validation rejects the FMU (default); warn: warn and run")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
 
@@ -78,6 +80,7 @@ def main(args) -> int:
         res = simulate_fmu(
             args.plant_fmu, args.map, rc.controller, rc.reference, rc.disturbance,
             rig=rc.rig, gains=rc.gains, duration=rc.duration, seed=rc.seed,
+            fmu_validation=args.fmu_validation,
         )
     else:
         res = simulate(

@@ -24,10 +24,23 @@ correspond to ehra's plant signals. Example (the test-fixture FMU)::
     theta0 = 0.0
 
 Units: for every mapped variable ``ehra_value = scale * fmu_value + offset`` in ehra's SI
-units (rad, rad/s, N m, Pa gauge, -); ``scale`` defaults to 1, ``offset`` to 0. An FMU
-speed in rpm has ``scale = 0.10471975511965977`` (2 pi / 60), an absolute pressure in bar
-``scale = 1e5, offset = -101325``. Inputs are converted the other way,
-``fmu_value = (ehra_value - offset) / scale``.
+units (rad, rad/s, N m, Pa gauge, -). Inputs are converted the other way,
+``fmu_value = (ehra_value - offset) / scale``. The units the FMU *declares* in its
+``modelDescription.xml`` (a variable's ``unit`` or that of its ``declaredType``) are
+read and checked by :func:`check_map`:
+
+* a map entry **without** ``scale``/``offset`` takes the conversion from the declared
+  unit: ehra's own unit (``rad``, ``rad/s``, ``N.m``, ``Pa``, ``1`` and usual spellings)
+  converts with scale 1; another unit converts with the factor and offset of its
+  ``<UnitDefinitions>`` entry when its base-unit exponents are those of ehra's unit
+  (``rpm`` with ``rad=1, s=-1, factor=0.10471975511965977``), or with the factor of a
+  short built-in table (:data:`KNOWN_UNITS`: ``deg``, ``rpm``, ``bar``, ``kPa``, ...); any
+  other declared unit (``m`` for the angle) is an **error**;
+* a map entry **with** ``scale``/``offset`` states the conversion itself and is used as
+  given (an absolute pressure in bar: ``scale = 1e5, offset = -101325``, which no unit
+  definition can say); an optional ``unit = "bar"`` in the entry is then checked against
+  the declared unit;
+* an FMU that declares no unit is taken at its word in the map (scale 1 unless stated).
 
 Start values are written to the FMU before initialisation, in FMU units. Inputs must be
 FMU variables of causality ``input``, outputs of causality ``output``, start values
@@ -46,7 +59,10 @@ from typing import Any
 
 from ..errors import ConfigError
 
-__all__ = ["VariableMap", "FmuMap", "FmuMapError", "load_map", "parse_map", "check_map", "INPUT_ROLES", "OUTPUT_ROLES"]
+__all__ = [
+    "VariableMap", "FmuMap", "FmuMapError", "load_map", "parse_map", "check_map", "resolve_units",
+    "declared_unit", "unit_conversion", "INPUT_ROLES", "OUTPUT_ROLES", "KNOWN_UNITS",
+]
 
 #: input roles -> (required, unit)
 INPUT_ROLES = {"pump_speed": (True, "rad/s"), "load_torque": (False, "N m"), "leakage_factor": (False, "-")}
@@ -61,7 +77,39 @@ OUTPUT_ROLES = {
 INTERFACES = ("auto", "co-simulation", "model-exchange")
 _SECTIONS = ("fmu", "inputs", "outputs", "start")
 _FMU_KEYS = ("interface", "steps_per_control_period", "tolerance")
-_VAR_KEYS = ("name", "scale", "offset")
+_VAR_KEYS = ("name", "scale", "offset", "unit")
+
+#: Base-unit exponents (kg, m, s, A, K, mol, cd, rad) of ehra's unit of each role.
+_DIMENSION = {
+    "rad": (0, 0, 0, 0, 0, 0, 0, 1),
+    "rad/s": (0, 0, -1, 0, 0, 0, 0, 1),
+    "N m": (1, 2, -2, 0, 0, 0, 0, 0),
+    "Pa": (1, -1, -2, 0, 0, 0, 0, 0),
+    "-": (0, 0, 0, 0, 0, 0, 0, 0),
+}
+#: Spellings of ehra's own units in FMUs (converted with scale 1).
+SI_SPELLINGS = {
+    "rad": ("rad",),
+    "rad/s": ("rad/s", "rad.s-1", "1/s", "s-1"),
+    "N m": ("N.m", "N m", "Nm", "N*m", "N·m", "J/rad"),
+    "Pa": ("Pa", "N/m2", "N.m-2"),
+    "-": ("1", "-", ""),
+}
+#: Common non-SI units an FMU may declare without a unit definition:
+#: name -> (ehra unit, factor, offset) with ``ehra_value = factor * fmu_value + offset``.
+KNOWN_UNITS = {
+    "deg": ("rad", 0.017453292519943295, 0.0),
+    "deg/s": ("rad/s", 0.017453292519943295, 0.0),
+    "rpm": ("rad/s", 0.10471975511965977, 0.0),
+    "1/min": ("rad/s", 0.10471975511965977, 0.0),
+    "rev/min": ("rad/s", 0.10471975511965977, 0.0),
+    "kN.m": ("N m", 1e3, 0.0),
+    "bar": ("Pa", 1e5, 0.0),
+    "mbar": ("Pa", 1e2, 0.0),
+    "kPa": ("Pa", 1e3, 0.0),
+    "MPa": ("Pa", 1e6, 0.0),
+    "psi": ("Pa", 6894.757293168361, 0.0),
+}
 
 
 class FmuMapError(ConfigError):
@@ -81,6 +129,8 @@ class VariableMap:
     name: str
     scale: float = 1.0
     offset: float = 0.0
+    unit: str | None = None  # the FMU's unit as the map states it (checked against the FMU)
+    stated: bool = False  # the map gives scale/offset itself (else taken from the FMU's unit)
 
     def to_ehra(self, fmu_value: float) -> float:
         return self.scale * fmu_value + self.offset
@@ -130,7 +180,12 @@ def _parse_var(section: str, role: str, value, problems: list[str]) -> VariableM
     if not _number(offset):
         problems.append(f"{path}.offset = {offset!r}: expected a finite number")
         ok = False
-    return VariableMap(name, float(scale), float(offset)) if ok else None
+    unit = value.get("unit")
+    if unit is not None and not isinstance(unit, str):
+        problems.append(f"{path}.unit = {unit!r}: expected the FMU's unit as a string")
+        ok = False
+    stated = "scale" in value or "offset" in value
+    return VariableMap(name, float(scale), float(offset), unit, stated) if ok else None
 
 
 def parse_map(data: dict[str, Any], source: str = "<map>") -> FmuMap:
@@ -231,13 +286,119 @@ def load_map(path) -> FmuMap:
     return parse_map(data, str(path))
 
 
-def _lookup(variables: dict, name: str, where: str, problems: list[str]):
+def _names_with(variables: dict, causalities) -> str:
+    names = [n for n, v in variables.items() if v.causality in causalities]
+    shown = ", ".join(names[:20]) + (f", ... ({len(names)} in all)" if len(names) > 20 else "")
+    return shown or "none"
+
+
+def _lookup(variables: dict, name: str, where: str, problems: list[str], causalities=()):
     var = variables.get(name)
     if var is None:
         close = difflib.get_close_matches(name, list(variables), n=3)
-        hint = f" (close matches: {', '.join(close)})" if close else ""
+        if close:
+            hint = f" (close matches: {', '.join(close)})"
+        else:
+            kinds = "/".join(causalities)
+            hint = f" (the FMU's {kinds} variables: {_names_with(variables, causalities)})"
         problems.append(f"{where}: FMU variable {name!r} not found{hint}")
     return var
+
+
+def declared_unit(var) -> str | None:
+    """The unit an FMU declares for a variable (its own or its ``declaredType``'s)."""
+    unit = getattr(var, "unit", None)
+    if unit is None and getattr(var, "declaredType", None) is not None:
+        unit = var.declaredType.unit
+    return unit
+
+
+def unit_conversion(fmu_unit: str, ehra_unit: str, unit_definitions=()) -> tuple[float, float] | None:
+    """``(factor, offset)`` with ``ehra_value = factor * fmu_value + offset``, or ``None``.
+
+    Parameters
+    ----------
+    fmu_unit : str
+        The unit the FMU declares.
+    ehra_unit : str
+        ehra's SI unit of the role (``rad``, ``rad/s``, ``N m``, ``Pa``, ``-``).
+    unit_definitions : list of fmpy Unit
+        The FMU's ``<UnitDefinitions>``: a definition whose base-unit exponents equal
+        ehra's unit gives its ``factor`` and ``offset``.
+    """
+    if fmu_unit in SI_SPELLINGS[ehra_unit]:
+        return 1.0, 0.0
+    for u in unit_definitions or ():
+        if u.name == fmu_unit and u.baseUnit is not None:
+            b = u.baseUnit
+            if (b.kg, b.m, b.s, b.A, b.K, b.mol, b.cd, b.rad) == _DIMENSION[ehra_unit]:
+                return float(b.factor), float(b.offset)
+            return None
+    known = KNOWN_UNITS.get(fmu_unit)
+    if known is not None and known[0] == ehra_unit:
+        return known[1], known[2]
+    return None
+
+
+def _check_unit(where: str, role_unit: str, vm: VariableMap, var, unit_defs, problems: list[str]) -> VariableMap:
+    """``vm`` with the conversion the FMU's declared unit implies (see module docstring)."""
+    fmu_unit = declared_unit(var)
+    if vm.unit is not None and fmu_unit is not None and vm.unit != fmu_unit:
+        problems.append(
+            f"{where}: the map says FMU variable {vm.name!r} is in {vm.unit!r}, the FMU declares {fmu_unit!r}"
+        )
+        return vm
+    unit = fmu_unit if fmu_unit is not None else vm.unit
+    if vm.stated or unit is None:
+        return vm  # the map states the conversion, or nobody states a unit
+    conv = unit_conversion(unit, role_unit, unit_defs)
+    if conv is None:
+        problems.append(
+            f"{where}: FMU variable {vm.name!r} is in {unit!r}, which does not convert to ehra's {role_unit!r}: "
+            f"map the right variable, or state the conversion (scale, offset: ehra = scale * fmu + offset)"
+        )
+        return vm
+    return VariableMap(vm.name, conv[0], conv[1], unit, False)
+
+
+def resolve_units(fmu_map: FmuMap, model_description) -> tuple[FmuMap, list[str]]:
+    """``fmu_map`` with the conversions implied by the FMU's declared units, and every
+    problem of :func:`check_map` (missing variables, causality, type, units)."""
+    import dataclasses
+
+    problems: list[str] = []
+    variables = {v.name: v for v in model_description.modelVariables}
+    unit_defs = getattr(model_description, "unitDefinitions", None) or []
+    resolved: dict[str, dict[str, VariableMap]] = {}
+    for section, expected, roles in (("inputs", "input", INPUT_ROLES), ("outputs", "output", OUTPUT_ROLES)):
+        resolved[section] = {}
+        for role, vm in getattr(fmu_map, section).items():
+            where = f"{section}.{role}"
+            var = _lookup(variables, vm.name, where, problems, (expected,))
+            resolved[section][role] = vm
+            if var is None:
+                continue
+            if var.type != "Real":
+                problems.append(f"{where}: FMU variable {vm.name!r} is of type {var.type}: expected Real")
+            if var.causality != expected:
+                problems.append(
+                    f"{where}: FMU variable {vm.name!r} has causality {var.causality!r}: expected {expected!r}"
+                )
+            resolved[section][role] = _check_unit(where, roles[role][1], vm, var, unit_defs, problems)
+    for name in fmu_map.start:
+        where = f"start.{name}"
+        var = _lookup(variables, name, where, problems, ("parameter", "input"))
+        if var is None:
+            continue
+        if var.type != "Real":
+            problems.append(f"{where}: FMU variable {name!r} is of type {var.type}: expected Real")
+        if var.causality not in ("parameter", "input") or var.variability == "constant":
+            problems.append(
+                f"{where}: FMU variable {name!r} (causality {var.causality!r}, variability "
+                f"{var.variability!r}) cannot be given a start value: expected a parameter or an input"
+            )
+    out = dataclasses.replace(fmu_map, inputs=resolved["inputs"], outputs=resolved["outputs"])
+    return out, problems
 
 
 def check_map(fmu_map: FmuMap, model_description) -> list[str]:
@@ -251,33 +412,8 @@ def check_map(fmu_map: FmuMap, model_description) -> list[str]:
     Returns
     -------
     list of str
-        Missing variables (with close matches), wrong causality or type; empty if the
-        map fits.
+        Missing variables (with close matches, or else the FMU's variables of the right
+        causality), wrong causality or type, declared units that do not convert; empty
+        if the map fits. :func:`resolve_units` also returns the converted map.
     """
-    problems: list[str] = []
-    variables = {v.name: v for v in model_description.modelVariables}
-    for section, expected in (("inputs", "input"), ("outputs", "output")):
-        for role, vm in getattr(fmu_map, section).items():
-            where = f"{section}.{role}"
-            var = _lookup(variables, vm.name, where, problems)
-            if var is None:
-                continue
-            if var.type != "Real":
-                problems.append(f"{where}: FMU variable {vm.name!r} is of type {var.type}: expected Real")
-            if var.causality != expected:
-                problems.append(
-                    f"{where}: FMU variable {vm.name!r} has causality {var.causality!r}: expected {expected!r}"
-                )
-    for name in fmu_map.start:
-        where = f"start.{name}"
-        var = _lookup(variables, name, where, problems)
-        if var is None:
-            continue
-        if var.type != "Real":
-            problems.append(f"{where}: FMU variable {name!r} is of type {var.type}: expected Real")
-        if var.causality not in ("parameter", "input") or var.variability == "constant":
-            problems.append(
-                f"{where}: FMU variable {name!r} (causality {var.causality!r}, variability "
-                f"{var.variability!r}) cannot be given a start value: expected a parameter or an input"
-            )
-    return problems
+    return resolve_units(fmu_map, model_description)[1]

@@ -37,6 +37,7 @@ import math
 import shutil
 import tempfile
 import time
+import warnings
 import zipfile
 from dataclasses import dataclass
 from functools import lru_cache, partial
@@ -48,10 +49,10 @@ import numpy as np
 
 from .. import disturbances as dist_mod
 from .. import metrics as met
-from ..errors import SimulationError
+from ..errors import ConfigError, SimulationError
 from ..references import evaluate
 from ..sensors import measure, sensor_init
-from .fmu_map import FmuMap, check_map, load_map, parse_map
+from .fmu_map import FmuMap, load_map, parse_map, resolve_units
 
 __all__ = ["simulate_fmu", "inspect_fmu", "FmuError", "FmuInfo"]
 
@@ -95,7 +96,10 @@ def _as_map(fmu_map) -> FmuMap:
     return load_map(fmu_map)
 
 
-def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
+VALIDATION_MODES = ("strict", "warn")
+
+
+def inspect_fmu(fmu_path, fmu_map, validation: str = "strict") -> FmuInfo:
     """Check an FMU and a map against each other before running.
 
     Parameters
@@ -104,10 +108,17 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
         The ``.fmu`` file.
     fmu_map : path-like, dict or FmuMap
         The map (file, parsed TOML or :class:`~ehra.interop.fmu_map.FmuMap`).
+    validation : {'strict', 'warn'}
+        What a finding of FMPy's ``validate_fmu`` does: ``strict`` (default) rejects the
+        FMU, ``warn`` issues one ``UserWarning`` listing the findings and goes on (for
+        FMUs that FMPy itself simulates despite findings). Every other check is always
+        an error.
 
     Returns
     -------
     FmuInfo
+        With the map's conversions resolved from the FMU's declared units
+        (:func:`ehra.interop.fmu_map.resolve_units`).
 
     Raises
     ------
@@ -120,6 +131,8 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
     from fmpy.model_description import read_model_description
     from fmpy.validation import validate_fmu
 
+    if validation not in VALIDATION_MODES:
+        raise ConfigError(f"validation = {validation!r}: expected one of {list(VALIDATION_MODES)}")
     fmap = _as_map(fmu_map)
     path = str(fmu_path)
     if not Path(path).is_file():
@@ -137,8 +150,11 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
     if "modelDescription.xml" not in names:
         raise FmuError(path, "not an FMU: the archive has no modelDescription.xml")
     problems = [f"modelDescription.xml: {p}" for p in validate_fmu(path)]
+    if problems and validation == "strict":
+        raise FmuError(path, problems + ["(FMPy's validation; pass --fmu-validation warn / validation='warn' to run anyway)"])
     if problems:
-        raise FmuError(path, problems)
+        warnings.warn(f"{path}: FMPy's validation found {len(problems)} problem(s), running anyway "
+                      f"(validation='warn'):\n" + "\n".join(f"  - {p}" for p in problems), stacklevel=2)
     try:
         md = read_model_description(path, validate=False)
     except Exception as exc:  # FMPy raises bare Exceptions for malformed content
@@ -150,7 +166,8 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
     if fmpy.platform not in platforms:
         have = ", ".join(p for p in platforms if p != "c-code") or "none"
         hint = (
-            " (it ships C sources: build a binary with fmpy.util.compile_platform_binary)"
+            f" (it ships C sources: build the binary with FMPy's command line, `fmpy compile {path}`,"
+            " which needs CMake and a C compiler)"
             if "c-code" in platforms else ""
         )
         problems.append(
@@ -166,7 +183,8 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
         interface = available[0] if available else "co-simulation"
     if interface not in available:
         problems.append(f"fmu.interface = {interface!r} but the FMU provides {available or 'no interface'}")
-    problems.extend(f"map {fmap.source}: {p}" for p in check_map(fmap, md))
+    fmap, map_problems = resolve_units(fmap, md)
+    problems.extend(f"map {fmap.source}: {p}" for p in map_problems)
     if problems:
         raise FmuError(path, problems)
     return FmuInfo(path=path, model_description=md, interface=interface, fmu_map=fmap)
@@ -471,6 +489,7 @@ def simulate_fmu(
     gains=None,
     duration: float = 10.0,
     seed: int = 0,
+    fmu_validation: str = "strict",
 ):
     """Simulate one closed-loop run of an ehra controller against an FMU plant.
 
@@ -496,6 +515,9 @@ def simulate_fmu(
         Simulated time [s], a multiple of the sample time.
     seed : int
         Seed of the sensor and disturbance noise (as in :func:`ehra.sim.simulate`).
+    fmu_validation : {'strict', 'warn'}
+        Whether a finding of FMPy's validation rejects the FMU (default) or only warns
+        (:func:`inspect_fmu`).
 
     Returns
     -------
@@ -545,7 +567,7 @@ def simulate_fmu(
     _check_refs(stats, rig, False)
     stochastic = _is_stochastic(rig, dist)
 
-    info = inspect_fmu(fmu_path, map_path)
+    info = inspect_fmu(fmu_path, map_path, validation=fmu_validation)
     md = info.model_description
     init = _compiled_init(spec, stochastic)
     diag_names = [f"ctrl_{k}" for k in spec.diagnostics(spec.init(cparams), cparams)]
