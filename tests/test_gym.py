@@ -39,9 +39,11 @@ def test_check_env_passes_and_close_is_idempotent():
     from gymnasium.utils.env_checker import check_env
 
     env = gymnasium.make(ID)
+    assert env.observation_space.dtype == env.action_space.dtype == np.float32
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*Box observation space (minimum|maximum) value is.*infinity")
         check_env(env.unwrapped)
+        check_env(gymnasium.make(ID, dtype=np.float64).unwrapped)
     env.close()
     env.close()
     with pytest.raises(gymnasium.error.ResetNeeded):
@@ -54,7 +56,7 @@ def test_episode_driven_by_pid_reproduces_simulate():
     rig = _quiet_rig()
     n = 300
     ref_run = simulate(rig, "pid", "sinusoidal", plant="hifi", duration=n * 1e-3)
-    env = eg.PositionTrackingEnv("sinusoidal", rig=rig)
+    env = eg.PositionTrackingEnv("sinusoidal", rig=rig, dtype=np.float64)
     spec = get_controller("pid")
     cp = spec.make_params(rig, make_gains(spec, {}), 2.0)
     step = jax.jit(spec.step)
@@ -75,10 +77,10 @@ def test_episode_driven_by_pid_reproduces_simulate():
         rewards.append(reward)
     np.testing.assert_allclose(us, ref_run.signals["u"], rtol=0, atol=1e-9 * wmax)
     np.testing.assert_allclose(thetas[:-1], ref_run.signals["theta"][1:], rtol=0, atol=1e-10)
-    # documented reward: -(e/e_scale)^2 - effort_weight a^2 with the true angle
+    # documented reward: -(1 - exp(-(e/e_scale)^2)) - effort_weight a^2 with the true angle
     e = ref_run.signals["ref"][1:] - ref_run.signals["theta"][1:]
     a = np.asarray(us[:-1]) / wmax
-    np.testing.assert_allclose(rewards[:-1], -((e / 0.01) ** 2) - 1e-3 * a**2, rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(rewards[:-1], -(1 - np.exp(-((e / 0.05) ** 2))) - 1e-3 * a**2, rtol=1e-7, atol=1e-12)
 
 
 def test_seeding_action_clipping_and_time_limit():
@@ -121,3 +123,76 @@ def test_vector_env_equals_single_envs_and_autoresets():
     np.testing.assert_allclose(ov[:, 4], 0.0, atol=1e-15)  # reference at t = 0
     venv.close()
     venv.close()
+
+
+def test_reward_is_bounded_and_termination_pays_the_worst_remaining_return():
+    env = eg.PositionTrackingEnv(max_episode_steps=50)
+    env.reset(seed=0)
+    rewards = [env.step(np.array([1.0], np.float32))[1] for k in range(40)]
+    assert all(-(1 + 1e-3) <= r <= 0 for r in rewards) and min(rewards) < -0.9  # full speed loses the reference
+    # a step into a non-finite state: the pure step (the one both envs jit)
+    _, _, reset, step = eg._functions("hifi", True)
+    with jax.enable_x64(True):
+        state, _ = reset(env.params, jax.random.PRNGKey(0), 0.0)
+        state = state._replace(x=state.x.at[1].set(np.nan), k=state.k + 10)
+        _, _, reward, terminated, _ = step(env.params, state, np.array([0.0]))
+    assert bool(terminated)
+    # steps 10..49 remain (this one included), each worth at most -(1 + w)
+    assert float(reward) == pytest.approx(-(1 + 1e-3) * 40)
+
+
+def test_wrong_actions_are_clear_errors():
+    env = eg.PositionTrackingEnv()
+    env.reset(seed=0)
+    with pytest.raises(ehra.ConfigError, match=r"action of shape \(2,\): expected shape \(1,\)"):
+        env.step(np.zeros(2))
+    with pytest.raises(ehra.ConfigError, match="expected finite values"):
+        env.step(np.array([np.nan]))
+    with pytest.raises(ehra.ConfigError, match="expected numbers"):
+        env.step("left")
+    venv = eg.PositionTrackingVectorEnv(num_envs=3)
+    venv.reset(seed=0)
+    with pytest.raises(ehra.ConfigError, match=r"expected shape \(3, 1\)"):
+        venv.step(np.zeros((2, 1)))
+    with pytest.raises(ehra.ConfigError, match="dtype"):
+        eg.PositionTrackingEnv(dtype=np.int32)
+
+
+def test_env_keeps_float64_inside_when_the_caller_turns_x64_off():
+    """JAX's x64 flag is global; the env computes under jax.enable_x64(True) and a caller
+    may switch the global flag back off for a float32 agent (module docstring)."""
+    import jax.numpy as jnp
+
+    rig = _quiet_rig()
+    env = eg.PositionTrackingEnv(rig=rig, dtype=np.float64)
+    env.reset(seed=3)
+    ref = [env.step(np.array([0.4]))[2] for _ in range(5)]
+    jax.config.update("jax_enable_x64", False)
+    try:
+        agent = jnp.ones(3) * 0.5
+        env2 = eg.PositionTrackingEnv(rig=rig, dtype=np.float64)
+        env2.reset(seed=3)
+        out = [env2.step(np.array([0.4]))[2] for _ in range(5)]
+        assert agent.dtype == jnp.float32 and (jnp.ones(2) + 1).dtype == jnp.float32
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    np.testing.assert_allclose(out, ref, rtol=1e-12, atol=0)
+
+
+def test_vector_info_masks_and_reset_info_match_the_single_env():
+    venv = eg.PositionTrackingVectorEnv(num_envs=2, max_episode_steps=2)
+    single = eg.PositionTrackingEnv()
+    _, info = venv.reset(seed=0)
+    _, sinfo = single.reset(seed=0)
+    assert set(info) == set(sinfo) | {f"_{k}" for k in sinfo}
+    np.testing.assert_array_equal(info["t"], [0.0, 0.0])
+    assert info["_t"].dtype == bool and info["_t"].all()
+    _, _, _, _, sinfo = single.step(np.zeros(1))
+    for _ in range(2):
+        _, _, _, trunc, info = venv.step(np.zeros((2, 1)))
+        assert set(info) == set(sinfo) | {f"_{k}" for k in sinfo}
+        assert all(info[f"_{k}"].all() for k in sinfo)
+    assert trunc.all()
+    _, _, _, _, info = venv.step(np.zeros((2, 1)))  # autoreset step: only t = 0 is reported
+    np.testing.assert_array_equal(info["t"], [0.0, 0.0])
+    assert info["_t"].all() and not info["_theta"].any()

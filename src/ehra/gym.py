@@ -1,5 +1,23 @@
 """Gymnasium environments: position tracking on ehra's plant (extra ``ehra[gym]``).
 
+**Precision (read first).** ``import ehra`` -- hence ``import ehra.gym`` -- switches JAX
+to float64 for the whole process (``jax_enable_x64``; every ehra model is written for
+float64) and adds one XLA:CPU compile option to ``XLA_FLAGS``
+(``ehra._cache.configure_xla_cpu``; it changes how XLA:CPU compiles loops, never a
+number). JAX has no per-library precision, only this global flag and the thread-local
+context ``jax.enable_x64(...)``, with compiled functions cached separately per mode
+(checked with JAX 0.10). So the environments run every JAX computation of their own
+inside ``jax.enable_x64(True)``, and a caller who wants JAX's float32 default back for
+an agent in the same process switches it back explicitly after the import::
+
+    import jax
+    import ehra.gym
+    jax.config.update("jax_enable_x64", False)   # the agent's JAX: float32 again
+
+the environments still integrate the plant in float64 (tested: same trajectories to
+1e-12, float32 arrays of the agent stay float32). Observations and actions are float32
+(``dtype=np.float64`` to get float64 spaces).
+
 Importing :mod:`ehra.gym` registers one environment id per case of study
 ``ehra-paper-v1`` (:data:`ehra.references.CASES`)::
 
@@ -33,24 +51,31 @@ action      0     -         pump-speed command normalised to [-1, 1]: u = a w_ma
 =========== ===== ========= ==========================================================
 
 ``w_max`` is the drive speed limit (314 rad/s for ``ehra-rig-v1``); actions outside
-[-1, 1] are clipped. Observations are in SI units, unbounded (wrap them in
-``gymnasium.wrappers.NormalizeObservation`` for learning).
+[-1, 1] are clipped; an action of the wrong shape or a non-finite action raises
+:class:`ehra.errors.ConfigError` naming what was expected. Observations are in SI units,
+unbounded (wrap them in ``gymnasium.wrappers.NormalizeObservation`` for learning).
 
-Reward after the step from ``t_k`` to ``t_{k+1}``::
+Reward after the step from ``t_k`` to ``t_{k+1}`` (bounded, in ``[-(1 + effort_weight), 0]``)::
 
-    reward = -((r(t_{k+1}) - theta(t_{k+1})) / e_scale)^2 - effort_weight * a_k^2
+    reward = -(1 - exp(-(e / e_scale)^2)) - effort_weight * a_k^2,   e = r(t_{k+1}) - theta(t_{k+1})
 
-with the *true* angle ``theta``, ``e_scale`` = 0.01 rad and ``effort_weight`` = 1e-3 by
-default: an error of 0.01 rad costs 1 per step, a full-scale command 0.001 per step, so
-tracking dominates and the effort term only penalises needless pumping. A step into a
-non-finite state is rewarded -1e6 and terminates the episode.
+with the *true* angle ``theta``, ``e_scale`` = 0.05 rad and ``effort_weight`` = 1e-3 by
+default: perfect tracking costs 0, an error of 0.01 rad about 0.04 per step, 0.05 rad
+0.63, a lost reference (``|e| >> e_scale``) 1; a full-scale command adds 0.001, so
+tracking dominates and the effort term only penalises needless pumping. The return of an
+episode of ``N`` steps is in ``[-(1 + effort_weight) N, 0]``; divided by ``N`` it is the
+mean cost per step in [0, 1 + effort_weight].
 
-Episodes end with ``terminated`` when the plant state becomes non-finite, and are
-truncated by Gymnasium's ``TimeLimit`` after ``max_episode_steps`` (10 s = 10000 steps by
-default). ``reset(seed=s)`` seeds the sensor and disturbance noise; the initial state is
+Episodes end with ``terminated`` when the plant state becomes non-finite; that step is
+rewarded ``-(1 + effort_weight) * (max_episode_steps - k)`` (``k`` steps taken before
+it, at least one step's worth): the worst return the remaining steps could have had, so
+ending an episode early never pays. They are truncated by Gymnasium's ``TimeLimit``
+after ``max_episode_steps`` (10 s = 10000 steps by default; pass the same
+``max_episode_steps`` to the constructor when you change the limit). ``reset(seed=s)`` seeds the sensor and disturbance noise; the initial state is
 at rest at ``r(0)`` holding the load (``options={"theta0": x}`` to start elsewhere).
 
-Version history: v0 -- first version.
+Version history: v0 -- first version (within v0, ehra 0.1: bounded reward, terminal
+penalty of the worst remaining return, float32 spaces, Gymnasium vector-info masks).
 """
 
 from __future__ import annotations
@@ -88,6 +113,7 @@ class EnvParams(NamedTuple):
     disturbance: Any
     e_scale: float
     effort_weight: float
+    max_episode_steps: int
 
 
 class EnvState(NamedTuple):
@@ -160,16 +186,17 @@ def _functions(plant_name: str, stochastic: bool):
         lf1 = dist_mod.leakage_factor(p.disturbance, k1 * dt)
         obs, sensor, true, ref, _ = observe(p, x, state.sensor, k1, state.key, u, tl1, lf1)
         err = ref.r - true["theta"]
-        reward = -((err / p.e_scale) ** 2) - p.effort_weight * a * a
+        reward = -(1.0 - jnp.exp(-((err / p.e_scale) ** 2))) - p.effort_weight * a * a
         finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(obs))
-        reward = jnp.where(finite, reward, -1e6)
+        worst = -(1.0 + p.effort_weight) * jnp.maximum(p.max_episode_steps - k, 1)
+        reward = jnp.where(finite, reward, worst)
         info = {"t": k1 * dt, "theta": true["theta"], "ref": ref.r, "u": u, "load_torque": tl}
         return EnvState(x, sensor, noise, k1, state.key), jnp.nan_to_num(obs), reward, ~finite, info
 
     return jax.jit(reset), jax.jit(step), reset, step
 
 
-def _make_params(case, rig, disturbance, e_scale, effort_weight, reference=None):
+def _make_params(case, rig, disturbance, e_scale, effort_weight, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS):
     if isinstance(rig, str) or rig is None:
         rig = get_preset(rig or "ehra-rig-v1")
     if reference is None:
@@ -185,13 +212,40 @@ def _make_params(case, rig, disturbance, e_scale, effort_weight, reference=None)
     for name, value in (("e_scale", e_scale), ("effort_weight", effort_weight)):
         if not (isinstance(value, (int, float)) and np.isfinite(value)) or value < 0 or (name == "e_scale" and value == 0):
             raise ConfigError(f"{name} = {value!r}: expected a {'positive' if name == 'e_scale' else 'non-negative'} number")
-    return EnvParams(rig, reference, disturbance, float(e_scale), float(effort_weight))
+    if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
+        raise ConfigError(f"max_episode_steps = {max_episode_steps!r}: expected a positive integer")
+    return EnvParams(rig, reference, disturbance, float(e_scale), float(effort_weight), int(max_episode_steps))
 
 
-def _spaces():
-    obs = spaces.Box(low=-np.inf, high=np.inf, shape=(len(OBS_NAMES),), dtype=np.float64)
-    act = spaces.Box(low=-1.0, high=1.0, shape=(1,), dtype=np.float64)
+def _dtype(dtype):
+    dt = np.dtype(dtype)
+    if dt not in (np.float32, np.float64):
+        raise ConfigError(f"dtype = {dtype!r}: expected numpy.float32 (default) or numpy.float64")
+    return dt
+
+
+def _spaces(dtype=np.float32):
+    obs = spaces.Box(low=-np.inf, high=np.inf, shape=(len(OBS_NAMES),), dtype=dtype)
+    act = spaces.Box(low=-1.0, high=1.0, shape=(1,), dtype=dtype)
     return obs, act
+
+
+def _check_actions(action, shape: tuple) -> np.ndarray:
+    """``action`` as a float64 array of ``shape`` (a size-matching array is reshaped)."""
+    try:
+        arr = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"action = {action!r}: expected numbers, a normalised pump-speed command in [-1, 1] of shape {shape}"
+        ) from None
+    if arr.size != int(np.prod(shape)):
+        raise ConfigError(
+            f"action of shape {arr.shape}: expected shape {shape} (one normalised pump-speed command in [-1, 1] "
+            f"per environment)"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"action = {arr.tolist()!r}: expected finite values in [-1, 1]")
+    return arr.reshape(shape)
 
 
 def _seed_key(rng: np.random.Generator):
@@ -212,25 +266,33 @@ class PositionTrackingEnv(gymnasium.Env):
     disturbance : None, 'paper' or Disturbance
         Load torque and leakage drift (default: the nominal load only).
     e_scale : float
-        Error scale of the reward [rad].
+        Error scale of the reward [rad]: an error of ``e_scale`` costs ``1 - 1/e`` per step.
     effort_weight : float
         Weight of the squared normalised command in the reward [-].
     reference : reference, optional
         Any ehra reference instead of the case's.
+    max_episode_steps : int
+        Episode length the terminal penalty assumes (the registered ``TimeLimit``'s).
+    dtype : {numpy.float32, numpy.float64}
+        dtype of the observation and action spaces (default float32).
     render_mode : None
         No rendering.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None, e_scale=0.01,
-                 effort_weight=1e-3, reference=None, render_mode=None):
+    def __init__(self, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None, e_scale=0.05,
+                 effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS, dtype=np.float32,
+                 render_mode=None):
         if render_mode is not None:
             raise ConfigError(f"render_mode = {render_mode!r}: this environment does not render (expected None)")
-        self.params = _make_params(case, rig, disturbance, e_scale, effort_weight, reference)
+        self.dtype = _dtype(dtype)
+        self.params = _make_params(case, rig, disturbance, e_scale, effort_weight, reference, max_episode_steps)
         self.plant_name = get_plant(plant).name
         self._reset_fn, self._step_fn, _, _ = _functions(self.plant_name, _stochastic(self.params.rig, self.params.disturbance))
-        self.observation_space, self.action_space = _spaces()
+        with jax.enable_x64(True):
+            self._theta0 = float(evaluate(self.params.reference, 0.0).r)
+        self.observation_space, self.action_space = _spaces(self.dtype)
         self.render_mode = None
         self._state = None
         self._closed = False
@@ -243,16 +305,22 @@ class PositionTrackingEnv(gymnasium.Env):
             raise ConfigError(f"unknown reset options {sorted(unknown)}: expected 'theta0'")
         theta0 = options.get("theta0")
         if theta0 is None:
-            theta0 = float(evaluate(self.params.reference, 0.0).r)
-        self._state, obs = self._reset_fn(self.params, _seed_key(self.np_random), jnp.asarray(float(theta0)))
-        return np.asarray(obs, dtype=np.float64), {"t": 0.0}
+            theta0 = self._theta0
+        with jax.enable_x64(True):
+            self._state, obs = self._reset_fn(self.params, _seed_key(self.np_random), jnp.asarray(float(theta0)))
+            obs = np.asarray(obs, dtype=self.dtype)
+        return obs, {"t": 0.0}
 
     def step(self, action):
         if self._state is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
-        self._state, obs, reward, terminated, info = self._step_fn(self.params, self._state, np.asarray(action, float))
-        info = {k: float(v) for k, v in info.items()}
-        return np.asarray(obs, dtype=np.float64), float(reward), bool(terminated), False, info
+        action = _check_actions(action, (1,))
+        with jax.enable_x64(True):
+            self._state, obs, reward, terminated, info = self._step_fn(self.params, self._state, action)
+            info = {k: float(v) for k, v in info.items()}
+            obs = np.asarray(obs, dtype=self.dtype)
+            reward, terminated = float(reward), bool(terminated)
+        return obs, reward, terminated, False, info
 
     def close(self):
         """Release the episode state; safe to call any number of times."""
@@ -263,22 +331,31 @@ class PositionTrackingEnv(gymnasium.Env):
 class PositionTrackingVectorEnv(VectorEnv):
     """``num_envs`` copies of :class:`PositionTrackingEnv` stepped by one ``vmap``-ped,
     compiled call of the same pure step (autoreset mode ``NEXT_STEP``; truncation after
-    ``max_episode_steps``). ``reset(seed=s)`` seeds environment ``i`` with ``s + i``."""
+    ``max_episode_steps``). ``reset(seed=s)`` seeds environment ``i`` with ``s + i``.
+
+    ``info`` follows Gymnasium's vector convention: every key holds an array of
+    ``num_envs`` values and ``info["_key"]`` a boolean mask of the environments that
+    report it. ``reset`` returns ``{"t": zeros, "_t": all True}`` (the single
+    environment's ``{"t": 0.0}``); a step returns the single environment's keys, and an
+    environment that autoresets on this step reports only ``t = 0`` (its other masks
+    are False)."""
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None,
-                 e_scale=0.01, effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS,
-                 render_mode=None):
-        if not isinstance(num_envs, int) or num_envs < 1:
+                 e_scale=0.05, effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS,
+                 dtype=np.float32, render_mode=None):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError(f"num_envs = {num_envs!r}: expected a positive integer")
         if render_mode is not None:
             raise ConfigError(f"render_mode = {render_mode!r}: this environment does not render (expected None)")
+        self.dtype = _dtype(dtype)
         self.num_envs = num_envs
-        self.max_episode_steps = int(max_episode_steps)
-        one = _make_params(case, rig, disturbance, e_scale, effort_weight, reference)
+        one = _make_params(case, rig, disturbance, e_scale, effort_weight, reference, max_episode_steps)
+        self.max_episode_steps = one.max_episode_steps
         self.params = jax.tree.map(lambda v: np.stack([np.asarray(v)] * num_envs), one)
-        self._theta0 = float(evaluate(one.reference, 0.0).r)
+        with jax.enable_x64(True):
+            self._theta0 = float(evaluate(one.reference, 0.0).r)
         plant_name = get_plant(plant).name
         _, _, reset, step = _functions(plant_name, _stochastic(one.rig, one.disturbance))
         self._vreset = jax.jit(jax.vmap(reset))
@@ -293,10 +370,11 @@ class PositionTrackingVectorEnv(VectorEnv):
             reward = jnp.where(autoreset, 0.0, reward)
             terminated = jnp.where(autoreset, False, terminated)
             truncated = jnp.where(autoreset, False, stepped.k >= max_steps)
+            info = {k: jnp.where(autoreset, 0.0, v) for k, v in info.items()}
             return new_state, obs, reward, terminated, truncated, info
 
         self._vstep = jax.jit(vstep)
-        self.single_observation_space, self.single_action_space = _spaces()
+        self.single_observation_space, self.single_action_space = _spaces(self.dtype)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = None
@@ -310,7 +388,7 @@ class PositionTrackingVectorEnv(VectorEnv):
         keys = np.zeros((self.num_envs, 2), dtype=np.uint32)
         for i in idx:
             keys[i] = np.asarray(_seed_key(self._rngs[i]))
-        return jnp.asarray(keys)
+        return keys
 
     def reset(self, *, seed=None, options=None):
         options = options or {}
@@ -327,25 +405,34 @@ class PositionTrackingVectorEnv(VectorEnv):
                 raise ConfigError(f"seed has {len(seeds)} entries: expected {self.num_envs}")
         if seed is not None or self._rngs is None:
             self._rngs = [np.random.default_rng(s) for s in seeds]
-        theta0 = jnp.full(self.num_envs, float(options.get("theta0", self._theta0)))
-        self._theta0_b = theta0
-        self._state, obs = self._vreset(self.params, self._keys(), theta0)
+        self._theta0_b = np.full(self.num_envs, float(options.get("theta0", self._theta0)))
+        with jax.enable_x64(True):
+            self._state, obs = self._vreset(self.params, self._keys(), self._theta0_b)
+            obs = np.asarray(obs, dtype=self.dtype)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        return np.asarray(obs, dtype=np.float64), {}
+        return obs, {"t": np.zeros(self.num_envs), "_t": np.ones(self.num_envs, dtype=bool)}
 
     def step(self, actions):
         if self._state is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
-        actions = np.asarray(actions, float).reshape(self.num_envs, 1)
-        keys = self._keys(self._autoreset) if self._autoreset.any() else jnp.zeros((self.num_envs, 2), jnp.uint32)
-        self._state, obs, reward, terminated, truncated, info = self._vstep(
-            self.params, self._state, actions, jnp.asarray(self._autoreset), keys, self._theta0_b
-        )
-        terminated = np.asarray(terminated, dtype=bool)
-        truncated = np.asarray(truncated, dtype=bool)
+        actions = _check_actions(actions, (self.num_envs, 1))
+        resetting = self._autoreset
+        with jax.enable_x64(True):
+            keys = self._keys(resetting) if resetting.any() else np.zeros((self.num_envs, 2), np.uint32)
+            self._state, obs, reward, terminated, truncated, info = self._vstep(
+                self.params, self._state, actions, resetting, keys, self._theta0_b
+            )
+            obs = np.asarray(obs, dtype=self.dtype)
+            reward = np.asarray(reward, dtype=np.float64)
+            terminated = np.asarray(terminated, dtype=bool)
+            truncated = np.asarray(truncated, dtype=bool)
+            raw = {k: np.asarray(v, dtype=np.float64) for k, v in info.items()}
+        info = {}
+        for k, v in raw.items():
+            info[k] = v
+            info[f"_{k}"] = np.ones(self.num_envs, dtype=bool) if k == "t" else ~resetting
         self._autoreset = terminated | truncated
-        info = {k: np.asarray(v) for k, v in info.items()}
-        return np.asarray(obs, dtype=np.float64), np.asarray(reward, dtype=np.float64), terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def close(self, **kwargs):
         """Release the state; safe to call any number of times."""
