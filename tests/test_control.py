@@ -38,7 +38,7 @@ def test_linearized_poles_match_the_hydraulic_mode(theta):
     rig = ehra.get_preset("ehra-rig-v1")
     sys = ec.linearize("ehra-rig-v1", {"theta": theta, "load_torque": 40.0})
     assert isinstance(sys, control.StateSpace)
-    assert sys.nstates == 3 and sys.ninputs == 2 and sys.noutputs == 3
+    assert sys.nstates == 3 and sys.ninputs == 3 and sys.noutputs == 5
     poles = np.sort_complex(sys.poles())
     expected = _analytic_poles(rig, theta)
     np.testing.assert_allclose(poles, expected, rtol=1e-10, atol=1e-12)
@@ -64,7 +64,7 @@ def test_linearization_varies_with_stiffer_oil_and_matches_python_control():
     np.testing.assert_allclose(lin_pc.A, lin.A, rtol=1e-5, atol=1e-6 * np.max(np.abs(lin.A)))
     np.testing.assert_allclose(lin_pc.B, lin.B, rtol=1e-5, atol=1e-6 * np.max(np.abs(lin.B)))
     # the operating point is an equilibrium
-    f = get_plant("design").rhs(0.0, jnp.asarray(op["x"]), PlantInput(op["u"][0], op["u"][1], 1.0), rig)
+    f = get_plant("design").rhs(0.0, jnp.asarray(op["x"]), PlantInput(*op["u"]), rig)
     np.testing.assert_allclose(np.asarray(f), 0.0, atol=1e-9)
 
 
@@ -79,7 +79,7 @@ def _ehra_open_loop(rig, plant, x0, u, duration):
     """ehra's own fixed-step integration (the rig's RK4 substeps per control period)."""
     model = get_plant(plant)
     dt = float(rig.control.sample_time)
-    inp = PlantInput(u[0], u[1], 1.0)
+    inp = PlantInput(u[0], u[1], u[2])
 
     @jax.jit
     def run(x0):
@@ -101,7 +101,7 @@ def test_iosys_response_matches_ehra(plant):
     assert isinstance(sys, control.NonlinearIOSystem)
     assert sys.state_labels == list(model.state_names)
     x0 = np.asarray(model.initial_state(rig, 0.0, 40.0))
-    u = np.array([60.0, 40.0])  # pump speed step (rad/s), nominal load
+    u = np.array([60.0, 40.0, 1.5])  # pump speed step (rad/s), nominal load, 1.5 x leakage
     duration = 0.1
     xs = _ehra_open_loop(rig, plant, x0, u, duration)
     t = np.arange(xs.shape[0]) * float(rig.control.sample_time)
@@ -114,5 +114,64 @@ def test_iosys_response_matches_ehra(plant):
     np.testing.assert_allclose(theta, xs[:, 0], rtol=0, atol=1e-7)
     np.testing.assert_allclose(resp.states[1], xs[:, 1], rtol=0, atol=1e-5 * np.max(np.abs(xs[:, 1])))
     # outputs: p1 from the plant's outputs
-    y_end = model.outputs(jnp.asarray(xs[-1]), PlantInput(u[0], u[1], 1.0), rig)
+    y_end = model.outputs(jnp.asarray(xs[-1]), PlantInput(*u), rig)
     assert resp.outputs[2][-1] == pytest.approx(float(y_end["p1"]), rel=1e-6)
+
+
+def test_one_naming_and_python_control_argument_order():
+    rig = ehra.get_preset("ehra-rig-v1")
+    nl = ec.plant_iosys(rig, "design")
+    lin = ec.linearize(rig, 0.3)
+    assert nl.input_labels == lin.input_labels == ["pump_speed", "load_torque", "leakage_factor"]
+    assert nl.output_labels == lin.output_labels == ["theta", "omega", "p1", "p2", "dp"]
+    assert ec.plant_iosys(rig, "hifi").input_labels == nl.input_labels
+    # linearize(rig, xeq, ueq) as control.linearize(sys, xeq, ueq), at a point off equilibrium too
+    x, u = np.array([0.3, 0.2, 350.0]), np.array([10.0, 35.0, 1.3])
+    ours, theirs = ec.linearize(rig, x, u), control.linearize(nl, x, u)
+    for m in "ABCD":
+        a, b = getattr(ours, m), getattr(theirs, m)
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * max(np.max(np.abs(a)), 1.0))
+    # ehra 0.1's spellings still work and agree
+    op = ec.operating_point(rig, theta=0.3)
+    np.testing.assert_array_equal(ec.linearize(rig, op["x"], op["u"]).A, lin.A)
+    np.testing.assert_array_equal(ec.linearize(rig, operating_point={"theta": 0.3}).A, lin.A)
+    with pytest.raises(ehra.ConfigError, match="give ueq"):
+        ec.linearize(rig, x)
+
+
+def test_pid_as_python_control_system_has_the_analytic_transfer_function():
+    rig = ehra.get_preset("ehra-rig-v1")
+    pid = ec.controller_iosys("pid", rig)
+    assert pid.dt == float(rig.control.sample_time) and pid.output_labels == ["pump_speed"]
+    lin = control.linearize(pid, pid.x0, np.zeros(pid.ninputs))
+    g = ehra.controllers.pid.PIDGains()
+    dt = float(rig.control.sample_time)
+    for z in (np.exp(1j * 0.01), np.exp(1j * 0.7), 1.3):
+        # u/e of u = kp e + ki dt z/(z-1) e + kd (z-1)/((tf+dt) z - tf) e, e = r - theta
+        c = g.kp + g.ki * dt * z / (z - 1) + g.kd * (z - 1) / ((g.tf + dt) * z - g.tf)
+        h = lin(z)  # (1, 8)
+        assert h[0, 0] == pytest.approx(c, rel=1e-9)  # from r
+        assert h[0, 4] == pytest.approx(-c, rel=1e-9)  # from the measured angle
+
+
+@pytest.mark.parametrize("controller, n", [("pid", 200), ("ibsoc", 30)])
+def test_closed_loop_built_in_python_control_equals_simulate(controller, n):
+    """Plant and controller interconnected by python-control through their shared signal
+    names reproduce ehra.sim.simulate on the design rig (ideal sensors)."""
+    from ehra.references import paper_case, sample
+    from ehra.sim import simulate
+
+    rig = ehra.get_preset("ehra-rig-v1-design")
+    plant = ec.plant_iosys(rig, "design", dt=True)
+    ctrl = ec.controller_iosys(controller, rig, period=2.0)
+    loop = control.interconnect([plant, ctrl], inputs=["r", "r1", "r2", "r3", "load_torque", "leakage_factor"],
+                                outputs=["theta", "pump_speed"], warn_unused=False)
+    t = np.arange(n) * float(rig.control.sample_time)
+    ref = sample(paper_case("sinusoidal"), t)
+    inputs = np.vstack([*(np.asarray(v) for v in ref), np.full(n, 40.0), np.ones(n)])
+    x0 = np.concatenate([np.asarray(get_plant("design").initial_state(rig, 0.0, 40.0)), ctrl.x0])
+    resp = control.input_output_response(loop, t, inputs, x0)
+    native = simulate(rig, controller, "sinusoidal", plant="design", duration=n * float(rig.control.sample_time))
+    assert np.ptp(native.signals["u"]) > 1.0
+    np.testing.assert_allclose(resp.outputs[0], native.signals["theta"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(resp.outputs[1], native.signals["u"], rtol=0, atol=1e-9)
