@@ -25,7 +25,11 @@ def test_run_writes_files_and_replays(tmp_path):
     for name in ("timeseries.csv", "metrics.json", "config.toml", "meta.json", "tracking.png", "error.png", "command.png", "pressures.png"):
         assert (out / name).is_file(), name
     df = pd.read_csv(out / "timeseries.csv")
-    assert len(df) == 1000 and {"t", "ref", "theta", "p1", "p2", "u", "motor_speed", "load_torque"} <= set(df.columns)
+    assert len(df) == 1000 and {"time", "ref", "theta", "p1", "p2", "pump_speed", "motor_speed", "load_torque"} <= set(df.columns)
+    assert df.columns[0] == "time"
+    units = json.loads((out / "timeseries.units.json").read_text())
+    assert list(units) == list(df.columns)
+    assert units["time"] == "s" and units["pump_speed"] == "rad/s" and units["p1"] == "Pa" and units["load_torque"] == "N m"
     m1 = json.loads((out / "metrics.json").read_text())
     assert m1["success"] and m1["rmse_rad"] > 0
     out2 = tmp_path / "y"

@@ -156,6 +156,25 @@ def test_timing_compiles_once_outside_the_timed_loop(design_fmu, monkeypatch):
     assert timing["loop_us_per_step"] >= timing["fmu_us_per_step"] > 0
 
 
+def test_timeseries_csv_drives_the_fmu_in_plain_fmpy(design_fmu, tmp_path):
+    """ehra's CSV (columns time, pump_speed, load_torque, ...) is FMPy's input format: the
+    recorded commands replayed open loop through fmpy.simulate_fmu give the same angle."""
+    import json
+
+    import fmpy
+    from fmpy.util import read_csv
+
+    run = native("pid", 10.0)  # shared with the co-simulation test
+    csv, units = run.to_csv(tmp_path / "timeseries.csv")
+    assert json.loads(units.read_text())["pump_speed"] == "rad/s"
+    signals = read_csv(csv)
+    assert signals.dtype.names[:2] == ("time", "ref")
+    out = fmpy.simulate_fmu(str(design_fmu), fmi_type="CoSimulation", stop_time=0.299, output_interval=1e-3,
+                            input=signals, output=["theta"])
+    np.testing.assert_allclose(out["theta"], run.signals["theta"][: len(out)], rtol=0, atol=1e-12)
+    assert len(out) == 300 and np.ptp(out["theta"]) > 0.05
+
+
 def test_model_exchange_with_cvode(design_fmu):
     fmap = _with(MAP, fmu={"interface": "model-exchange", "tolerance": 1e-9})
     res = simulate_fmu(design_fmu, fmap, "pid", "sinusoidal", rig=RIG, duration=0.5)

@@ -73,7 +73,8 @@ def test_encoder_quantisation(rig):
 def test_result_to_pandas_and_meta(rig):
     res = simulate(rig, "pid", "sinusoidal", duration=0.2, seed=5)
     df = res.to_pandas()
-    assert list(df.columns[:3]) == ["t", "ref", "ref_d"]
+    assert list(df.columns[:3]) == ["time", "ref", "ref_d"]  # FMPy's first column
+    np.testing.assert_array_equal(df["pump_speed"], res.signals["u"])
     assert len(df) == 200
     assert res.meta["seed"] == 5 and res.meta["preset"] == "ehra-rig-v1"
     assert res.meta["ehra_version"] == ehra.__version__

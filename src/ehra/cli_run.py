@@ -1,6 +1,8 @@
 """``ehra run``: one closed-loop run from the command line, and ``ehra presets``.
 
-Writes into ``--out DIR``: ``timeseries.csv`` (every stored signal), ``metrics.json``
+Writes into ``--out DIR``: ``timeseries.csv`` (every stored signal; columns ``time``,
+``pump_speed`` and the other signal names, :meth:`ehra.sim.Result.to_csv`) with its units
+in ``timeseries.units.json``, ``metrics.json
 (scores + status), ``config.toml`` (the fully resolved configuration, replayable with
 ``--config``), ``meta.json`` and the PNG plots ``tracking``, ``error``, ``command``,
 ``pressures``.
@@ -89,7 +91,7 @@ def main(args) -> int:
             allow_infeasible=rc.allow_infeasible,
         )
     wall = time.perf_counter() - t0
-    res.to_pandas().to_csv(out / "timeseries.csv", index=False)
+    res.to_csv(out / "timeseries.csv")
     metrics = {"status": res.message, "success": bool(res.success), **res.metrics}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     resolved = dict(rc.table)

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Result", "SIGNAL_UNITS"]
+__all__ = ["Result", "SIGNAL_UNITS", "COLUMN_NAMES", "column_units"]
 
 SIGNAL_UNITS = {
     "t": "s",
@@ -26,6 +26,18 @@ SIGNAL_UNITS = {
     "meas_p1": "Pa",
     "meas_p2": "Pa",
 }
+
+#: Table columns (``to_pandas``, ``to_csv``) whose name differs from the signal's: the
+#: names of FMPy's CSV convention and of ehra's FMU (``time``, the input ``pump_speed``).
+#: Every other column is named as its signal (``load_torque``, ``leakage_factor``,
+#: ``theta``, ... are already the FMU's names).
+COLUMN_NAMES = {"t": "time", "u": "pump_speed"}
+
+
+def column_units(columns) -> dict:
+    """Unit of each table column (``None`` for a controller internal ``ctrl_*``)."""
+    by_column = {COLUMN_NAMES.get(k, k): v for k, v in SIGNAL_UNITS.items()}
+    return {c: ("-" if c == "run" else by_column.get(c)) for c in columns}
 
 
 @dataclass
@@ -100,17 +112,46 @@ class Result:
 
     def to_pandas(self):
         """Signals as a :class:`pandas.DataFrame` (one row per stored sample; a batch is
-        in long format with a ``run`` column)."""
+        in long format with a ``run`` column). Columns are named as the signals except
+        :data:`COLUMN_NAMES` (``t`` -> ``time``, ``u`` -> ``pump_speed``), so a table of
+        a run is directly the input of an FMU with ehra's input names (FMPy's
+        convention: first column ``time``); units: :func:`column_units`."""
         import pandas as pd
 
+        cols = {k: COLUMN_NAMES.get(k, k) for k in self.signals}
         if not self.batched:
-            return pd.DataFrame({k: np.asarray(v) for k, v in self.signals.items()})
+            return pd.DataFrame({cols[k]: np.asarray(v) for k, v in self.signals.items()})
         frames = []
         for i in range(len(self)):
-            df = pd.DataFrame({k: np.asarray(v)[i] for k, v in self.signals.items()})
+            df = pd.DataFrame({cols[k]: np.asarray(v)[i] for k, v in self.signals.items()})
             df.insert(0, "run", i)
             frames.append(df)
         return pd.concat(frames, ignore_index=True)
+
+    def to_csv(self, path) -> tuple:
+        """Write the table of :meth:`to_pandas` as CSV and its units as a JSON sidecar.
+
+        ``path`` (e.g. ``timeseries.csv``) gets one header line of column names and one
+        row per sample (``%.17g``: lossless); ``<stem>.units.json`` beside it maps every
+        column to its unit (``{"time": "s", "pump_speed": "rad/s", ...}``; ``null`` for a
+        controller internal). The CSV has nothing but names and numbers, so
+        ``fmpy.util.read_csv(path)`` reads it as an FMU input (FMPy ignores columns that
+        are not inputs of the FMU) and ``pandas.read_csv(path)`` as a table.
+
+        Returns
+        -------
+        (Path, Path)
+            The CSV file and the units file.
+        """
+        import json
+        from pathlib import Path
+
+        path = Path(path)
+        df = self.to_pandas()
+        df.to_csv(path, index=False, float_format="%.17g")
+        units = path.with_name(path.stem + ".units.json")
+        units.write_text(json.dumps(column_units(df.columns), indent=1) + "\n")
+        return path, units
 
     def plot(self, path=None, title: str | None = None):
         """Tracking, error, command and pressure plots (see :func:`ehra.plots.plot_run`)."""
