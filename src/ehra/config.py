@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -220,6 +221,14 @@ def resolve(table: dict) -> RunConfig:
     rig = from_dict(Rig, cfg["rig"], base=rig, prefix="rig")
     gains = make_gains(spec, cfg["gains"])
     reference = _build_reference(cfg.get("reference"), cfg["case"])
+    ref_table = cfg.get("reference") or {}
+    if spec.learns and ref_table.get("kind") == "csv" and not ref_table.get("period"):
+        warnings.warn(
+            f"controller {spec.name!r} learns across periods of the reference, but the CSV reference "
+            f"{ref_table.get('path')!r} has no period: learning stays off (set reference.period, in s, "
+            f"e.g. --set reference.period=2.0, to learn)",
+            stacklevel=2,
+        )
     dist = _build_disturbance(cfg["disturbance"], rig, cfg["duration"])
     return RunConfig(
         table=cfg,

@@ -238,13 +238,19 @@ def sample(reference, times) -> Ref:
     return jax.jit(jax.vmap(lambda s: evaluate(reference, s)))(jnp.asarray(times, float))
 
 
-def load_csv(path, smoothing: float | None = None, period: float = 0.0) -> Spline:
+def load_csv(path, smoothing: float | None = None, period: float = 0.0, cache: bool = True) -> Spline:
     """User reference from a CSV file of ``time, angle`` rows (s, rad; header optional).
 
     The samples are fitted by a penalised cubic smoothing spline
     (:func:`scipy.interpolate.make_smoothing_spline`); ``smoothing`` is its penalty
     ``lam`` (``None``: chosen by generalised cross-validation). Derivatives of the
     spline give speed, acceleration and (piecewise-constant) jerk.
+
+    The fit is cached (``cache=True``): the spline of a file's exact bytes and
+    ``smoothing`` is stored in ``<ehra cache>/csv-references/`` (:func:`ehra._cache.cache_dir`)
+    and reused, so a second run with the same CSV does not fit again. Choosing ``lam`` by
+    cross-validation dominates the cost: a 40,001-row file took 20 s of CPU to fit
+    (0.35 s with a given ``smoothing``) and under 0.01 s when cached.
 
     Raises
     ------
@@ -257,6 +263,14 @@ def load_csv(path, smoothing: float | None = None, period: float = 0.0) -> Splin
     path = Path(path)
     if not path.is_file():
         raise ReferenceSpecError(f"reference CSV {str(path)!r} does not exist")
+    cached = _cache_file(path, smoothing) if cache else None
+    if cached is not None and cached.is_file():
+        try:
+            with np.load(cached) as z:
+                return Spline(x=np.asarray(z["x"], float), c=np.asarray(z["c"], float), period_s=float(period),
+                              source=str(path))
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable cache entry: fit again (and rewrite it)
     rows = []
     with path.open(newline="") as fh:
         for lineno, row in enumerate(csv.reader(fh), start=1):
@@ -289,12 +303,41 @@ def load_csv(path, smoothing: float | None = None, period: float = 0.0) -> Splin
     idx = np.nonzero(keep)[0]
     x = np.append(pp.x[idx], t[-1])
     c = pp.c[:, idx]
+    if cached is not None:
+        _store(cached, x, c)
     return Spline(
         x=np.asarray(x, float),
         c=np.asarray(c, float),
         period_s=float(period),
         source=str(path),
     )
+
+
+def _cache_file(path: Path, smoothing) -> Path | None:
+    import hashlib
+
+    from ._cache import cache_dir
+
+    try:
+        digest = hashlib.sha256(path.read_bytes() + f"|lam={smoothing!r}|v1".encode()).hexdigest()
+    except OSError:
+        return None
+    return cache_dir() / "csv-references" / f"{digest[:32]}.npz"
+
+
+def _store(file: Path, x, c) -> None:
+    """Write a cache entry atomically; a cache that cannot be written is skipped."""
+    import os
+    import tempfile
+
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".tmp.npz")
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, x=x, c=c)
+        os.replace(tmp, file)
+    except OSError:
+        pass
 
 
 def check_feasible(reference, rig, duration: float, allow: bool = False) -> dict:

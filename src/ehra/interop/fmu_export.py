@@ -157,7 +157,7 @@ def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
     Parameters
     ----------
     preset : str
-        Rig preset (``ehra list presets``).
+        Rig preset (``ehra presets`` lists them).
     out : path-like
         Destination ``.fmu`` file.
 

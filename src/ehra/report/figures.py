@@ -129,6 +129,16 @@ def _pump(study, cells, case, out):
     }
 
 
+def _load_phrase(rig) -> str:
+    """How the rig's nominal load shows in the pressures (sign convention of docs/conventions.md)."""
+    load = float(rig.load.torque)
+    if load > 0:
+        return f"the {load:g} N m load is held with P1 > P2"
+    if load < 0:
+        return f"the {-load:g} N m load, acting in +theta, is held with P2 > P1"
+    return "no nominal load"
+
+
 def _pressure(study, cells, case, out):
     plt = _plt()
     feat = study.featured
@@ -147,7 +157,7 @@ def _pressure(study, cells, case, out):
         "case": case,
         "kind": "pressure",
         "title": f"Chamber pressures under {feat.upper()}, {case} reference",
-        "caption": "True chamber pressures of the high-fidelity plant (the 40 N m load is held with P1 > P2).",
+        "caption": f"True chamber pressures of the high-fidelity plant ({_load_phrase(study.rig())}).",
     }
 
 

@@ -85,13 +85,26 @@ def _resolve_disturbance(disturbance, rig: Rig, duration: float) -> Disturbance:
         return Disturbance()
     if isinstance(disturbance, str):
         if disturbance == "paper":
-            return paper_disturbance(float(rig.load.torque), duration)
+            return _warn_events_outside(paper_disturbance(float(rig.load.torque), duration), duration)
         if disturbance == "none":
             return Disturbance()
         raise ConfigError(f"disturbance = {disturbance!r}: expected 'paper', 'none' or a Disturbance")
     if not isinstance(disturbance, Disturbance):
         raise ConfigError(f"disturbance = {disturbance!r}: expected a Disturbance")
-    return disturbance
+    return _warn_events_outside(disturbance, duration)
+
+
+def _warn_events_outside(dist: Disturbance, duration: float) -> Disturbance:
+    """Warn when load steps of ``dist`` fall at or after the end of the run (they never act)."""
+    times = np.atleast_1d(np.asarray(dist.step_times, float))
+    if times.ndim == 1 and times.size and np.any(times >= duration):
+        late = ", ".join(f"{t:g}" for t in times[times >= duration])
+        warnings.warn(
+            f"disturbance: load step(s) at t = {late} s lie outside the {duration:g} s run and never act "
+            f"(the paper's protocol runs 100 s; lengthen the run or give step_times inside it)",
+            stacklevel=3,
+        )
+    return dist
 
 
 def _is_stochastic(rig: Rig, dist: Disturbance) -> bool:
