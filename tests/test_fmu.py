@@ -431,15 +431,21 @@ HIFI_MAP = _with(
 )
 
 
-def test_export_fmu_round_trip_against_native_hifi(tmp_path, capsys):
+@pytest.fixture(scope="session")
+def exported_fmu(tmp_path_factory):
+    """ehra-rig-v1 exported by ``ehra export-fmu`` (once per session)."""
     pytest.importorskip("pythonfmu", reason="pythonfmu is not installed (needed only by ehra export-fmu)")
-    from fmpy.validation import validate_fmu
-
     from ehra.cli import main
 
-    out = tmp_path / "rig.fmu"
+    out = tmp_path_factory.mktemp("export") / "rig.fmu"
     assert main(["export-fmu", "--preset", "ehra-rig-v1", "--out", str(out)]) == 0
-    assert "wrote" in capsys.readouterr().out
+    return out
+
+
+def test_export_fmu_round_trip_against_native_hifi(exported_fmu):
+    from fmpy.validation import validate_fmu
+
+    out = exported_fmu
     assert validate_fmu(str(out)) == []
     # the paper's disturbance and noisy sensors, same seed: the FMU is ehra's own plant
     res = simulate_fmu(out, HIFI_MAP, "pid", "sinusoidal", "paper", rig="ehra-rig-v1", duration=0.3, seed=3)
@@ -449,6 +455,101 @@ def test_export_fmu_round_trip_against_native_hifi(tmp_path, capsys):
     np.testing.assert_allclose(res.signals["theta"], ref.signals["theta"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(res.signals["p1"], ref.signals["p1"], rtol=1e-9)
     np.testing.assert_allclose(res.signals["motor_speed"], ref.signals["motor_speed"], rtol=0, atol=1e-9)
+
+
+def test_exported_model_description_states_units_experiment_and_structure(exported_fmu):
+    from fmpy.model_description import read_model_description
+
+    md = read_model_description(str(exported_fmu))
+    assert md.modelName == md.coSimulation.modelIdentifier == "ehra_rig_v1_hifi"
+    assert md.coSimulation.needsExecutionTool is True  # a Python 3 with ehra and JAX
+    assert (md.defaultExperiment.startTime, md.defaultExperiment.stepSize) == ("0.0", "0.001")
+    units = {v.name: v.unit for v in md.modelVariables}
+    assert units == {"pump_speed": "rad/s", "load_torque": "N.m", "leakage_factor": "1", "theta": "rad",
+                     "omega": "rad/s", "p1": "Pa", "p2": "Pa", "motor_speed": "rad/s", "theta0": "rad"}
+    defs = {u.name: u.baseUnit for u in md.unitDefinitions}
+    assert (defs["N.m"].kg, defs["N.m"].m, defs["N.m"].s) == (1, 2, -2) and defs["rad/s"].rad == 1
+    index = {v.name: i for i, v in enumerate(md.modelVariables)}
+    outs = {u.variable.name: u.dependencies for u in md.outputs}
+    assert outs == {n: [] for n in ("theta", "omega", "p1", "p2", "motor_speed")}
+    init = {u.variable.name: sorted(index[d.name] for d in u.dependencies) for u in md.initialUnknowns}
+    assert init["p1"] == sorted([index["load_torque"], index["theta0"]]) and init["omega"] == []
+    assert all(v.initial == "calculated" and v.start is None for v in md.modelVariables if v.causality == "output")
+    # ehra's map reads these units: scale 1 everywhere
+    info = inspect_fmu(exported_fmu, HIFI_MAP)
+    assert all(v.scale == 1.0 for v in [*info.fmu_map.inputs.values(), *info.fmu_map.outputs.values()])
+
+
+def test_exported_fmu_starts_at_the_rigs_equilibrium_for_its_inputs(exported_fmu):
+    """The outputs at t = 0 are ehra's hifi equilibrium for the load and theta0 given."""
+    import fmpy
+    import jax.numpy as jnp
+
+    from ehra.plant import PlantInput, get_plant
+
+    out = fmpy.simulate_fmu(str(exported_fmu), stop_time=0.001, output_interval=0.001,
+                            start_values={"load_torque": 15.0, "theta0": 0.4}, output=["theta", "p1", "p2"])
+    rig = ehra.get_preset("ehra-rig-v1")
+    hifi = get_plant("hifi")
+    y = hifi.outputs(hifi.initial_state(rig, 0.4, 15.0), PlantInput(0.0, 15.0, 1.0), rig)
+    assert out["theta"][0] == pytest.approx(0.4, abs=1e-15)
+    assert out["p1"][0] == pytest.approx(float(y["p1"]), rel=1e-12)
+    assert out["p2"][0] == pytest.approx(float(y["p2"]), rel=1e-12)
+    assert out["p1"][0] - out["p2"][0] == pytest.approx(15.0 / float(rig.actuator.displacement), rel=1e-9)
+
+
+def _libpython():
+    import sysconfig
+
+    if not sysconfig.get_config_var("Py_ENABLE_SHARED"):
+        return None
+    lib = Path(sysconfig.get_config_var("LIBDIR")) / sysconfig.get_config_var("INSTSONAME")
+    return lib if lib.is_file() else None
+
+
+def test_exported_fmu_in_a_minimal_c_host_runs_and_exits_cleanly(exported_fmu, tmp_path):
+    """A C importer (tests/fixtures/fmu/host.c, built with gcc) loads the exported FMU with
+    the documented requirements (libpython preloaded, PYTHONPATH with ehra), steps it and
+    exits with status 0 (pythonfmu's interpreter used to segfault at unload)."""
+    import os
+    import site
+    import subprocess
+    import sysconfig
+
+    if build.compiler() is None:
+        pytest.skip("gcc not found: the C host cannot be built")
+    lib = _libpython()
+    if lib is None:
+        pytest.skip("this Python has no shared libpython: a C host cannot run a pythonfmu FMU")
+    host = tmp_path / "host"
+    subprocess.run([build.compiler(), "-Wall", "-Wextra", "-Werror", "-I", str(build.fmi2_headers()),
+                    str(HERE / "fixtures" / "fmu" / "host.c"), "-o", str(host), "-ldl"], check=True)
+    unz = tmp_path / "fmu"
+    with zipfile.ZipFile(exported_fmu) as zf:
+        zf.extractall(unz)
+        guid = __import__("re").search(r'guid="([^"]+)"', zf.read("modelDescription.xml").decode()).group(1)
+    src = Path(ehra.__file__).resolve().parent.parent
+    env = dict(os.environ, LD_PRELOAD=str(lib),
+               PYTHONPATH=os.pathsep.join([str(src), *site.getsitepackages(), sysconfig.get_path("purelib")]))
+    so = unz / "binaries" / "linux64" / "ehra_rig_v1_hifi.so"
+    proc = subprocess.run([str(host), str(so), guid, (unz / "resources").as_uri(), "20", "20"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    first, last = (np.array(line.split(), float) for line in proc.stdout.split("\n")[:2])
+    # ehra's own hifi plant: 20 control periods of 30 rad/s against a 20 N m load
+    rig = ehra.get_preset("ehra-rig-v1")
+    from ehra.plant import PlantInput, get_plant
+    from ehra.sim.integrators import integrate
+
+    hifi = get_plant("hifi")
+    x = hifi.initial_state(rig, 0.0, 20.0)
+    inp = PlantInput(30.0, 20.0, 1.0)
+    assert first[2] == pytest.approx(float(hifi.outputs(x, inp, rig)["p1"]), rel=1e-12)
+    for k in range(20):
+        x = integrate(hifi.rhs, k * 1e-3, x, inp, rig, 1e-3, rig.control.substeps, rig.control.method)
+    y = hifi.outputs(x, inp, rig)
+    assert last[0] == 20 and abs(last[1]) > 1e-7
+    np.testing.assert_allclose(last[1:], [float(y[k]) for k in ("theta", "p1", "p2", "motor_speed")], rtol=1e-9, atol=1e-12)
 
 
 def test_export_fmu_errors(tmp_path, capsys):

@@ -35,6 +35,7 @@ Usage::
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -42,7 +43,8 @@ from ..errors import ConfigError, EhraError
 from ..params import to_dict
 from ..presets import get_preset, list_presets
 
-__all__ = ["export_fmu", "configure_parser", "main", "SLAVE_TEMPLATE", "ExportError"]
+__all__ = ["export_fmu", "configure_parser", "main", "SLAVE_TEMPLATE", "ExportError", "model_name",
+           "finish_model_description", "VARIABLE_UNITS"]
 
 
 class ExportError(EhraError):
@@ -53,13 +55,15 @@ SLAVE_TEMPLATE = '''"""ehra high-fidelity plant as a co-simulation FMU (generate
 import json
 import math
 import os
+import sys
 
-from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
+from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
 
 
 class {class_name}(Fmi2Slave):
     author = "ehra {ehra_version}"
-    description = "ehra high-fidelity plant, preset {preset} (runs ehra's JAX model; needs ehra installed)"
+    description = "ehra high-fidelity plant, preset {preset} (runs ehra's JAX model; needs a Python 3 with ehra installed)"
+    default_experiment = DefaultExperiment(start_time=0.0, stop_time={stop_time!r}, step_size={step_size!r})
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -86,9 +90,10 @@ class {class_name}(Fmi2Slave):
         for name, desc in (("theta", "angle [rad]"), ("omega", "speed [rad/s]"),
                            ("p1", "chamber-1 pressure, gauge [Pa]"), ("p2", "chamber-2 pressure, gauge [Pa]"),
                            ("motor_speed", "pump shaft speed [rad/s]")):
-            # initial="exact": the outputs are defined before initialisation (at rest), so
-            # no InitialUnknowns are needed (pythonfmu writes none)
-            self.register_variable(Real(name, causality=out, variability=cont, initial=Fmi2Initial.exact,
+            # initial="calculated": the outputs are the rig's equilibrium at rest for the
+            # theta0 and load_torque given before initialisation (InitialUnknowns, added by
+            # ehra's export after pythonfmu's build)
+            self.register_variable(Real(name, causality=out, variability=cont, initial=Fmi2Initial.calculated,
                                         description=desc))
         self.register_variable(Real("theta0", causality=Fmi2Causality.parameter,
                                     variability=Fmi2Variability.fixed, description="initial angle [rad]"))
@@ -148,7 +153,100 @@ class {class_name}(Fmi2Slave):
             return False
         self.theta, self.omega, self.p1, self.p2, self.motor_speed = y
         return True
+
+    def terminate(self):
+        _release_jax()
+
+    def __del__(self):
+        _release_jax()
+
+
+def _release_jax():
+    """In an interpreter this FMU's binary started itself (a C importer: ``sys.orig_argv``
+    is empty), clear JAX's caches while the process is intact: left to the interpreter's
+    finalisation, which pythonfmu runs from a worker thread at unload, they crash it
+    (segmentation fault at exit). In a Python importer (FMPy) the caller's caches stay."""
+    if getattr(sys, "orig_argv", None) == [] and "jax" in sys.modules:
+        sys.modules["jax"].clear_caches()
 '''
+
+
+#: Unit of each FMU variable and the FMI 2.0 base-unit exponents of each unit.
+VARIABLE_UNITS = {
+    "pump_speed": "rad/s", "load_torque": "N.m", "leakage_factor": "1", "theta": "rad", "omega": "rad/s",
+    "p1": "Pa", "p2": "Pa", "motor_speed": "rad/s", "theta0": "rad",
+}
+UNIT_DEFINITIONS = {
+    "rad": {"rad": "1"},
+    "rad/s": {"rad": "1", "s": "-1"},
+    "N.m": {"kg": "1", "m": "2", "s": "-2"},
+    "Pa": {"kg": "1", "m": "-1", "s": "-2"},
+    "1": {},
+}
+#: Inputs and parameters each calculated output depends on at initialisation.
+INITIAL_DEPENDENCIES = {
+    "theta": ("theta0",),
+    "omega": (),
+    "p1": ("load_torque", "theta0"),
+    "p2": ("load_torque", "theta0"),
+    "motor_speed": (),
+}
+
+
+def model_name(preset: str) -> str:
+    """FMU model name (and model identifier) of ``preset``: ``ehra-rig-v1`` ->
+    ``ehra_rig_v1_hifi`` (a C identifier, ``ehra_`` prefixed only when missing)."""
+    name = "".join(c if c.isalnum() else "_" for c in preset)
+    if not name.startswith("ehra"):
+        name = "ehra_" + name
+    return name + "_hifi"
+
+
+def finish_model_description(xml: str) -> str:
+    """pythonfmu's ``modelDescription.xml`` completed: units and unit definitions, output
+    dependencies (``dependencies=""``: in co-simulation the outputs depend on the state
+    only), the ``InitialUnknowns`` of the calculated outputs, and
+    ``needsExecutionTool="true"`` (the binary runs a Python with ehra)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    cs = root.find("CoSimulation")
+    cs.set("needsExecutionTool", "true")
+    units = ET.Element("UnitDefinitions")
+    for name, exps in UNIT_DEFINITIONS.items():
+        u = ET.SubElement(units, "Unit", name=name)
+        ET.SubElement(u, "BaseUnit", exps)
+    root.insert(list(root).index(cs) + 1, units)
+    index = {}
+    for i, sv in enumerate(root.find("ModelVariables"), start=1):
+        index[sv.get("name")] = i
+        real = sv.find("Real")
+        if real is not None and sv.get("name") in VARIABLE_UNITS:
+            real.set("unit", VARIABLE_UNITS[sv.get("name")])
+    structure = root.find("ModelStructure")
+    outputs = structure.find("Outputs")
+    for unknown in outputs:
+        unknown.set("dependencies", "")
+    initial = ET.SubElement(structure, "InitialUnknowns")
+    for name, deps in INITIAL_DEPENDENCIES.items():
+        ET.SubElement(initial, "Unknown", index=str(index[name]),
+                      dependencies=" ".join(str(index[d]) for d in sorted(deps, key=index.get)))
+    ET.indent(root, space="  ")
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _rewrite_model_description(fmu: Path) -> None:
+    import os
+    import zipfile
+
+    tmp = fmu.with_name(fmu.name + ".tmp")
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            body = src.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                body = finish_model_description(body.decode("utf-8")).encode("utf-8")
+            dst.writestr(item, body)
+    os.replace(tmp, fmu)
 
 
 def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
@@ -185,19 +283,25 @@ def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
         raise ExportError(
             "exporting an FMU needs pythonfmu (pip install pythonfmu; not installed here)"
         ) from None
-    class_name = "ehra_" + "".join(c if c.isalnum() else "_" for c in rig.preset) + "_hifi"
+    class_name = model_name(rig.preset)
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="ehra-export-") as tmp:
         src = Path(tmp) / "src"
         src.mkdir()
         script = src / f"{class_name}.py"
-        script.write_text(SLAVE_TEMPLATE.format(class_name=class_name, preset=rig.preset, ehra_version=__version__))
+        script.write_text(SLAVE_TEMPLATE.format(
+            class_name=class_name, preset=rig.preset, ehra_version=__version__,
+            stop_time=10.0, step_size=float(rig.control.sample_time),
+        ))
         rig_json = src / "rig.json"
         rig_json.write_text(json.dumps(to_dict(rig), indent=1))
         try:
-            FmuBuilder.build_FMU(script, dest=out, project_files=[rig_json], needsExecutionTool="false")
+            built = Path(FmuBuilder.build_FMU(script, dest=Path(tmp) / f"{class_name}.fmu", project_files=[rig_json],
+                                              needsExecutionTool="true"))
         except Exception as exc:
             raise ExportError(f"pythonfmu failed to build {out}: {type(exc).__name__}: {exc}") from None
+        _rewrite_model_description(built)
+        shutil.move(str(built), str(out))
     if not out.is_file():
         raise ExportError(f"pythonfmu reported success but wrote no {out}")
     return out

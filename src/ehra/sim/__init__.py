@@ -102,7 +102,7 @@ def _warn_events_outside(dist: Disturbance, duration: float) -> Disturbance:
         warnings.warn(
             f"disturbance: load step(s) at t = {late} s lie outside the {duration:g} s run and never act "
             f"(the paper's protocol runs 100 s; lengthen the run or give step_times inside it)",
-            stacklevel=3,
+            stacklevel=4,
         )
     return dist
 
