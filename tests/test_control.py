@@ -165,7 +165,7 @@ def test_closed_loop_built_in_python_control_equals_simulate(controller, n):
     plant = ec.plant_iosys(rig, "design", dt=True)
     ctrl = ec.controller_iosys(controller, rig, period=2.0)
     loop = control.interconnect([plant, ctrl], inputs=["r", "r1", "r2", "r3", "load_torque", "leakage_factor"],
-                                outputs=["theta", "pump_speed"], warn_unused=False)
+                                outputs=["theta", "pump_speed"], check_unused=False)
     t = np.arange(n) * float(rig.control.sample_time)
     ref = sample(paper_case("sinusoidal"), t)
     inputs = np.vstack([*(np.asarray(v) for v in ref), np.full(n, 40.0), np.ones(n)])
