@@ -19,9 +19,11 @@ At every control step ``k`` (``t_k = k dt``), as in :mod:`ehra.sim.loop`:
    CVode solver (restarted at each control step, where the held inputs jump).
 
 Before anything runs, the FMU is checked and every problem is reported at once
-(:class:`FmuError`): not an FMU, FMPy's validation of ``modelDescription.xml``, an FMI
-version other than 2.0, no binary for this platform, the interface asked for missing,
-and every mismatch of the map (missing variable, wrong causality or type). During the
+(:class:`FmuError`): not an FMU, FMPy's validation of ``modelDescription.xml`` (an error
+by default, a warning with ``fmu_validation="warn"``), an FMI version other than 2.0, no
+binary for this platform, the interface asked for missing, and every mismatch of the map
+(missing variable, wrong causality or type, a declared unit that does not convert; the
+declared units set the map's conversions, :func:`ehra.interop.fmu_map.resolve_units`). During the
 run, a failed FMI call (``fmi2DoStep`` with its time) and a non-finite output (name,
 value, time) raise :class:`FmuError`. The FMU instance is always terminated and freed
 (``try``/``finally``, also on ``KeyboardInterrupt``) and its extraction folder removed.
