@@ -4,7 +4,8 @@
 to float64 for the whole process (``jax_enable_x64``; every ehra model is written for
 float64) and adds one XLA:CPU compile option to ``XLA_FLAGS``
 (``ehra._cache.configure_xla_cpu``; it changes how XLA:CPU compiles loops, never a
-number). JAX has no per-library precision, only this global flag and the thread-local
+number; ``EHRA_XLA_DEFAULTS=1`` in the environment before the import leaves
+``XLA_FLAGS`` untouched). JAX has no per-library precision, only this global flag and the thread-local
 context ``jax.enable_x64(...)``, with compiled functions cached separately per mode
 (checked with JAX 0.10). So the environments run every JAX computation of their own
 inside ``jax.enable_x64(True)``, and a caller who wants JAX's float32 default back for
