@@ -107,15 +107,17 @@ def batch_torques(n: int = 1000, seed: int = 0) -> np.ndarray:
     return tl
 
 
-def run_batch(load_torques, duration: float = DURATION, store_every: int | None = None):
+def run_batch(load_torques, duration: float = DURATION, store_every: int | None = None, rigs=None):
     """P0 for every load torque, one vmapped program (:func:`ehra.sim.simulate_batch`).
 
-    ``store_every`` defaults to the whole run (scores and final states only: a sweep of
-    1000 runs needs no full-rate time series).
+    ``store_every`` defaults to storing nothing (scores and final states only: a sweep
+    of 1000 runs needs no full-rate time series). ``rigs`` (the rigs of the load
+    torques, :func:`rig`) may be passed to keep their construction out of a timing.
     """
-    n_steps = int(round(duration / 1.0e-3))
+    if rigs is None:
+        rigs = [rig(t) for t in np.asarray(load_torques, float)]
     return simulate_batch(
-        [rig(t) for t in np.asarray(load_torques, float)],
+        rigs,
         "pid",
         REFERENCE,
         "none",
@@ -123,7 +125,8 @@ def run_batch(load_torques, duration: float = DURATION, store_every: int | None 
         gains=GAINS,
         duration=duration,
         x0s=x0(),
-        store_every=n_steps if store_every is None else store_every,
+        store_every=1 if store_every is None else store_every,
+        signals=() if store_every is None else None,
     )
 
 

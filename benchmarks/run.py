@@ -20,6 +20,17 @@ p0_single_vs_c         median over the repetitions of ehra / C, each pair timed 
 p0_batch1000_s         1000 runs (TL uniform in [10, 30] N m), ``simulate_batch``,
                        scores and final states only, in ``--batch-procs`` processes
 p0_batch1000_vs_c1t    over the C one-thread batch (the C loop over scenarios)
+p0_batch_vs_jax_minimal
+                       ``simulate_batch`` (P0, 1000 load torques, scores and final
+                       states only) over ``../shared/bench-reference/p0_jax_vmap.py``
+                       (plain JAX, vmap over the load torque, XLA's default flags, its
+                       own process), same horizon and batch, timed interleaved
+p0_batch1000_peak_rss_gb
+                       peak resident memory of a child process that runs the P0 batch
+                       of 1000 (scores and final states only) once, compile included
+montecarlo10k_s        ``benchmarks/montecarlo10k.py --jobs 2`` (10,000 IBSOC scenarios
+                       of 20 s, hifi plant, rig-tolerance draws); ``--quick``: 500
+                       scenarios, extrapolated to 10,000 (stated in the notes)
 ibsoc_hifi_single_s    IBSOC on ``ehra-rig-v1``, hifi plant, 100-s sinusoidal case with
                        the study's disturbances, after compile, median of 3
 reproduce_cold_s       ``ehra reproduce`` in a subprocess with an empty compilation cache
@@ -52,10 +63,13 @@ import p0  # noqa: E402
 
 TARGETS = {
     "p0_single_vs_c": 2.0,
-    "p0_batch1000_vs_c1t": 0.2,
-    "ibsoc_hifi_single_s": 0.5,
+    "p0_batch1000_vs_c1t": 0.25,
+    "p0_batch_vs_jax_minimal": 1.3,
+    "p0_batch1000_peak_rss_gb": 0.5,
+    "montecarlo10k_s": 240.0,
+    "ibsoc_hifi_single_s": 0.3,
     "p0_compile_s": 3.0,
-    "reproduce_cold_s": 60.0,
+    "reproduce_cold_s": 30.0,
 }
 ANCHORS = {
     "p0_single_s": "C -O2 0.041 s, numba 0.038 s, plain jax scan 0.10 s",
@@ -65,6 +79,9 @@ ANCHORS = {
 FIGURES = (
     "p0_single",
     "p0_batch",
+    "p0_jax",
+    "p0_rss",
+    "montecarlo",
     "ibsoc",
     "python_control",
     "reproduce",
@@ -234,6 +251,92 @@ def fig_p0_batch(exe, workdir, n: int, horizon: float, n_procs: int, c_n: int, o
     )
 
 
+def _default_xla_env() -> dict:
+    """The environment without the XLA option ``import ehra`` adds (the yardstick runs
+    with XLA's default flags, as written)."""
+    from ehra._cache import _SMALL_LOOP_OPTION
+
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if _SMALL_LOOP_OPTION not in f]
+    env["XLA_FLAGS"] = " ".join(flags)
+    if not env["XLA_FLAGS"]:
+        env.pop("XLA_FLAGS")
+    return env
+
+
+def fig_p0_jax(n: int, horizon: float, reps: int, out: dict, notes: dict):
+    """ehra's batch against the plain-JAX yardstick, interleaved: one ehra measurement
+    (median of 3 calls), one yardstick process (median of its 3 calls), ..."""
+    script = p0.SHARED / "bench-reference" / "p0_jax_vmap.py"
+    if not script.is_file():
+        out["p0_batch_vs_jax_minimal"] = None
+        notes["p0_jax"] = f"missing: {script}"
+        return
+    tl = p0.batch_torques(n)
+    rigs = [p0.rig(t) for t in tl]
+    p0.run_batch(tl, horizon, rigs=rigs)  # compile
+    env = _default_xla_env()
+    e_med, j_med, ratios = [], [], []
+    for _ in range(reps):
+        e = statistics.median(_timed(lambda: p0.run_batch(tl, horizon, rigs=rigs))[0] for _ in range(3))
+        proc = subprocess.run([sys.executable, str(script), repr(horizon), str(n)], env=env,
+                              capture_output=True, text=True, check=True)
+        line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
+        j = statistics.median(json.loads(line[len("RESULT "):])["times_s"])
+        e_med.append(e)
+        j_med.append(j)
+        ratios.append(e / j)
+    out["p0_batch_jax_ehra_s"] = statistics.median(e_med)
+    out["p0_batch_jax_minimal_s"] = statistics.median(j_med)
+    out["p0_batch_vs_jax_minimal"] = statistics.median(ratios)
+    notes["p0_jax"] = (
+        f"{n} scenarios x {horizon:g} s, {reps} interleaved rounds (ehra: median of 3 calls of simulate_batch "
+        f"with scores and final states only, rigs built beforehand; yardstick: p0_jax_vmap.py in its own "
+        f"process, XLA default flags, median of its 3 calls); ratio = median over rounds"
+    )
+
+
+def _rss_worker_main(n: int, horizon: float) -> int:
+    tl = p0.batch_torques(n)
+    t0 = time.perf_counter()
+    res = p0.run_batch(tl, horizon)
+    wall = time.perf_counter() - t0
+    rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({"peak_rss_gb": rss_kb / 1024**2, "wall_s": wall,
+                      "final_theta_0": float(res.final_state[0, 0])}), flush=True)
+    return 0
+
+
+def fig_p0_rss(n: int, horizon: float, out: dict, notes: dict):
+    proc = subprocess.run([sys.executable, str(HERE / "run.py"), "--_rss-worker", str(n), repr(horizon)],
+                          capture_output=True, text=True, check=True)
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    out["p0_batch1000_peak_rss_gb"] = res["peak_rss_gb"]
+    out["p0_batch1000_rss_run_s"] = res["wall_s"]
+    notes["p0_rss"] = (
+        f"peak RSS (ru_maxrss) of a child process running {n} x {horizon:g} s P0 once (scores and final "
+        f"states only; Python, JAX and the compile included): {res['peak_rss_gb']:.3f} GB in {res['wall_s']:.1f} s"
+    )
+
+
+def fig_montecarlo(quick: bool, jobs: int, out: dict, notes: dict):
+    n = 500 if quick else 10_000
+    cmd = [sys.executable, str(HERE / "montecarlo10k.py"), "--n", str(n), "--jobs", str(jobs)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        out["montecarlo10k_s"] = None
+        notes["montecarlo"] = f"failed (rc {proc.returncode}): {proc.stderr.strip()[-400:]}"
+        return
+    res = json.loads(proc.stdout[proc.stdout.index("{"):])
+    out["montecarlo10k_s"] = res["montecarlo10k_s"]
+    out["montecarlo10k_cpu_s_per_scenario"] = res["cpu_s_per_scenario"]
+    notes["montecarlo"] = (
+        f"`montecarlo10k.py --n {n} --jobs {jobs}`: {res['how']}; measured {res['measured_s']} s for {n}, "
+        f"{res['failed_runs']} failed runs, chunk size {res['chunk_size']}"
+        + (" (QUICK: extrapolated from 500 scenarios)" if quick else "")
+    )
+
+
 def fig_ibsoc(horizon: float, out: dict, notes: dict):
     from ehra.controllers import get_controller, list_controllers
     from ehra.sim import simulate
@@ -347,6 +450,8 @@ def main(argv=None) -> int:
         argv = sys.argv[1:]
     if argv and argv[0] == "--_batch-worker":
         return _worker_main(argv[1], float(argv[2]))
+    if argv and argv[0] == "--_rss-worker":
+        return _rss_worker_main(int(argv[1]), float(argv[2]))
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short horizons and small batches (ratios only)")
     ap.add_argument("--json", metavar="FILE", help="write the figures as JSON")
@@ -381,6 +486,14 @@ def main(argv=None) -> int:
             figs["p0_single_s_100"] = figs["p0_single_s"] * (100.0 / h_single)
         if "p0_batch" in only and exe is not None:
             fig_p0_batch(exe, tmp, n_batch, h_batch, args.batch_procs, c_batch_n, figs, notes)
+        if "p0_jax" in only:
+            fig_p0_jax(1000, 1.0 if quick else 10.0, 3, figs, notes)
+        if "p0_rss" in only:
+            fig_p0_rss(1000, 10.0 if quick else 100.0, figs, notes)
+            if quick:
+                notes["p0_rss"] += " (QUICK: 10 s instead of 100 s; memory does not grow with the horizon)"
+        if "montecarlo" in only:
+            fig_montecarlo(quick, args.batch_procs, figs, notes)
         if "ibsoc" in only:
             fig_ibsoc(h_single, figs, notes)
         if "python_control" in only:

@@ -18,8 +18,9 @@ max_abs_err_rad    rad       max |e|
 mean_abs_err_rad   rad       mean |e|
 std_err_rad        rad       standard deviation of e
 effort_rms_rad_s   rad/s     RMS of the pump-speed command
-chatter_p99_rad_s  rad/s     99th percentile of |u_k - u_{k-1}| (per control step), from a
-                             log-spaced histogram (bin ratio 1.023: within 2.3 %)
+chatter_p99_rad_s  rad/s     99th percentile of |u_k - u_{k-1}| (per control step), streaming
+                             P-square estimate (Jain & Chlamtac 1985: five markers, no
+                             histogram, no storage; accuracy in docs/performance.md)
 saturated_frac     -         fraction of samples with |u| at the drive speed limit
 pump_energy_J      J         sum of |D_p (P1 - P2) w_pump| dt (pump shaft energy, ideal pump)
 ================== ========= ==============================================================
@@ -33,12 +34,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 __all__ = ["MetricState", "init", "update", "finalize", "from_signals", "METRIC_NAMES", "final_window"]
 
-_HIST_LO, _HIST_HI, _HIST_BINS = 1e-6, 1e4, 1000
-_LOG_LO, _LOG_HI = np.log10(_HIST_LO), np.log10(_HIST_HI)
+#: quantile of |du| reported as ``chatter_p99_rad_s``
+CHATTER_Q = 0.99
 
 
 class _Acc(NamedTuple):
@@ -55,12 +55,27 @@ class _Acc(NamedTuple):
     energy: jax.Array
 
 
+class P2State(NamedTuple):
+    """P-square quantile estimator (five markers) of one quantile ``p``.
+
+    ``q``: marker heights (the first five samples, sorted, until there are five);
+    ``pos``: their positions (0-based ranks); ``want``: the desired positions (each a
+    tuple of five scalars: separate contiguous vectors in a vmapped batch);
+    ``count``: samples seen.
+    """
+
+    q: tuple
+    pos: tuple
+    want: tuple
+    count: jax.Array
+
+
 class MetricState(NamedTuple):
-    """Accumulators of the whole run, of the final window, and the |du| histogram."""
+    """Accumulators of the whole run, of the final window, and the |du| quantile."""
 
     whole: _Acc
     window: _Acc
-    hist: jax.Array
+    chatter: P2State
 
 
 def final_window(duration: float) -> float:
@@ -73,8 +88,74 @@ def _acc0():
     return _Acc(z, z, z, z, z, z, z, z, z, z, z)
 
 
+def p2_init(p: float = CHATTER_Q) -> P2State:
+    """Empty P-square estimator of the ``p`` quantile."""
+    want = tuple(jnp.asarray(v) for v in (0.0, 2.0 * p, 4.0 * p, 2.0 + 2.0 * p, 4.0))
+    return P2State(
+        tuple(jnp.asarray(jnp.inf) for _ in range(5)), tuple(jnp.asarray(float(i)) for i in range(5)), want,
+        jnp.asarray(0.0),
+    )
+
+
+def p2_update(st: P2State, x, p: float = CHATTER_Q) -> P2State:
+    """Add one sample ``x`` to the P-square estimator (Jain & Chlamtac 1985).
+
+    Scalar arithmetic and selects only (no sort, no scatter), so that it stays cheap
+    inside the vmapped loop. The first five samples are kept sorted (insertion by
+    selects); from the sixth on the markers move by the piecewise-parabolic rule."""
+    q, pos, want = list(st.q), list(st.pos), list(st.want)
+    filling = st.count < 5
+    # --- the first five samples: insert x into the sorted prefix
+    rank = sum(jnp.where(q[j] <= x, 1.0, 0.0) for j in range(5))
+    ins = [jnp.where(j < rank, q[j], jnp.where(j == rank, x, q[j - 1] if j else x)) for j in range(5)]
+    # --- regular P-square step
+    lo = x < q[0]
+    hi = x > q[4]
+    q[0] = jnp.where(lo, x, q[0])
+    q[4] = jnp.where(hi, x, q[4])
+    # the cell k of x (0..3): markers i > k move up by one
+    for i in (1, 2, 3):
+        pos[i] = pos[i] + jnp.where(x < q[i], 1.0, 0.0)
+    pos[4] = pos[4] + 1.0
+    dn = (0.0, p / 2.0, p, (1.0 + p) / 2.0, 1.0)
+    want = [want[i] + dn[i] for i in range(5)]
+    for i in (1, 2, 3):
+        d = want[i] - pos[i]
+        move = ((d >= 1.0) & (pos[i + 1] - pos[i] > 1.0)) | ((d <= -1.0) & (pos[i - 1] - pos[i] < -1.0))
+        ds = jnp.where(d >= 0.0, 1.0, -1.0)
+        gap_up = pos[i + 1] - pos[i]
+        gap_dn = pos[i] - pos[i - 1]
+        dq_up = q[i + 1] - q[i]
+        dq_dn = q[i] - q[i - 1]
+        # parabolic prediction, one division:
+        # q + ds/(n+ - n-) [(n - n- + ds)(q+ - q)/(n+ - n) + (n+ - n - ds)(q - q-)/(n - n-)]
+        num = (gap_dn + ds) * dq_up * gap_dn + (gap_up - ds) * dq_dn * gap_up
+        qp = q[i] + ds * num / ((gap_up + gap_dn) * gap_up * gap_dn)
+        # linear fallback towards the neighbour in the direction ds
+        up = ds > 0
+        lin = q[i] + ds * jnp.where(up, dq_up, -dq_dn) / jnp.where(up, gap_up, gap_dn)
+        new = jnp.where((q[i - 1] < qp) & (qp < q[i + 1]), qp, lin)
+        q[i] = jnp.where(move, new, q[i])
+        pos[i] = pos[i] + jnp.where(move, ds, 0.0)
+    return P2State(
+        tuple(jnp.where(filling, a, b) for a, b in zip(ins, q)),
+        tuple(jnp.where(filling, a, b) for a, b in zip(st.pos, pos)),
+        tuple(jnp.where(filling, a, b) for a, b in zip(st.want, want)),
+        st.count + 1.0,
+    )
+
+
+def p2_value(st: P2State, p: float = CHATTER_Q):
+    """The estimate: the middle marker; with fewer than five samples, the sample of
+    rank ``ceil(p n) - 1`` of the sorted ones (0 without samples)."""
+    n = st.count
+    i = jnp.clip(jnp.ceil(p * n) - 1.0, 0.0, 4.0)
+    few = sum(jnp.where(i == j, st.q[j], 0.0) for j in range(5))
+    return jnp.where(n >= 5, st.q[2], jnp.where(n > 0, few, 0.0))
+
+
 def init() -> MetricState:
-    return MetricState(_acc0(), _acc0(), jnp.zeros(_HIST_BINS + 1))
+    return MetricState(_acc0(), _acc0(), p2_init())
 
 
 def _acc_update(a: _Acc, w, e, r, u, sat, power, r_thresh, dt):
@@ -119,14 +200,7 @@ def update(state: MetricState, e, r, u, du, saturated, power, in_window, r_thres
     sat = jnp.asarray(saturated, float)
     whole = _acc_update(state.whole, 1.0, e, r, u, sat, power, r_thresh, dt)
     window = _acc_update(state.window, jnp.asarray(in_window, float), e, r, u, sat, power, r_thresh, dt)
-    logv = jnp.log10(jnp.maximum(jnp.abs(du), 1e-300))
-    idx = jnp.where(
-        jnp.abs(du) < _HIST_LO,
-        0,
-        1 + jnp.clip(((logv - _LOG_LO) / (_LOG_HI - _LOG_LO) * _HIST_BINS).astype(int), 0, _HIST_BINS - 1),
-    )
-    hist = state.hist.at[idx].add(1.0)
-    return MetricState(whole, window, hist)
+    return MetricState(whole, window, p2_update(state.chatter, jnp.abs(du)))
 
 
 def _finalize_acc(a: _Acc, suffix: str) -> dict:
@@ -162,19 +236,11 @@ def _finalize_acc(a: _Acc, suffix: str) -> dict:
     return named
 
 
-def _hist_quantile(hist, q):
-    total = jnp.sum(hist)
-    cum = jnp.cumsum(hist)
-    i = jnp.argmax(cum >= q * total)
-    centre = 10.0 ** (_LOG_LO + (i - 0.5) / _HIST_BINS * (_LOG_HI - _LOG_LO))
-    return jnp.where(i == 0, 0.0, centre)
-
-
 def finalize(state: MetricState) -> dict:
     """Scores (a dict of scalars, names as in the module docstring)."""
     out = _finalize_acc(state.whole, "")
     out.update(_finalize_acc(state.window, "_last20"))
-    out["chatter_p99_rad_s"] = _hist_quantile(state.hist, 0.99)
+    out["chatter_p99_rad_s"] = p2_value(state.chatter)
     return out
 
 

@@ -260,11 +260,13 @@ def step(state: BSState, obs, ref, params: BSParams):
     u_fb = (-z2 - g.k3 * z3 + a3_dot + f * (dp.displacement * x2 + kl_hat * x3)) / (f * dp.pump_displacement)
 
     # --- learning feed-forward
-    u_ff = ilc_mod.ilc_current(state.ilc, params.learn)
+    # the sample index from the loop's time t = k dt (unbatched in a vmapped batch)
+    k_ilc = jnp.round(obs.t / params.dt).astype(jnp.int32)
+    u_ff = ilc_mod.ilc_current(state.ilc, params.learn, k_ilc)
     u = jnp.clip(u_fb + u_ff, -params.u_max, params.u_max)
     mode = g.ilc if params.learn else "off"
     rec = (ref.r - obs.theta) if mode == "robust" else u
-    ilc_state = ilc_mod.ilc_step(state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_taps, params.ilc_delay)
+    ilc_state = ilc_mod.ilc_step(state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_taps, params.ilc_delay, k_ilc)
 
     # --- observers and adaptation for the next sample
     if g.state_source == "observer":

@@ -166,15 +166,30 @@ def paper_update(u_rec, gamma):
     return gamma * u_rec
 
 
-def ilc_current(state: IlcState, enabled: bool):
-    """Feed-forward at the current sample [rad/s] (0 when learning is off)."""
+def _read(a, i):
+    """``a[i]`` as a dynamic slice (no gather, also when ``a`` is batched and ``i`` not)."""
+    return jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
+
+
+def _write(a, i, v):
+    """``a.at[i].set(v)`` as a dynamic update slice (no scatter)."""
+    return jax.lax.dynamic_update_slice(a, jnp.reshape(jnp.asarray(v, a.dtype), (1,)), (i,))
+
+
+def ilc_current(state: IlcState, enabled: bool, k=None):
+    """Feed-forward at the current sample [rad/s] (0 when learning is off).
+
+    ``k``: the sample index (default ``state.k``). The controllers pass the index of the
+    loop's time, ``round(t / dt)``, which is the same number; in a vmapped batch it is
+    one unbatched index for every member, so memory reads and writes stay slices."""
     if not enabled:
         return jnp.asarray(0.0)
     n = state.ff.shape[0]
-    return state.ff[state.k % n]
+    k = state.k if k is None else k
+    return _read(state.ff, k % n)
 
 
-def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay) -> IlcState:
+def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=None) -> IlcState:
     """Record ``value`` at the current sample and update the memory (streaming).
 
     Call after :func:`ilc_current` of the same sample.
@@ -191,18 +206,21 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay) -> I
         :func:`q_kernel` (robust form; ``M`` must match ``state.rec``).
     delay : int
         Advance ``delta`` [samples] (robust form), ``delta + M < n``.
+    k : int, optional
+        The sample index (default ``state.k``, see :func:`ilc_current`).
 
     Returns
     -------
     IlcState
     """
-    k = state.k
+    k_next = state.k + 1
+    k = state.k if k is None else jnp.asarray(k, state.k.dtype)
     if mode == "off":
-        return state._replace(k=k + 1)
+        return state._replace(k=k_next)
     n = state.ff.shape[0]
     if mode == "paper":
-        ff = state.ff.at[k % n].set(paper_update(value, gamma))
-        return IlcState(ff, state.rec, k + 1)
+        ff = _write(state.ff, k % n, paper_update(value, gamma))
+        return IlcState(ff, state.rec, k_next)
     w = state.rec.shape[0] // 2
     m_half = (w - 1) // 2
     if q_taps.shape[-1] != w:
@@ -210,7 +228,7 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay) -> I
     delay = jnp.asarray(delay, dtype=k.dtype)
     # s(k - delta) = ff(k - delta) + L e(k); ff(k - delta) is still in its slot
     tau = k - delay
-    s_new = state.ff[tau % n] + gain * value
+    s_new = _read(state.ff, tau % n) + gain * value
     # the ring is stored twice (slots j and j + w) so that any w consecutive samples
     # are one contiguous slice
     rec = jax.lax.dynamic_update_slice(state.rec, jnp.stack([s_new]), (tau % w,))
@@ -220,5 +238,5 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay) -> I
     window = jax.lax.dynamic_slice(rec, ((t - m_half) % w,), (w,))
     new = jnp.dot(q_taps, window)
     slot = t % n
-    ff = state.ff.at[slot].set(jnp.where(t >= 0, new, state.ff[slot]))
-    return IlcState(ff, rec, k + 1)
+    ff = _write(state.ff, slot, jnp.where(t >= 0, new, _read(state.ff, slot)))
+    return IlcState(ff, rec, k_next)

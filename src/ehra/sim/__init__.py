@@ -23,7 +23,7 @@ from ..params import Rig, to_dict
 from ..plant import get_plant
 from ..presets import get_preset
 from ..references import evaluate, paper_case
-from .loop import LoopConfig, run, run_batch
+from .loop import LoopConfig, run, run_batch, varying_leaves
 from .result import Result
 
 __all__ = ["simulate", "simulate_batch", "Result", "n_steps_for", "scenario_seeds", "stack"]
@@ -185,6 +185,7 @@ def simulate(
     delay_steps: int = 0,
     allow_infeasible: bool = False,
     raise_on_nonfinite: bool = False,
+    segment_steps: int | None = None,
 ) -> Result:
     """Simulate one closed-loop run.
 
@@ -219,6 +220,10 @@ def simulate(
         Run (with a warning) a reference faster than the pump or outside the stroke.
     raise_on_nonfinite : bool
         Raise :class:`SimulationError` instead of returning a failed Result.
+    segment_steps : int, optional
+        Control steps per compiled segment (default: about half a second of work each,
+        :func:`ehra.sim.loop.segment_steps_for`; 0: one segment). Ctrl-C stops a run
+        between two segments; the result does not depend on the segmentation.
 
     Returns
     -------
@@ -243,9 +248,12 @@ def simulate(
     th0 = float(stats[4]) if theta0 is None else float(theta0)
     cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, _is_stochastic(rig, dist), float(duration))
     key = jax.random.PRNGKey(int(seed))
-    out = run(cfg, rig, cparams, reference, dist, key, jnp.asarray(th0), jnp.asarray(float(stats[0])), x0)
+    out = run(
+        cfg, rig, cparams, reference, dist, key, jnp.asarray(th0), jnp.asarray(float(stats[0])), x0,
+        segment_steps=segment_steps,
+    )
     res = Result(
-        signals={k: np.asarray(v) for k, v in out["signals"].items()},
+        signals=out["signals"],
         metrics={k: float(v) for k, v in out["metrics"].items()},
         meta=_meta(rig, spec, g, model, reference, dist, duration, dt, store_every, delay_steps, seed=int(seed)),
         first_bad_step=int(out["first_bad_step"]),
@@ -281,6 +289,8 @@ def simulate_batch(
     delay_steps: int = 0,
     allow_infeasible: bool = False,
     design_rigs=None,
+    signals: Sequence[str] | None = None,
+    segment_steps: int | None = None,
 ) -> Result:
     """Simulate a batch of scenarios in one vmapped, compiled program.
 
@@ -292,6 +302,22 @@ def simulate_batch(
     ``design_rigs`` (one rig or a list, default: ``rigs``) are the rigs the controllers
     are designed on (``spec.make_params``): pass the nominal rig to run controllers tuned
     on nominal values against perturbed plants (Monte Carlo).
+
+    Only what differs between members is mapped: every parameter (leaf of the stacked
+    rigs, controller parameters, references, disturbances, initial states, keys) with
+    the same value in every member stays one unbatched value in the compiled program
+    (:func:`ehra.sim.loop.varying_leaves`); the batch still equals the single runs.
+
+    Parameters
+    ----------
+    signals : sequence of str, optional
+        Names of the signals to store (default: all, as :func:`simulate`; ``()``:
+        none, only scores, final states and ``first_bad_step``, so that memory does
+        not grow with ``duration``). Unknown names are errors.
+    segment_steps : int, optional
+        Control steps per compiled segment (default: about
+        :data:`ehra.sim.loop.SEGMENT_WORK` scenario-steps per segment; 0: one
+        segment). Ctrl-C stops between two segments.
 
     Returns
     -------
@@ -312,22 +338,48 @@ def simulate_batch(
     seeds = [int(s) for s in seeds]
     if len(seeds) != size:
         raise ConfigError(f"seeds has {len(seeds)} entries: expected {size} (the batch size)")
-    rig_list = [_resolve_rig(r) for r in _as_list(rigs, size, "rigs")]
+    rig_in = _as_list(rigs, size, "rigs")
+    memo: dict = {}
+
+    def once(kind, obj, make):
+        # each distinct input object is resolved once (a Monte Carlo shares most of them)
+        k = (kind, id(obj))
+        if k not in memo:
+            memo[k] = (obj, make(obj))
+        return memo[k][1]
+
+    rig_list = [once("rig", r, _resolve_rig) for r in rig_in]
     ref_list = [_resolve_reference(r) for r in _as_list(references, size, "references")]
-    dts = {float(r.control.sample_time) for r in rig_list}
+    dts = {float(r.control.sample_time) for r in {id(r): r for r in rig_list}.values()}
     if len(dts) != 1:
         raise ConfigError(f"batch members have different sample times {sorted(dts)}: expected one")
     dt = dts.pop()
     n_steps = n_steps_for(duration, dt)
     _check_options(store_every, delay_steps, n_steps)
     dist_list = [_resolve_disturbance(d, r, duration) for d, r in zip(_as_list(disturbances, size, "disturbances"), rig_list)]
-    gain_list = [_gains_for(spec, g) for g in _as_list(gains, size, "gains")]
-    design_list = rig_list if design_rigs is None else [_resolve_rig(r) for r in _as_list(design_rigs, size, "design_rigs")]
-    cparams = stack([spec.make_params(r, g, _period(ref)) for r, g, ref in zip(design_list, gain_list, ref_list)])
+    gains_in = _as_list(gains, size, "gains")
+    gain_list = [once("gains", g, lambda g: _gains_for(spec, g)) for g in gains_in]
+    design_list = rig_list if design_rigs is None else [
+        once("rig", r, _resolve_rig) for r in _as_list(design_rigs, size, "design_rigs")
+    ]
+    # one make_params per distinct (design rig, gains, period): the learning controllers'
+    # kernels are computed on the host and a Monte Carlo shares them
+    param_memo: dict = {}
+    cparam_list = []
+    for r, g_in, g, ref in zip(design_list, gains_in, gain_list, ref_list):
+        key = (id(r), id(g_in), _period(ref))
+        if key not in param_memo:
+            param_memo[key] = spec.make_params(r, g, _period(ref))
+        cparam_list.append(param_memo[key])
+    cparams = stack(cparam_list)
     rig_b = stack(rig_list)
     ref_b = stack(ref_list)
     dist_b = stack(dist_list)
-    stats = _reference_stats(ref_b, duration, dt)
+    ref_shared = not any(varying_leaves(ref_b))
+    if ref_shared:
+        stats = [np.repeat(st, size) for st in _reference_stats(stack(ref_list[:1]), duration, dt)]
+    else:
+        stats = _reference_stats(ref_b, duration, dt)
     _check_refs(stats, rig_b, allow_infeasible)
     x0_b = None
     if x0s is not None:
@@ -337,19 +389,39 @@ def simulate_batch(
             theta0s = [float(x[0]) for x in x0_b]
     th0 = stats[4] if theta0s is None else np.asarray(_as_list(theta0s, size, "theta0s"), float)
     stochastic = any(_is_stochastic(r, d) for r, d in zip(rig_list, dist_list))
-    cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, stochastic, float(duration))
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    out = run_batch(cfg, rig_b, cparams, ref_b, dist_b, keys, jnp.asarray(th0, float), jnp.asarray(stats[0]), x0_b)
+    stored = _check_signals(signals, spec)
+    cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, stochastic, float(duration), stored)
+    keys = np.asarray(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, dtype=jnp.int64)))
+    args = (rig_b, cparams, ref_b, dist_b, keys, np.asarray(th0, float), np.asarray(stats[0], float), x0_b)
+    batched = list(varying_leaves(args))
+    if not any(batched):  # nothing varies: map the keys, so that the batch axis exists
+        batched[len(jax.tree.leaves(args[:4]))] = True
+    out = run_batch(cfg, *args, batched=tuple(batched), segment_steps=segment_steps)
     meta = _meta(rig_list[0], spec, gain_list[0], model, ref_list[0], dist_list[0], duration, dt, store_every, delay_steps)
     meta["seeds"] = seeds
     meta["batch_size"] = size
     return Result(
-        signals={k: np.asarray(v) for k, v in out["signals"].items()},
+        signals=out["signals"],
         metrics={k: np.asarray(v) for k, v in out["metrics"].items()},
         meta=meta,
         first_bad_step=np.asarray(out["first_bad_step"]),
         final_state=np.asarray(out["final_state"]),
     )
+
+
+def _check_signals(signals, spec):
+    """``signals`` as the tuple of ``LoopConfig.signals`` (``None``: all)."""
+    if signals is None:
+        return None
+    if isinstance(signals, str):
+        raise ConfigError(f"signals = {signals!r}: expected a sequence of signal names, not one string")
+    names = tuple(dict.fromkeys(str(s) for s in signals))
+    from .loop import SIGNALS
+
+    for name in names:
+        if name not in SIGNALS and not name.startswith("ctrl_"):
+            raise ConfigError(f"unknown signal {name!r}: expected one of {list(SIGNALS)} or ctrl_<diagnostic>")
+    return names
 
 
 def _meta(rig, spec, gains, model, reference, dist, duration, dt, store_every, delay_steps, seed=None) -> dict:

@@ -17,6 +17,7 @@ classical RK4 at 10 kHz for a 1 kHz controller, is chosen because:
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 __all__ = ["step_rk4", "step_rk2", "step_euler", "integrate", "METHODS"]
 
@@ -46,15 +47,53 @@ def step_euler(rhs, t, x, u, params, h):
 METHODS = {"rk4": step_rk4, "rk2": step_rk2, "euler": step_euler}
 
 
+def _componentwise(rhs):
+    """``rhs`` on a tuple of state components (each of any batch shape): the state is
+    stacked only at the call, so the stage arithmetic of a vmapped batch runs on
+    contiguous ``(batch,)`` vectors instead of the columns of a ``(batch, n_x)`` array."""
+
+    def f(t, xs, u, params):
+        dx = rhs(t, jnp.stack(xs), u, params)
+        return tuple(dx[i] for i in range(len(xs)))
+
+    return f
+
+
+class _Tuple:
+    """The arithmetic of the steppers (``x + a * k``) on tuples of components."""
+
+    __slots__ = ("v",)
+
+    def __init__(self, v):
+        self.v = tuple(v)
+
+    def __add__(self, o):
+        return _Tuple(a + b for a, b in zip(self.v, o.v))
+
+    def __rmul__(self, c):
+        return _Tuple(c * a for a in self.v)
+
+    __mul__ = __rmul__
+
+
 def integrate(rhs, t0, x, u, params, dt, substeps: int, method: str = "rk4"):
     """Integrate over ``[t0, t0 + dt]`` with ``substeps`` steps of ``method``, ``u`` held.
 
     The substeps are a rolled ``fori_loop``: unrolled, XLA:CPU compiles several times
-    longer and runs slower (docs/performance.md)."""
+    longer and runs slower (docs/performance.md). The state is carried as a tuple of
+    its components (same operations, same values; faster when vmapped); ``x`` may be
+    that tuple already, and the result is then a tuple too."""
     stepper = METHODS[method]
     h = dt / substeps
+    frhs = _componentwise(rhs)
 
-    def body(j, xj):
-        return stepper(rhs, t0 + j * h, xj, u, params, h)
+    def rhs_t(t, xt, u_, p_):
+        return _Tuple(frhs(t, xt.v, u_, p_))
 
-    return jax.lax.fori_loop(0, substeps, body, x)
+    def body(j, xs):
+        return stepper(rhs_t, t0 + j * h, _Tuple(xs), u, params, h).v
+
+    if isinstance(x, tuple):
+        return jax.lax.fori_loop(0, substeps, body, x)
+    xs = jax.lax.fori_loop(0, substeps, body, tuple(x[i] for i in range(x.shape[0])))
+    return jnp.stack(xs)

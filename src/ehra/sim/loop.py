@@ -12,9 +12,31 @@ At every control step ``k`` (``t_k = k dt``):
 
 The loop is a ``jax.lax.scan`` over control steps (nested in blocks of ``store_every``
 steps so that only every ``store_every``-th sample is stored, while the scores see
-every sample). :func:`run` is the single run; :func:`run_batch` is ``jax.vmap`` of it.
+every sample; ``LoopConfig.signals`` names the stored signals, ``()`` stores none, so
+that a scores-only run keeps nothing per step and its memory does not grow with the
+horizon).
+
+Segments. A run is a chain of compiled *segments* of a fixed number of control
+steps: ``_init`` builds the loop state, ``_advance`` runs one segment (carry in,
+carry out, the step index ``k0`` of its first step as data) and ``_finish`` turns a
+carry into scores and the final state (each segment returns them; a run of one
+segment is one compiled program, init included). The Python
+driver (:func:`run`, :func:`run_batch`) waits for each segment before it starts the
+next, so ``KeyboardInterrupt`` (Ctrl-C) stops a long run within one segment (about
+half a second of wall time by default, :func:`segment_steps_for`). Every step does the
+same operations whatever the segmentation, so the result does not depend on it
+(tested: bitwise identical).
+
+Batches. :func:`run_batch` is ``jax.vmap`` of the same single run. Only the leaves of
+the arguments that differ between members are mapped (``batched``: one flag per leaf
+of the flattened arguments, as :func:`varying_leaves` finds them); the shared ones
+(the rig parameters a study does not vary, the sample time, the reference, ...) stay
+unbatched scalars in the compiled program, so that the cost per scenario-step is the
+arithmetic of what varies.
+
 Both are compiled once per static configuration (plant, controller, number of steps,
-storage, delay, randomness, and the pytree structure of the arguments).
+segment length, storage, delay, randomness, the pytree structure of the arguments and
+which leaves are batched).
 
 Randomness: one key per scenario (``jax.random.PRNGKey(seed)``); the normals of step
 ``k`` are drawn from ``fold_in(key, k)``, so a scenario's noise does not depend on the
@@ -28,6 +50,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import disturbances as dist_mod
 from .. import metrics as met
@@ -36,11 +59,32 @@ from ..references import evaluate
 from ..sensors import measure, sensor_init
 from .integrators import integrate
 
-__all__ = ["run", "run_batch", "LoopConfig"]
+__all__ = [
+    "run",
+    "run_batch",
+    "LoopConfig",
+    "SIGNALS",
+    "segment_steps_for",
+    "varying_leaves",
+]
+
+#: Signals every run can store (``ctrl_<name>`` diagnostics of the controller come on top).
+SIGNALS = (
+    "t", "ref", "ref_d", "theta", "omega", "p1", "p2", "motor_speed", "u", "load_torque",
+    "leakage_factor", "meas_theta", "meas_omega", "meas_p1", "meas_p2",
+)
+
+#: Scenario-steps per segment aimed at by :func:`segment_steps_for` (about 0.2-1 s of
+#: wall time on one core of the reference machine for the high-fidelity plant).
+SEGMENT_WORK = 400_000
 
 
 class LoopConfig(NamedTuple):
-    """Static configuration of a compiled loop (hashable)."""
+    """Static configuration of a compiled loop (hashable).
+
+    ``signals``: names of the stored signals (``None``: all of :data:`SIGNALS` and the
+    controller's diagnostics; ``()``: none, scores and final state only).
+    """
 
     plant: object
     controller: object
@@ -49,101 +93,271 @@ class LoopConfig(NamedTuple):
     delay_steps: int = 0
     stochastic: bool = True
     duration: float = 0.0
+    signals: tuple | None = None
 
 
-def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None):
-    plant, ctrl = cfg.plant, cfg.controller
-    dt = rig.control.sample_time
-    n_sub = rig.control.substeps
-    method = rig.control.method
-    u_limit = rig.drive.speed_limit
-    r_thresh = 0.01 * ref_peak
-    w_start = cfg.duration - met.final_window(cfg.duration)
+class _Args(NamedTuple):
+    rig: object
+    cparams: object
+    reference: object
+    disturbance: object
+    key: object
+    theta0: object
+    ref_peak: object
+    x0: object
 
-    key_init, key_steps = jax.random.split(key)
-    tl0 = dist_mod.torque(disturbance, 0.0, rig.load.torque, 0.0)
-    x0 = plant.initial_state(rig, theta0, tl0) if x0 is None else jnp.asarray(x0, float)
+
+def _init(cfg: LoopConfig, a: _Args):
+    plant, ctrl, rig = cfg.plant, cfg.controller, a.rig
+    key_init, _ = jax.random.split(a.key)
+    tl0 = dist_mod.torque(a.disturbance, 0.0, rig.load.torque, 0.0)
+    x0 = plant.initial_state(rig, a.theta0, tl0) if a.x0 is None else jnp.asarray(a.x0, float)
     noise0 = (
-        dist_mod.noise_initial(jax.random.normal(key_init, ()), disturbance)
+        dist_mod.noise_initial(jax.random.normal(key_init, ()), a.disturbance)
         if cfg.stochastic
         else jnp.asarray(0.0)
     )
-    c0 = ctrl.init(cparams)
-    s0 = sensor_init(jnp.asarray(theta0, float), rig)
+    c0 = ctrl.init(a.cparams)
+    s0 = sensor_init(jnp.asarray(a.theta0, float), rig)
     ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
-    carry0 = (x0, c0, s0, noise0, ubuf0, jnp.asarray(0.0), jnp.asarray(0.0), met.init(), jnp.asarray(-1))
+    z = jnp.asarray(0.0)
+    # the plant state is carried as a tuple of its components (contiguous (batch,)
+    # vectors in a vmapped batch, no (batch, n_x) columns)
+    xs0 = tuple(x0[i] for i in range(x0.shape[0]))
+    return (xs0, c0, s0, noise0, ubuf0, z, z, met.init(), jnp.asarray(-1))
 
-    def step(carry, k):
-        x, c, s, noise, ubuf, u_prev, u_held, ms, bad_k = carry
-        t = k * dt
-        ref = evaluate(reference, t)
-        if cfg.stochastic:
-            z = jax.random.normal(jax.random.fold_in(key_steps, k), (3,))
-        else:
-            z = jnp.zeros(3)
-        tl = dist_mod.torque(disturbance, t, rig.load.torque, noise)
-        lf = dist_mod.leakage_factor(disturbance, t)
-        # the command applied over the last interval (for outputs such as an ideal drive's speed)
-        true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
-        obs, s = measure(t, true, s, z[:2], rig)
-        u, c = ctrl.step(c, obs, ref, cparams)
-        u = jnp.asarray(u, float)
-        if cfg.delay_steps > 0:
-            u_applied = ubuf[0]
-            ubuf = jnp.concatenate([ubuf[1:], u[None]])
-        else:
-            u_applied = u
-        inp = PlantInput(u_applied, tl, lf)
-        pump_power = rig.pump.displacement * (true["p1"] - true["p2"]) * true["motor_speed"]
-        e = ref.r - true["theta"]
-        ms = met.update(
-            ms, e, ref.r, u, u - u_prev, jnp.abs(u) >= u_limit * (1 - 1e-12), pump_power, t >= w_start - 1e-9,
-            r_thresh, dt,
-        )
-        record = {
-            "t": t,
-            "ref": ref.r,
-            "ref_d": ref.r1,
-            "theta": true["theta"],
-            "omega": true["omega"],
-            "p1": true["p1"],
-            "p2": true["p2"],
-            "motor_speed": true["motor_speed"],
-            "u": u,
-            "load_torque": tl,
-            "leakage_factor": lf,
-            "meas_theta": obs.theta,
-            "meas_omega": obs.omega,
-            "meas_p1": obs.p1,
-            "meas_p2": obs.p2,
-        }
-        for name, val in ctrl.diagnostics(c, cparams).items():
-            record[f"ctrl_{name}"] = jnp.asarray(val, float)
-        x_new = integrate(plant.rhs, t, x, inp, rig, dt, n_sub, method)
-        if cfg.stochastic:
-            noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
-        finite = jnp.all(jnp.isfinite(x_new)) & jnp.isfinite(u)
-        bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
-        return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k), record
 
-    n_blocks = cfg.n_steps // cfg.store_every
-    if cfg.store_every == 1:
-        carry, rec = jax.lax.scan(step, carry0, jnp.arange(cfg.n_steps))
+def _wanted(cfg: LoopConfig, name: str) -> bool:
+    return cfg.signals is None or name in cfg.signals
+
+
+def _step(cfg: LoopConfig, a: _Args, carry, k):
+    plant, ctrl, rig = cfg.plant, cfg.controller, a.rig
+    dt = rig.control.sample_time
+    u_limit = rig.drive.speed_limit
+    r_thresh = 0.01 * a.ref_peak
+    w_start = cfg.duration - met.final_window(cfg.duration)
+    _, key_steps = jax.random.split(a.key)
+    disturbance = a.disturbance
+
+    xs, c, s, noise, ubuf, u_prev, u_held, ms, bad_k = carry
+    x = jnp.stack(xs)
+    t = k * dt
+    ref = evaluate(a.reference, t)
+    if cfg.stochastic:
+        z = jax.random.normal(jax.random.fold_in(key_steps, k), (3,))
     else:
+        z = jnp.zeros(3)
+    tl = dist_mod.torque(disturbance, t, rig.load.torque, noise)
+    lf = dist_mod.leakage_factor(disturbance, t)
+    # the command applied over the last interval (for outputs such as an ideal drive's speed)
+    true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
+    obs, s = measure(t, true, s, z[:2], rig)
+    u, c = ctrl.step(c, obs, ref, a.cparams)
+    u = jnp.asarray(u, float)
+    if cfg.delay_steps > 0:
+        u_applied = ubuf[0]
+        ubuf = jnp.concatenate([ubuf[1:], u[None]])
+    else:
+        u_applied = u
+    inp = PlantInput(u_applied, tl, lf)
+    pump_power = rig.pump.displacement * (true["p1"] - true["p2"]) * true["motor_speed"]
+    e = ref.r - true["theta"]
+    ms = met.update(
+        ms, e, ref.r, u, u - u_prev, jnp.abs(u) >= u_limit * (1 - 1e-12), pump_power, t >= w_start - 1e-9,
+        r_thresh, dt,
+    )
+    record = {}
+    if cfg.signals is None or cfg.signals:
+        full = {
+            "t": lambda: t,
+            "ref": lambda: ref.r,
+            "ref_d": lambda: ref.r1,
+            "theta": lambda: true["theta"],
+            "omega": lambda: true["omega"],
+            "p1": lambda: true["p1"],
+            "p2": lambda: true["p2"],
+            "motor_speed": lambda: true["motor_speed"],
+            "u": lambda: u,
+            "load_torque": lambda: tl,
+            "leakage_factor": lambda: lf,
+            "meas_theta": lambda: obs.theta,
+            "meas_omega": lambda: obs.omega,
+            "meas_p1": lambda: obs.p1,
+            "meas_p2": lambda: obs.p2,
+        }
+        for name, val in full.items():
+            if _wanted(cfg, name):
+                record[name] = val()
+        for name, val in ctrl.diagnostics(c, a.cparams).items():
+            if _wanted(cfg, f"ctrl_{name}"):
+                record[f"ctrl_{name}"] = jnp.asarray(val, float)
+    x_new = integrate(plant.rhs, t, xs, inp, rig, dt, rig.control.substeps, rig.control.method)
+    if cfg.stochastic:
+        noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
+    finite = jnp.isfinite(u)
+    for xi in x_new:
+        finite = finite & jnp.isfinite(xi)
+    bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
+    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k), record
 
-        def block(carry, b):
-            ks = b * cfg.store_every + jnp.arange(cfg.store_every)
-            carry, recs = jax.lax.scan(step, carry, ks)
-            return carry, jax.tree.map(lambda a: a[0], recs)
 
-        carry, rec = jax.lax.scan(block, carry0, jnp.arange(n_blocks))
-    x_f, c_f, *_rest, ms, bad_k = carry
-    return {"signals": rec, "metrics": met.finalize(ms), "final_state": x_f, "first_bad_step": bad_k}
+def _segment(cfg: LoopConfig, n: int, fresh: bool, a: _Args, carry, k0):
+    """:func:`_advance`, from a fresh carry if ``fresh`` (a run of one segment is then
+    one compiled program), with the scores and final state of the carry reached."""
+    if fresh:
+        carry = _init(cfg, a)
+    carry, rec = _advance(cfg, n, a, carry, k0)
+    return carry, rec, _finish(carry)
+
+
+def _advance(cfg: LoopConfig, n: int, a: _Args, carry, k0):
+    """``n`` control steps from step ``k0`` (``n`` a multiple of ``store_every``)."""
+    step = partial(_step, cfg, a)
+    ks = k0 + jnp.arange(n)
+    if cfg.store_every == 1:
+        return jax.lax.scan(step, carry, ks)
+    n_blocks = n // cfg.store_every
+    rec_shape = jax.eval_shape(lambda c: step(c, k0)[1], carry)
+    if not rec_shape:
+        carry, _ = jax.lax.scan(lambda c, k: (step(c, k)[0], None), carry, ks)
+        return carry, {}
+
+    def block(carry, kb):
+        # the record of the block's first step is kept in the carry (one select per
+        # signal and step), so the steps of a block store nothing
+        def inner(cr, j):
+            c, rec = cr
+            c, r = step(c, kb + j)
+            rec = jax.tree.map(lambda old, new: jnp.where(j == 0, new, old), rec, r)
+            return (c, rec), None
+
+        rec0 = jax.tree.map(lambda sd: jnp.zeros(sd.shape, sd.dtype), rec_shape)
+        (carry, rec), _ = jax.lax.scan(inner, (carry, rec0), jnp.arange(cfg.store_every))
+        return carry, rec
+
+    return jax.lax.scan(block, carry, k0 + cfg.store_every * jnp.arange(n_blocks))
+
+
+def _finish(carry):
+    xs_f, c_f, *_rest, ms, bad_k = carry
+    return {"metrics": met.finalize(ms), "final_state": jnp.stack(xs_f), "first_bad_step": bad_k}
+
+
+# ---------------------------------------------------------------------------
+# batching: which leaves vary
+# ---------------------------------------------------------------------------
+
+
+def varying_leaves(args) -> tuple:
+    """One flag per leaf of ``jax.tree.leaves(args)``: whether the leaf (stacked along a
+    leading batch axis) differs between batch members. Concrete (NumPy) leaves only."""
+    flags = []
+    for leaf in jax.tree.leaves(args):
+        arr = np.asarray(leaf)
+        flags.append(bool(arr.ndim and arr.shape[0] > 1 and not np.array_equal(arr, arr[:1].repeat(arr.shape[0], 0))))
+    return tuple(flags)
+
+
+def _split(args: _Args, batched: tuple | None):
+    """(mapped leaves, shared leaves, treedef); shared leaves lose their batch axis."""
+    leaves, treedef = jax.tree.flatten(args)
+    if batched is None:
+        return leaves, [], treedef
+    if len(batched) != len(leaves):
+        raise ValueError(f"batched has {len(batched)} flags: expected {len(leaves)} (the leaves of the arguments)")
+    mapped = [leaf for leaf, b in zip(leaves, batched) if b]
+    shared = [leaf[0] for leaf, b in zip(leaves, batched) if not b]
+    return mapped, shared, treedef
+
+
+def _join(mapped, shared, treedef, batched):
+    if batched is None:
+        return jax.tree.unflatten(treedef, list(mapped))
+    it_m, it_s = iter(mapped), iter(shared)
+    return jax.tree.unflatten(treedef, [next(it_m) if b else next(it_s) for b in batched])
+
+
+def _mapped(fn, batched, treedef):
+    """``fn(args, *rest)`` vmapped over the mapped leaves and ``rest`` (axis 0)."""
+
+    def single(mapped, shared, *rest):
+        return fn(_join(mapped, shared, treedef, batched), *rest)
+
+    return single
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _init_batch(cfg, treedef, batched, mapped, shared):
+    return jax.vmap(_mapped(partial(_init, cfg), batched, treedef), in_axes=(0, None))(mapped, shared)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+def _segment_batch(cfg, n, fresh, treedef, batched, mapped, shared, carry, k0):
+    fn = _mapped(lambda a, c: _segment(cfg, n, fresh, a, c, k0), batched, treedef)
+    return jax.vmap(fn, in_axes=(0, None, None if fresh else 0))(mapped, shared, carry)
 
 
 @partial(jax.jit, static_argnums=0)
-def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None):
-    """One closed-loop run (jit-compiled per static ``cfg``).
+def _init_single(cfg, a):
+    return _init(cfg, a)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _segment_single(cfg, n, fresh, a, carry, k0):
+    return _segment(cfg, n, fresh, a, carry, k0)
+
+
+# ---------------------------------------------------------------------------
+# segments and the drivers
+# ---------------------------------------------------------------------------
+
+
+def segment_steps_for(n_steps: int, store_every: int = 1, batch: int = 1, work: int = SEGMENT_WORK) -> int:
+    """Control steps per segment: about ``work / batch``, a multiple of ``store_every``.
+
+    A divisor of ``n_steps`` is preferred (one compiled segment); when there is none
+    between half and all of the aimed length the run ends with one shorter segment
+    (a second, smaller compile)."""
+    blocks = n_steps // store_every
+    aim = max(1, int(work // max(batch, 1)) // store_every)
+    if aim >= blocks:
+        return n_steps
+    for m in range(aim, max(aim // 2, 1) - 1, -1):
+        if blocks % m == 0:
+            return m * store_every
+    return aim * store_every
+
+
+def _segments(n_steps: int, seg: int):
+    k = 0
+    while k < n_steps:
+        n = min(seg, n_steps - k)
+        yield k, n
+        k += n
+
+
+def _check_segment(cfg: LoopConfig, segment_steps):
+    if segment_steps is None:
+        return None
+    if not isinstance(segment_steps, (int, np.integer)) or isinstance(segment_steps, bool) or segment_steps < 0:
+        raise ValueError(f"segment_steps = {segment_steps!r}: expected a non-negative integer (0: one segment)")
+    seg = int(segment_steps) or cfg.n_steps
+    if seg % cfg.store_every:
+        raise ValueError(f"segment_steps = {seg} is not a multiple of store_every = {cfg.store_every}")
+    return min(seg, cfg.n_steps)
+
+
+def _collect(recs: list, axis: int) -> dict:
+    if not recs or not recs[0]:
+        return {}
+    if len(recs) == 1:
+        return {k: np.asarray(v) for k, v in recs[0].items()}
+    return {k: np.concatenate([np.asarray(r[k]) for r in recs], axis=axis) for k in recs[0]}
+
+
+def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None, *, segment_steps=None):
+    """One closed-loop run, in compiled segments.
 
     Parameters
     ----------
@@ -160,17 +374,66 @@ def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_
     x0 : array, shape (n_x,), optional
         Initial plant state (default: the plant's ``initial_state`` at ``theta0``, at
         rest, pressures holding the load).
+    segment_steps : int, optional
+        Control steps per compiled segment (default :func:`segment_steps_for`; 0: the
+        whole run in one segment). A multiple of ``cfg.store_every``.
 
     Returns
     -------
     dict
-        ``signals`` (dict of arrays (n_store,)), ``metrics`` (dict of scalars),
+        ``signals`` (dict of NumPy arrays (n_store,)), ``metrics`` (dict of scalars),
         ``final_state`` (n_x,), ``first_bad_step`` (-1 if every state stayed finite).
     """
-    return _loop(cfg, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
+    a = _Args(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
+    seg = _check_segment(cfg, segment_steps) or segment_steps_for(cfg.n_steps, cfg.store_every, 1)
+    fresh = seg >= cfg.n_steps  # one segment: init, loop and scores in one program
+    carry = None if fresh else _init_single(cfg, a)
+    recs = []
+    for k0, n in _segments(cfg.n_steps, seg):
+        carry, rec, out = _segment_single(cfg, n, fresh, a, carry, jnp.asarray(k0))
+        jax.block_until_ready(carry)  # one segment at a time: Ctrl-C stops between two
+        recs.append(rec)
+    out = dict(out)
+    out["signals"] = _collect(recs, 0)
+    return out
 
 
-@partial(jax.jit, static_argnums=0)
-def run_batch(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None):
-    """:func:`run` vmapped over a leading batch axis of every argument after ``cfg``."""
-    return jax.vmap(partial(_loop, cfg))(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
+def run_batch(
+    cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None, *,
+    batched: tuple | None = None, segment_steps=None,
+):
+    """:func:`run` vmapped over a leading batch axis of the arguments after ``cfg``.
+
+    Parameters
+    ----------
+    batched : tuple of bool, optional
+        One flag per leaf of ``jax.tree.leaves((rig, cparams, reference, disturbance,
+        key, theta0, ref_peak, x0))``: mapped (``True``, the leaf has the batch axis) or
+        shared (``False``: every member has the same value; the leaf still carries the
+        batch axis and its first entry is used). Default: every leaf mapped.
+        :func:`varying_leaves` computes it from concrete arguments.
+    segment_steps : int, optional
+        As in :func:`run` (default aims at :data:`SEGMENT_WORK` scenario-steps).
+
+    Returns
+    -------
+    dict
+        As :func:`run`, every array with a leading batch axis.
+    """
+    a = _Args(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
+    mapped, shared, treedef = _split(a, None if batched is None else tuple(bool(b) for b in batched))
+    batched = None if batched is None else tuple(bool(b) for b in batched)
+    size = int(np.shape(mapped[0])[0]) if mapped else 1
+    if not mapped:  # nothing varies: map the key anyway so that the batch axis exists
+        raise ValueError("run_batch: no leaf is mapped (at least the PRNG keys must carry the batch axis)")
+    seg = _check_segment(cfg, segment_steps) or segment_steps_for(cfg.n_steps, cfg.store_every, size)
+    fresh = seg >= cfg.n_steps
+    carry = None if fresh else _init_batch(cfg, treedef, batched, mapped, shared)
+    recs = []
+    for k0, n in _segments(cfg.n_steps, seg):
+        carry, rec, out = _segment_batch(cfg, n, fresh, treedef, batched, mapped, shared, carry, jnp.asarray(k0))
+        jax.block_until_ready(carry)
+        recs.append(rec)
+    out = dict(out)
+    out["signals"] = _collect(recs, 1)
+    return out

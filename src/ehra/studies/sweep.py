@@ -35,8 +35,8 @@ index (running 500 draws gives the first 500 rows of running 1000).
 
 Execution: the scenarios of one controller and one delay are cut into chunks of
 ``chunk_size`` and each chunk runs as one vmapped program
-(:func:`ehra.sim.simulate_batch`, only the final sample stored: the scores come from the
-in-loop streaming accumulator). The last chunk of a group is padded to the same shape,
+(:func:`ehra.sim.simulate_batch`, no signal stored: the scores come from the in-loop
+streaming accumulator, only what differs between the scenarios is mapped). The last chunk of a group is padded to the same shape,
 so there is one compiled program per controller and delay. Chunks run in worker
 processes (``jobs``) or on a Dask cluster (``scheduler``); each finished chunk is written
 at once to ``DIR/results/chunk-<id>.parquet`` (temporary name, then an atomic rename),
@@ -959,7 +959,7 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
     import ehra  # noqa: F401  (float64 in a fresh worker)
 
     from ..metrics import METRIC_NAMES
-    from ..sim import n_steps_for, simulate_batch
+    from ..sim import simulate_batch
 
     _enable_compile_cache()
     built, bad = [], {}
@@ -974,7 +974,6 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
     if built:
         members = list(built) + [built[-1]] * (chunk.shape - len(built))
         scen = [b for _, b in members]
-        n_steps = n_steps_for(study.duration, float(study.base_rig.control.sample_time))
         ctrl = chunk.controller
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -987,7 +986,7 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
                 plant=study.plant,
                 gains=[s["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl)) for s in scen],
                 duration=study.duration,
-                store_every=n_steps,
+                signals=(),  # scores and final states only: memory independent of the horizon
                 delay_steps=chunk.delay_steps,
                 allow_infeasible=True,
                 design_rigs=[s["design_rig"] for s in scen],

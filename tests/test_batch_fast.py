@@ -1,0 +1,97 @@
+"""The fast batch path equals single runs; segmented runs equal unsegmented ones.
+
+``simulate_batch`` maps only the parameters that differ between members (the shared
+ones stay unbatched), stores only the requested signals and runs in compiled
+segments; none of that may change a result: every member equals its single run
+(rtol 1e-12) for every controller, and the segmentation changes nothing (bitwise).
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ehra import get_preset
+from ehra.errors import ConfigError
+from ehra.references import Sine
+from ehra.sim import simulate, simulate_batch
+from ehra.sim.loop import _segments, segment_steps_for, varying_leaves
+
+CONTROLLERS = ("pid", "fpid", "fsmc", "ibsc", "ibsoc")
+DUR = 0.4
+REF = Sine(amplitude=0.3, frequency=5.0)  # 0.2-s period: the learning controllers learn twice
+TORQUES = (30.0, 40.0, 55.0)
+SEEDS = (3, 3, 11)  # members 0 and 1 share their noise, member 2 does not
+
+
+def _rigs():
+    base = get_preset("ehra-rig-v1")
+    return [dataclasses.replace(base, load=dataclasses.replace(base.load, torque=t)) for t in TORQUES]
+
+
+def _close(a, b, rtol=1e-12):
+    """Equal to ``rtol`` relative to the largest magnitude of ``b`` (a signal's scale:
+    a command that is 0 in one run may be 1e-15 in the other)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return a.shape == b.shape and np.all(np.abs(a - b) <= rtol * np.max(np.abs(b)))
+
+
+@pytest.mark.parametrize("ctrl", CONTROLLERS)
+def test_fast_batch_equals_single_runs(ctrl):
+    rigs = _rigs()
+    nominal = get_preset("ehra-rig-v1")
+    batch = simulate_batch(
+        rigs, ctrl, REF, "paper", seeds=list(SEEDS), duration=DUR, design_rigs=nominal,
+        signals=("theta", "u", "p1"),
+    )
+    assert set(batch.signals) == {"theta", "u", "p1"}
+    for i, (rig, seed) in enumerate(zip(rigs, SEEDS)):
+        # no controller design uses the load torque: the nominal design is the member's
+        single = simulate(rig, ctrl, REF, "paper", duration=DUR, seed=seed)
+        if i == 0:
+            assert single.success
+        m_b = {k: float(v[i]) for k, v in batch.metrics.items()}
+        for k, v in single.metrics.items():
+            assert _close(m_b[k], v), (ctrl, i, k, m_b[k], v)
+        for k in ("theta", "u", "p1"):
+            assert _close(batch.signals[k][i], single.signals[k]), (ctrl, i, k)
+        assert _close(batch.final_state[i], single.final_state)
+
+
+def test_scores_only_batch_stores_nothing_and_scores_the_same():
+    rigs = _rigs()
+    full = simulate_batch(rigs, "pid", REF, "paper", seeds=list(SEEDS), duration=DUR)
+    bare = simulate_batch(rigs, "pid", REF, "paper", seeds=list(SEEDS), duration=DUR, signals=())
+    assert bare.signals == {}
+    for k, v in full.metrics.items():
+        assert _close(bare.metrics[k], v), k
+    assert _close(bare.final_state, full.final_state)
+
+
+def test_segments_do_not_change_the_run():
+    rig = get_preset("ehra-rig-v1")
+    kw = dict(duration=DUR, seed=5)
+    whole = simulate(rig, "ibsoc", REF, "paper", segment_steps=0, **kw)
+    parts = simulate(rig, "ibsoc", REF, "paper", segment_steps=100, **kw)  # four segments
+    for k, v in whole.signals.items():
+        np.testing.assert_array_equal(parts.signals[k], v, err_msg=k)
+    for k, v in whole.metrics.items():
+        assert parts.metrics[k] == v, k
+    np.testing.assert_array_equal(parts.final_state, whole.final_state)
+
+
+def test_segment_length_choice():
+    assert segment_steps_for(100_000, 1, 1) == 100_000
+    n = segment_steps_for(20_000, 1, 1000)
+    assert 20_000 % n == 0 and 200 <= n <= 400
+    assert segment_steps_for(20_000, 40, 1000) % 40 == 0
+    assert segment_steps_for(997, 1, 10_000) == 40  # prime: fixed segments, a shorter last one
+    assert list(_segments(997, 40))[-1] == (960, 37)
+    assert sum(n for _, n in _segments(997, 40)) == 997
+
+
+def test_varying_leaves_and_signal_names():
+    a = (np.array([1.0, 1.0]), np.array([[1.0, 2.0], [1.0, 3.0]]), np.array([0, 1]))
+    assert varying_leaves(a) == (False, True, True)
+    with pytest.raises(ConfigError, match="unknown signal"):
+        simulate_batch(None, "pid", duration=0.01, n=2, signals=("thetaa",))
