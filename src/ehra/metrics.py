@@ -119,24 +119,29 @@ def p2_update(st: P2State, x, p: float = CHATTER_Q) -> P2State:
     pos[4] = pos[4] + 1.0
     dn = (0.0, p / 2.0, p, (1.0 + p) / 2.0, 1.0)
     want = [want[i] + dn[i] for i in range(5)]
+    # the three inner markers move (at most one position each) from the same
+    # neighbours, so the three updates are independent (no chain of divisions)
+    q_old, pos_old = list(q), list(pos)
     for i in (1, 2, 3):
-        d = want[i] - pos[i]
-        move = ((d >= 1.0) & (pos[i + 1] - pos[i] > 1.0)) | ((d <= -1.0) & (pos[i - 1] - pos[i] < -1.0))
+        d = want[i] - pos_old[i]
+        gap_up = pos_old[i + 1] - pos_old[i]
+        gap_dn = pos_old[i] - pos_old[i - 1]
+        move = ((d >= 1.0) & (gap_up > 1.0)) | ((d <= -1.0) & (gap_dn > 1.0))
         ds = jnp.where(d >= 0.0, 1.0, -1.0)
-        gap_up = pos[i + 1] - pos[i]
-        gap_dn = pos[i] - pos[i - 1]
-        dq_up = q[i + 1] - q[i]
-        dq_dn = q[i] - q[i - 1]
-        # parabolic prediction, one division:
+        dq_up = q_old[i + 1] - q_old[i]
+        dq_dn = q_old[i] - q_old[i - 1]
+        # one division: inv = 1 / ((n+ - n-)(n+ - n)(n - n-))
+        inv = 1.0 / ((gap_up + gap_dn) * gap_up * gap_dn)
+        # parabolic prediction
         # q + ds/(n+ - n-) [(n - n- + ds)(q+ - q)/(n+ - n) + (n+ - n - ds)(q - q-)/(n - n-)]
         num = (gap_dn + ds) * dq_up * gap_dn + (gap_up - ds) * dq_dn * gap_up
-        qp = q[i] + ds * num / ((gap_up + gap_dn) * gap_up * gap_dn)
-        # linear fallback towards the neighbour in the direction ds
+        qp = q_old[i] + ds * num * inv
+        # linear step towards the neighbour in the direction ds: +dq_up/gap_up or -dq_dn/gap_dn
         up = ds > 0
-        lin = q[i] + ds * jnp.where(up, dq_up, -dq_dn) / jnp.where(up, gap_up, gap_dn)
-        new = jnp.where((q[i - 1] < qp) & (qp < q[i + 1]), qp, lin)
-        q[i] = jnp.where(move, new, q[i])
-        pos[i] = pos[i] + jnp.where(move, ds, 0.0)
+        lin = q_old[i] + jnp.where(up, dq_up * gap_dn, dq_dn * gap_up) * (gap_up + gap_dn) * inv * ds
+        new = jnp.where((q_old[i - 1] < qp) & (qp < q_old[i + 1]), qp, lin)
+        q[i] = jnp.where(move, new, q_old[i])
+        pos[i] = pos_old[i] + jnp.where(move, ds, 0.0)
     return P2State(
         tuple(jnp.where(filling, a, b) for a, b in zip(ins, q)),
         tuple(jnp.where(filling, a, b) for a, b in zip(st.pos, pos)),
