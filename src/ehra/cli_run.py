@@ -8,7 +8,6 @@ Writes into ``--out DIR``: ``timeseries.csv`` (every stored signal), ``metrics.j
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -29,6 +28,10 @@ def configure_parser(p):
     p.add_argument("--plant-fmu", help="run against an FMU plant instead (needs --map)")
     p.add_argument("--map", help="TOML map of the FMU variables (with --plant-fmu)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--allow-large", action="store_true",
+        help="run even above the cost guard's limits (2e9 integrator steps, 4 GiB stored; see docs/security.md)",
+    )
 
 
 def configure_presets(p):
@@ -60,48 +63,78 @@ def build_table(args) -> dict:
     return table
 
 
+RUN_FILES = ("timeseries.csv", "metrics.json", "config.toml", "meta.json", "manifest.json", "*.png")
+
+
+def _fmu_table(args, table: dict) -> dict | None:
+    """The ``[fmu]`` table of the run (``--plant-fmu``/``--map`` or the config's), with
+    absolute paths so that the recorded config replays from anywhere."""
+    fmu = table.get("fmu")
+    if args.plant_fmu or args.map:
+        if not (args.plant_fmu and args.map):
+            raise ConfigError("--plant-fmu needs --map MAP.toml (and --map needs --plant-fmu)")
+        for flag, value in (("--plant-fmu", args.plant_fmu), ("--map", args.map)):
+            if not Path(value).is_file():
+                raise ConfigError(f"{flag} {value!r}: file does not exist")
+        from ._atomic import sha256
+
+        fmu = {"path": args.plant_fmu, "map": args.map, "sha256": sha256(args.plant_fmu)}
+    if fmu is None:
+        return None
+    if not isinstance(fmu, dict):
+        return fmu  # resolve() names the problem
+    return {k: str(Path(v).absolute()) if k in ("path", "map") and isinstance(v, str) else v for k, v in fmu.items()}
+
+
 def main(args) -> int:
     from . import __version__
+    from ._atomic import atomic_dir, check_out_dir, dumps, write_manifest, write_text
     from .config import dump_toml, resolve
     from .params import to_dict
     from .sim import simulate
 
-    rc = resolve(build_table(args))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(args.out, "--out", owned=RUN_FILES)  # before any work
+    table = build_table(args)
+    fmu = _fmu_table(args, table)
+    if fmu is not None:
+        table["fmu"] = fmu
+        table["plant"] = "fmu"
+    rc = resolve(table)
     t0 = time.perf_counter()
-    if args.plant_fmu:
-        if not args.map:
-            raise ConfigError("--plant-fmu needs --map MAP.toml")
+    if fmu is not None:
         from .interop.fmu_plant import simulate_fmu
 
         res = simulate_fmu(
-            args.plant_fmu, args.map, rc.controller, rc.reference, rc.disturbance,
+            fmu["path"], fmu["map"], rc.controller, rc.reference, rc.disturbance,
             rig=rc.rig, gains=rc.gains, duration=rc.duration, seed=rc.seed,
         )
     else:
         res = simulate(
             rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant, gains=rc.gains,
             duration=rc.duration, seed=rc.seed, store_every=rc.store_every, delay_steps=rc.delay_steps,
-            allow_infeasible=rc.allow_infeasible,
+            allow_infeasible=rc.allow_infeasible, allow_large=args.allow_large,
         )
     wall = time.perf_counter() - t0
-    res.to_pandas().to_csv(out / "timeseries.csv", index=False)
     metrics = {"status": res.message, "success": bool(res.success), **res.metrics}
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     resolved = dict(rc.table)
     resolved["rig"] = to_dict(rc.rig)
     resolved["gains"] = to_dict(rc.gains)
     if not isinstance(resolved.get("disturbance"), str):
         resolved["disturbance"] = {"base": "none", **to_dict(rc.disturbance)}
-    (out / "config.toml").write_text(
-        dump_toml(resolved, header=f"ehra {__version__} resolved run configuration; replay: ehra run --config THIS --out DIR")
-    )
     meta = dict(res.meta)
     meta["wall_time_s"] = wall
-    (out / "meta.json").write_text(json.dumps(meta, indent=2, default=str))
-    if not args.no_plots:
-        res.plot(out)
+    with atomic_dir(out, "--out", owned=RUN_FILES) as tmp:
+        res.to_pandas().to_csv(tmp / "timeseries.csv", index=False)
+        # strict JSON: a non-finite score is null, the status says why
+        write_text(tmp / "metrics.json", dumps(metrics, sort_keys=True))
+        write_text(
+            tmp / "config.toml",
+            dump_toml(resolved, header=f"ehra {__version__} resolved run configuration; replay: ehra run --config THIS --out DIR"),
+        )
+        write_text(tmp / "meta.json", dumps(meta))
+        if not args.no_plots:
+            res.plot(tmp)
+        write_manifest(tmp, {"ehra_output": "run", "ehra_version": __version__, "status": res.message})
     print(
         f"{rc.controller} on {rc.plant} ({rc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "
         f"max |e| {res.metrics['max_abs_err_rad']:.6g} rad, status {res.message}; wrote {out}"

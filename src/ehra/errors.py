@@ -33,3 +33,16 @@ def describe_range(lo, hi, lo_open, hi_open) -> str:
     lo_s = "-inf" if lo is None else repr(lo)
     hi_s = "inf" if hi is None else repr(hi)
     return f"{left}{lo_s}, {hi_s}{right}"
+
+
+def short(value, limit: int = 120) -> str:
+    """``repr(value)`` cut to about ``limit`` characters (a huge array in a config is not
+    echoed whole in an error message)."""
+    if isinstance(value, (list, tuple, dict)) and len(value) > 50:
+        kind = type(value).__name__
+        head = list(value)[:3] if not isinstance(value, dict) else list(value)[:3]
+        return f"<{kind} of {len(value)} items starting {short(head, limit // 2)}>"
+    text = repr(value)
+    if len(text) > limit:
+        return f"{text[: limit - 20]}... ({len(text)} characters)"
+    return text

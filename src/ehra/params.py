@@ -29,7 +29,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from .errors import ConfigError, ParameterError, describe_range
+from .errors import ConfigError, ParameterError, describe_range, short
 
 __all__ = [
     "Actuator",
@@ -61,9 +61,13 @@ def param(default, unit: str, lo=None, hi=None, lo_open=True, hi_open=True, doc:
     )
 
 
-def static(default, doc: str = "", choices=None):
-    """A static (compile-time) field: a switch, an integer size or a name."""
-    return field(default=default, metadata={"static": True, "doc": doc, "choices": choices})
+def static(default, doc: str = "", choices=None, lo=None, hi=None):
+    """A static (compile-time) field: a switch, an integer size or a name; an integer
+    field may have an allowed closed range ``[lo, hi]``."""
+    meta = {"static": True, "doc": doc, "choices": choices}
+    if lo is not None or hi is not None:
+        meta["int_range"] = (lo, hi)
+    return field(default=default, metadata=meta)
 
 
 def _is_concrete(value) -> bool:
@@ -85,8 +89,18 @@ def _validate(obj) -> None:
             choices = meta.get("choices")
             if choices is not None and value not in choices:
                 raise ParameterError(
-                    f"{cls}.{f.name} = {value!r} is not allowed: expected one of {sorted(choices)}"
+                    f"{cls}.{f.name} = {short(value)} is not allowed: expected one of {sorted(choices)}"
                 )
+            int_range = meta.get("int_range")
+            if int_range is not None:
+                lo, hi = int_range
+                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or (
+                    (lo is not None and value < lo) or (hi is not None and value > hi)
+                ):
+                    raise ParameterError(
+                        f"{cls}.{f.name} = {short(value)} is out of range: expected an integer in "
+                        f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+                    )
             continue
         rng = meta.get("range")
         if rng is None or not _is_concrete(value):
@@ -246,7 +260,7 @@ class Load:
 class Sensors:
     """Encoder and pressure sensors."""
 
-    encoder_bits: int = static(17, doc="encoder resolution per revolution [bit]")
+    encoder_bits: int = static(17, doc="encoder resolution per revolution [bit], 1 to 40", lo=1, hi=40)
     pressure_full_scale: float = param(25.0e6, "Pa", 0.0, doc="pressure sensor range 0 .. full scale")
     pressure_noise: float = param(1.0e-3, "-", 0.0, lo_open=False, doc="noise, 1 sigma, fraction of full scale")
     velocity_filter_hz: float = param(
@@ -270,7 +284,7 @@ class Control:
     """Sample time of the controller and substeps of the plant integrator."""
 
     sample_time: float = param(1.0e-3, "s", 0.0, doc="controller period, zero-order hold")
-    substeps: int = static(10, doc="fixed integrator steps per control period")
+    substeps: int = static(10, doc="fixed integrator steps per control period (at least 1)", lo=1)
     method: str = static("rk4", doc="fixed-step integrator", choices=("rk4", "rk2", "euler"))
 
 
@@ -403,19 +417,19 @@ def _coerce(cls_name: str, f: dataclasses.Field, value, path: str):
         default = f.default
         if isinstance(default, bool):
             if not isinstance(value, bool):
-                raise ConfigError(f"{path} = {value!r}: expected true or false")
+                raise ConfigError(f"{path} = {short(value)}: expected true or false")
             return value
         if isinstance(default, int):
             if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{path} = {value!r}: expected an integer")
+                raise ConfigError(f"{path} = {short(value)}: expected an integer")
             return value
         if isinstance(default, str):
             if not isinstance(value, str):
-                raise ConfigError(f"{path} = {value!r}: expected a string")
+                raise ConfigError(f"{path} = {short(value)}: expected a string")
             return value
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{path} = {value!r}: expected a number [{f.metadata.get('unit', '')}]")
+        raise ConfigError(f"{path} = {short(value)}: expected a number [{f.metadata.get('unit', '')}]")
     return float(value)
 
 
@@ -425,7 +439,7 @@ def from_dict(cls, data: dict[str, Any], base=None, prefix: str = ""):
     Unknown keys raise :class:`ConfigError` naming the key and the known keys.
     """
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or cls.__name__}: expected a table, got {data!r}")
+        raise ConfigError(f"{prefix or cls.__name__}: expected a table, got {short(data)}")
     base = base if base is not None else cls()
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}

@@ -18,6 +18,8 @@ import numpy as np
 from .. import __version__
 from ..controllers import get_controller, make_gains
 from ..disturbances import Disturbance, paper_disturbance
+from .._guard import check_cost
+from ..config import check_seed
 from ..errors import ConfigError, ReferenceSpecError, SimulationError
 from ..params import Rig, to_dict
 from ..plant import get_plant
@@ -185,6 +187,7 @@ def simulate(
     delay_steps: int = 0,
     allow_infeasible: bool = False,
     raise_on_nonfinite: bool = False,
+    allow_large: bool = False,
 ) -> Result:
     """Simulate one closed-loop run.
 
@@ -219,6 +222,9 @@ def simulate(
         Run (with a warning) a reference faster than the pump or outside the stroke.
     raise_on_nonfinite : bool
         Raise :class:`SimulationError` instead of returning a failed Result.
+    allow_large : bool
+        Skip the cost guard (:mod:`ehra._guard`: integrator steps and stored memory
+        are checked against documented limits before compiling).
 
     Returns
     -------
@@ -231,6 +237,8 @@ def simulate(
     dt = float(rig.control.sample_time)
     n_steps = n_steps_for(duration, dt)
     _check_options(store_every, delay_steps, n_steps)
+    check_seed(seed)
+    check_cost(n_steps, rig.control.substeps, store_every, delay_steps, 1, allow_large)
     dist = _resolve_disturbance(disturbance, rig, duration)
     g = _gains_for(spec, gains)
     cparams = spec.make_params(rig, g, _period(reference))
@@ -281,6 +289,7 @@ def simulate_batch(
     delay_steps: int = 0,
     allow_infeasible: bool = False,
     design_rigs=None,
+    allow_large: bool = False,
 ) -> Result:
     """Simulate a batch of scenarios in one vmapped, compiled program.
 
@@ -291,7 +300,8 @@ def simulate_batch(
     share their static structure (switches, reference kind, number of load steps).
     ``design_rigs`` (one rig or a list, default: ``rigs``) are the rigs the controllers
     are designed on (``spec.make_params``): pass the nominal rig to run controllers tuned
-    on nominal values against perturbed plants (Monte Carlo).
+    on nominal values against perturbed plants (Monte Carlo). ``allow_large`` skips the
+    cost guard (:mod:`ehra._guard`).
 
     Returns
     -------
@@ -309,7 +319,7 @@ def simulate_batch(
         size = n if n is not None else 1
     if seeds is None:
         seeds = list(range(size))
-    seeds = [int(s) for s in seeds]
+    seeds = [check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
     if len(seeds) != size:
         raise ConfigError(f"seeds has {len(seeds)} entries: expected {size} (the batch size)")
     rig_list = [_resolve_rig(r) for r in _as_list(rigs, size, "rigs")]
@@ -320,6 +330,7 @@ def simulate_batch(
     dt = dts.pop()
     n_steps = n_steps_for(duration, dt)
     _check_options(store_every, delay_steps, n_steps)
+    check_cost(n_steps, max(r.control.substeps for r in rig_list), store_every, delay_steps, size, allow_large)
     dist_list = [_resolve_disturbance(d, r, duration) for d, r in zip(_as_list(disturbances, size, "disturbances"), rig_list)]
     gain_list = [_gains_for(spec, g) for g in _as_list(gains, size, "gains")]
     design_list = rig_list if design_rigs is None else [_resolve_rig(r) for r in _as_list(design_rigs, size, "design_rigs")]

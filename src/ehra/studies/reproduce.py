@@ -694,24 +694,19 @@ def _sha256(path: Path) -> str:
 
 
 def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
+    from .._atomic import jsonable
+
+    return jsonable(obj)
 
 
 def _write_json(path: Path, data) -> None:
-    path.write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
+    from .._atomic import write_json
+
+    write_json(path, data)
+
+
+# what `ehra reproduce` writes into its folder (a folder holding other files is refused)
+REPRODUCE_FILES = ("table1.csv", "table1.md", "claims.json", "report.html", "manifest.json", "signals", "*.png", "*.svg")
 
 
 def reproduce(
@@ -754,8 +749,9 @@ def reproduce(
         study = load_study(study)
     if not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"jobs = {jobs!r}: expected a positive integer")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from .._atomic import atomic_dir, check_out_dir
+
+    out = check_out_dir(out, "out", owned=REPRODUCE_FILES)  # before any simulation
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     cells = run_study(study, jobs=jobs, progress=progress, keep_signals=save_signals, cache_dir=cache_dir)
@@ -767,41 +763,44 @@ def reproduce(
     def wrote(name):
         files.append(name)
 
-    write_csv(out / "table1.csv", rows)
-    wrote("table1.csv")
-    (out / "table1.md").write_text(table_markdown(study, rows))
-    wrote("table1.md")
-    claims = build_claims(study, cells, rows)
-    _write_json(out / "claims.json", claims)
-    wrote("claims.json")
-    if save_signals:
-        (out / "signals").mkdir(exist_ok=True)
-        for c in cells:
-            name = f"signals/{c['case']}_{c['controller']}.npz"
-            np.savez_compressed(out / name, **c["signals"])
-            wrote(name)
-    figures = figs.study_figures(study, cells, out)
-    for f in figures:
-        wrote(f["file"])
-    notes = honesty_notes(study, rows, cells)
-    wall = time.perf_counter() - t0
-    prov = provenance(study, jobs, wall, started)
-    prov["simulation_s"] = round(sim_s, 3)
-    prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
-    prov["failed_runs"] = bad
-    html = html_report.render(
-        study=study, rows=rows, claims=claims, figures=figures, notes=notes, provenance=prov, out=out,
-        table_md=(out / "table1.md").read_text(),
-    )
-    (out / "report.html").write_text(html, encoding="utf-8")
-    wrote("report.html")
-    manifest = {
-        "ehra_reproduce": 1,
-        "study": study.resolved(),
-        "provenance": prov,
-        "files": [{"path": f, "bytes": (out / f).stat().st_size, "sha256": _sha256(out / f)} for f in files],
-    }
-    _write_json(out / "manifest.json", manifest)
+    # every file goes into a temporary sibling folder, the manifest last; the folder is
+    # swapped into place only when complete (ehra._atomic)
+    with atomic_dir(out, "out", owned=REPRODUCE_FILES) as tmp:
+        write_csv(tmp / "table1.csv", rows)
+        wrote("table1.csv")
+        (tmp / "table1.md").write_text(table_markdown(study, rows))
+        wrote("table1.md")
+        claims = build_claims(study, cells, rows)
+        _write_json(tmp / "claims.json", claims)
+        wrote("claims.json")
+        if save_signals:
+            (tmp / "signals").mkdir(exist_ok=True)
+            for c in cells:
+                name = f"signals/{c['case']}_{c['controller']}.npz"
+                np.savez_compressed(tmp / name, **c["signals"])
+                wrote(name)
+        figures = figs.study_figures(study, cells, tmp)
+        for f in figures:
+            wrote(f["file"])
+        notes = honesty_notes(study, rows, cells)
+        wall = time.perf_counter() - t0
+        prov = provenance(study, jobs, wall, started)
+        prov["simulation_s"] = round(sim_s, 3)
+        prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
+        prov["failed_runs"] = bad
+        html = html_report.render(
+            study=study, rows=rows, claims=claims, figures=figures, notes=notes, provenance=prov, out=tmp,
+            table_md=(tmp / "table1.md").read_text(),
+        )
+        (tmp / "report.html").write_text(html, encoding="utf-8")
+        wrote("report.html")
+        manifest = {
+            "ehra_reproduce": 1,
+            "study": study.resolved(),
+            "provenance": prov,
+            "files": [{"path": f, "bytes": (tmp / f).stat().st_size, "sha256": _sha256(tmp / f)} for f in files],
+        }
+        _write_json(tmp / "manifest.json", manifest)
     return {"rows": rows, "claims": claims, "files": files + ["manifest.json"], "provenance": prov, "notes": notes}
 
 
