@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["cache_dir", "enable_compilation_cache", "configure_xla_cpu", "SMALL_LOOP_BYTES"]
+__all__ = ["cache_dir", "enable_compilation_cache", "unsafe_cache_reason", "configure_xla_cpu", "SMALL_LOOP_BYTES"]
 
 #: Loops whose HLO cost analysis accesses fewer bytes than this are compiled into one
 #: kernel by XLA:CPU (its default is 1 kB, which excludes every closed loop of ehra).
@@ -33,6 +33,21 @@ def cache_dir() -> Path:
         return Path(env).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base).expanduser() / "ehra" / "jax"
+
+
+def unsafe_cache_reason(directory: Path) -> str:
+    """Why ``directory`` must not hold the compilation cache ("" when it may): it is
+    writable by group or others, or owned by another user (whoever can write there can
+    make ehra load and run their machine code)."""
+    try:
+        st = directory.stat()
+    except OSError as exc:
+        return f"cannot stat it ({exc.strerror})"
+    if st.st_mode & 0o022:
+        return f"it is writable by group or others (mode {st.st_mode & 0o777:o}); expected 700 or 755"
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        return f"it is owned by another user (uid {st.st_uid})"
+    return ""
 
 
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
@@ -52,8 +67,17 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
 
     directory = Path(path).expanduser() if path is not None else cache_dir()
     try:
-        directory.mkdir(parents=True, exist_ok=True)
+        directory.mkdir(parents=True, exist_ok=True, mode=0o700)
     except OSError:
+        return None
+    problem = unsafe_cache_reason(directory)
+    if problem:
+        import warnings
+
+        warnings.warn(
+            f"compilation cache {str(directory)!r} is not used: {problem} (compiled programs from it run as "
+            "native code; see docs/security.md)", stacklevel=2,
+        )
         return None
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

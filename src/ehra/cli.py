@@ -53,10 +53,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from ._atomic import describe_os_error
     from ._cache import enable_compilation_cache
+    from ._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, install_sigterm
     from .errors import EhraError
 
     enable_compilation_cache()  # a second invocation loads compiled loops from disk
+    install_sigterm()  # SIGTERM runs the same clean-up as Ctrl-C (worker pools stopped)
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -70,7 +73,14 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         print(f"ehra {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Terminated:
+        print(f"ehra {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return EXIT_TERMINATED
+    except OSError as exc:  # a write error outside the atomic writers (disk full, permissions)
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"ehra {args.command}: error:{where} {describe_os_error(exc)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

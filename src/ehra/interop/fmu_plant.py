@@ -95,6 +95,28 @@ def _as_map(fmu_map) -> FmuMap:
     return load_map(fmu_map)
 
 
+FMU_MAX_EXTRACTED_BYTES = 512 * 2**20  # default cap of an FMU's extracted size; $EHRA_FMU_MAX_BYTES
+
+
+def _check_members(path: str, infos) -> None:
+    """Refuse archive members with absolute paths or ``..`` (they would be written outside
+    the extraction folder) and archives whose extracted size exceeds the cap
+    (:data:`FMU_MAX_EXTRACTED_BYTES`, or ``$EHRA_FMU_MAX_BYTES``)."""
+    import os
+
+    for zi in infos:
+        name = zi.filename.replace("\\", "/")
+        if name.startswith("/") or (len(name) > 1 and name[1] == ":") or ".." in name.split("/"):
+            raise FmuError(path, f"unsafe FMU: archive member {name!r} has an absolute path or '..': expected relative paths")
+    cap = int(float(os.environ.get("EHRA_FMU_MAX_BYTES") or FMU_MAX_EXTRACTED_BYTES))
+    total = sum(zi.file_size for zi in infos)
+    if total > cap:
+        raise FmuError(
+            path, f"the FMU extracts to {total / 2**20:.1f} MiB, above the limit {cap / 2**20:.1f} MiB "
+            "(set $EHRA_FMU_MAX_BYTES to allow more)"
+        )
+
+
 def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
     """Check an FMU and a map against each other before running.
 
@@ -129,8 +151,9 @@ def inspect_fmu(fmu_path, fmu_map) -> FmuInfo:
     try:
         with zipfile.ZipFile(path) as zf:
             names = zf.namelist()
+            _check_members(path, zf.infolist())  # before anything is decompressed
             bad = zf.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError) as exc:
         raise FmuError(path, f"not an FMU: corrupt ZIP archive ({exc})") from None
     if bad is not None:
         raise FmuError(path, f"corrupt FMU: archive member {bad!r} fails its CRC check")
@@ -553,6 +576,7 @@ def simulate_fmu(
     try:
         fmpy.extract(info.path, unzipdir)
         plant = _Plant(info, unzipdir, dt)
+        _warn_unmapped(plant.in_roles, dist, path=info.path)
         key = jax.random.PRNGKey(int(seed))
         carry, key_steps, tl_lf0 = init(rig, cparams, dist, key, jnp.asarray(0.0))
         step = _closed_step(spec, stochastic, (rig, cparams, reference, dist))
@@ -650,6 +674,26 @@ def simulate_fmu(
         "compile_s": compile_s,
     }
     return Result(signals=signals, metrics=metrics, meta=meta, first_bad_step=-1, final_state=None)
+
+
+def _warn_unmapped(in_roles, dist, path="") -> None:
+    """Warn when the disturbance drives an input the FMU map does not provide (it would be
+    dropped silently otherwise)."""
+    import warnings
+
+    unused = []
+    if "leakage_factor" not in in_roles and (float(dist.leakage_start) != 1.0 or float(dist.leakage_end) != 1.0):
+        unused.append(f"leakage drift {float(dist.leakage_start):g} -> {float(dist.leakage_end):g} (leakage_factor)")
+    torque = (
+        len(dist.step_times) > 0 or float(dist.sine_amplitude) != 0.0 or float(dist.noise_std) != 0.0
+    )
+    if "load_torque" not in in_roles and torque:
+        unused.append("load-torque steps/sine/noise (load_torque)")
+    if unused:
+        warnings.warn(
+            f"FMU {path}: the map has no input for the disturbance's " + "; ".join(unused)
+            + ": it is not applied to the plant", stacklevel=3,
+        )
 
 
 def _input_vector(roles, u, tl, lf) -> np.ndarray:

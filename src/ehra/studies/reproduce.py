@@ -327,7 +327,10 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
     return out
 
 
-def _init_worker(cache_dir):
+def _init_worker(cache_dir, parent_pid=None):
+    from .._pool import worker_setup
+
+    worker_setup(parent_pid)  # dies with the driver, leaves Ctrl-C to it
     set_compilation_cache(cache_dir)
 
 
@@ -411,7 +414,11 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cache_dir,)) as pool:
+        from .._pool import stop_pool
+
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                   initargs=(cache_dir, os.getpid()))
+        try:
             futs = {pool.submit(run_cell, study, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
 
             def running():
@@ -427,6 +434,10 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
                 if bar is not None:
                     bar.set_postfix_str(running())
                     bar.update(1)
+        except BaseException:  # Ctrl-C, SIGTERM, a failed run: stop every worker now
+            stop_pool(pool)
+            raise
+        pool.shutdown(wait=True)
     if bar is not None:
         bar.close()
     return [results[t] for t in tasks]

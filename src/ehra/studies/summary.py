@@ -247,9 +247,15 @@ def _fmt(v, digits=4):
     return f"{v:.{digits}g}"
 
 
+def _md_cell(c) -> str:
+    """A Markdown table cell: ``|`` escaped, line breaks as spaces (a reason or a name with
+    them must not break the table)."""
+    return " ".join(str(c).split()).replace("\\", "\\\\").replace("|", "\\|")
+
+
 def _md_table(header, rows):
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    lines = ["| " + " | ".join(_md_cell(h) for h in header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_md_cell(c) for c in r) + " |" for r in rows]
     return "\n".join(lines)
 
 

@@ -52,6 +52,7 @@ a scenario whose drawn parameters are invalid is ``failed`` for every controller
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -70,7 +71,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, EhraError
+from ..errors import ConfigError, EhraError, short
 
 __all__ = [
     "Axis",
@@ -961,70 +962,98 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
     from ..metrics import METRIC_NAMES
     from ..sim import n_steps_for, simulate_batch
 
+    from ..controllers import get_controller, make_gains
+
     _enable_compile_cache()
+    spec = get_controller(chunk.controller)
+    ctrl = chunk.controller
     built, bad = [], {}
     for i, row in enumerate(chunk.rows):
         try:
-            built.append((i, build_scenario(study, row)))
+            sc = build_scenario(study, row)
         except EhraError as exc:
             bad[i] = f"invalid parameters: {exc}"
+            continue
+        gains = sc["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl))
+        try:  # the controller design of this scenario (a drawn bound above its upper bound, ...)
+            g = gains if dataclasses.is_dataclass(gains) else make_gains(spec, gains)
+            period = getattr(sc["reference"], "period", None)
+            spec.make_params(sc["design_rig"], g, None if period is None else float(period))
+        except (MemoryError, RecursionError):
+            raise
+        except Exception as exc:
+            bad[i] = f"controller design failed: {type(exc).__name__}: {exc}"
+            continue
+        built.append((i, sc))
     out_rows = []
     metrics = {}
     fbs = {}
+    sim_error = None
     if built:
         members = list(built) + [built[-1]] * (chunk.shape - len(built))
         scen = [b for _, b in members]
         n_steps = n_steps_for(study.duration, float(study.base_rig.control.sample_time))
-        ctrl = chunk.controller
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            res = simulate_batch(
-                [s["rig"] for s in scen],
-                ctrl,
-                [s["reference"] for s in scen],
-                [s["disturbance"] for s in scen],
-                seeds=[int(chunk.rows[i]["seed"]) for i, _ in members],
-                plant=study.plant,
-                gains=[s["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl)) for s in scen],
-                duration=study.duration,
-                store_every=n_steps,
-                delay_steps=chunk.delay_steps,
-                allow_infeasible=True,
-                design_rigs=[s["design_rig"] for s in scen],
-            )
-        dt = float(res.meta["sample_time"])
-        for j, (i, _) in enumerate(built):
-            metrics[i] = {k: float(np.asarray(res.metrics[k])[j]) for k in METRIC_NAMES}
-            fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = simulate_batch(
+                    [s["rig"] for s in scen],
+                    ctrl,
+                    [s["reference"] for s in scen],
+                    [s["disturbance"] for s in scen],
+                    seeds=[int(chunk.rows[i]["seed"]) for i, _ in members],
+                    plant=study.plant,
+                    gains=[s["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl)) for s in scen],
+                    duration=study.duration,
+                    store_every=n_steps,
+                    delay_steps=chunk.delay_steps,
+                    allow_infeasible=True,
+                    design_rigs=[s["design_rig"] for s in scen],
+                )
+            dt = float(res.meta["sample_time"])
+            for j, (i, _) in enumerate(built):
+                metrics[i] = {k: float(np.asarray(res.metrics[k])[j]) for k in METRIC_NAMES}
+                fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt)
+        except (MemoryError, RecursionError):
+            raise
+        except Exception as exc:  # deterministic for these inputs: every member is a failed row
+            sim_error = f"simulation failed: {type(exc).__name__}: {exc}"
     for i, row in enumerate(chunk.rows):
         rec = {k: _clean(v) for k, v in row.items()}
         rec["controller"] = chunk.controller
         rec["chunk"] = chunk.id
-        if i in bad:
-            rec.update(status=STATUS_FAILED, reason=bad[i], first_bad_step=-1)
+        reason = bad.get(i) or (sim_error if i not in metrics else None)
+        if reason is None:
+            try:
+                m = metrics[i]
+                k_bad, dt = fbs[i]
+                reason = ""
+                if k_bad >= 0:
+                    reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
+                elif not all(math.isfinite(v) for v in m.values()):
+                    reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
+                elif m["max_abs_err_rad"] > study.fail_error_rad:
+                    reason = (
+                        f"max |e| = {m['max_abs_err_rad']:.4g} rad exceeds fail_error_rad = "
+                        f"{study.fail_error_rad:.4g} rad (ran away)"
+                    )
+                rec.update(status=STATUS_FAILED if reason else STATUS_OK, reason=reason, first_bad_step=k_bad)
+                rec.update(m)
+            except Exception as exc:  # scoring: still one failed row
+                reason = f"scoring failed: {type(exc).__name__}: {exc}"
+        if rec.get("status") is None:
+            rec.update(status=STATUS_FAILED, reason=reason, first_bad_step=-1)
             rec.update({k: float("nan") for k in METRIC_NAMES})
-        else:
-            m = metrics[i]
-            k_bad, dt = fbs[i]
-            reason = ""
-            if k_bad >= 0:
-                reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
-            elif not all(math.isfinite(v) for v in m.values()):
-                reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
-            elif m["max_abs_err_rad"] > study.fail_error_rad:
-                reason = (
-                    f"max |e| = {m['max_abs_err_rad']:.4g} rad exceeds fail_error_rad = "
-                    f"{study.fail_error_rad:.4g} rad (ran away)"
-                )
-            rec.update(status=STATUS_FAILED if reason else STATUS_OK, reason=reason, first_bad_step=k_bad)
-            rec.update(m)
         out_rows.append(rec)
     return out_rows
 
 
-def _worker_init():
+def _worker_init(parent_pid=None):
     import ehra  # noqa: F401
 
+    from .._pool import worker_setup
+
+    worker_setup(parent_pid)  # dies with the driver (SIGKILL included), leaves Ctrl-C to it
     _enable_compile_cache()
 
 
@@ -1041,59 +1070,171 @@ def _chunk_file(out: Path, chunk_id: str) -> Path:
     return _results_dir(out) / f"chunk-{chunk_id}.parquet"
 
 
-def _write_chunk(out: Path, chunk: Chunk, rows: list[dict], columns: list[str]) -> None:
+CHUNK_META_KEY = b"ehra.chunk"
+
+
+def _rows_digest(df) -> str:
+    """SHA-256 of a chunk's rows (strict JSON of its records: floats exact, NaN as null)."""
+    from .._atomic import dumps
+
+    return hashlib.sha256(dumps(df.to_dict("records"), indent=None, sort_keys=True).encode()).hexdigest()
+
+
+def _write_chunk(out: Path, chunk: Chunk, rows: list[dict], columns: list[str], study_hash: str = "") -> None:
+    """Write a chunk's rows as Parquet with, in the file's metadata, the study hash, the
+    ehra version, the chunk id, its row count and a checksum of the rows (temporary
+    name, fsync, atomic rename)."""
     import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .. import __version__
 
     df = pd.DataFrame(rows)
     df = df[[c for c in columns if c in df.columns]]
+    info = {
+        "study_hash": study_hash,
+        "ehra_version": __version__,
+        "chunk": chunk.id,
+        "n_rows": len(df),
+        "rows_sha256": _rows_digest(df),
+    }
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}), CHUNK_META_KEY: json.dumps(info).encode()})
     final = _chunk_file(out, chunk.id)
     tmp = final.with_name(f".tmp-{os.getpid()}-{final.name}")
-    df.to_parquet(tmp, index=False)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
+    try:
+        pq.write_table(table, tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+    except OSError as exc:
+        from .._atomic import OutputError, describe_os_error
+
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise OutputError(
+            f"could not write {final}: {describe_os_error(exc)}; the finished chunks are kept, rerun to resume"
+        ) from None
+
+
+def chunk_problem(path: Path, chunk_id: str, n_rows: int, study_hash: str) -> str | None:
+    """Why the chunk file ``path`` cannot be reused (``None``: it is complete and ours).
+
+    A chunk is redone when it is unreadable or truncated, was written by another study
+    (its recorded study hash), by another ehra version, for another chunk or row count,
+    or its rows do not match their checksum.
+    """
+    import pyarrow.parquet as pq
+
+    from .. import __version__
+
+    try:
+        table = pq.read_table(path)
+        info = json.loads((table.schema.metadata or {})[CHUNK_META_KEY])
+    except KeyError:
+        return "foreign (no ehra chunk record)"
+    except Exception as exc:  # pyarrow raises several types for a truncated or garbled file
+        return f"unreadable ({type(exc).__name__})"
+    if info.get("study_hash") != study_hash:
+        return f"foreign (study hash {info.get('study_hash')})"
+    if info.get("ehra_version") != __version__:
+        return f"stale (ehra {info.get('ehra_version')})"
+    if info.get("chunk") != chunk_id or info.get("n_rows") != n_rows or table.num_rows != n_rows:
+        return "wrong chunk or row count"
+    if _rows_digest(table.to_pandas()) != info.get("rows_sha256"):
+        return "checksum mismatch"
+    return None
+
+
+_LOCK = ".lock"
+
+
+@contextlib.contextmanager
+def study_lock(out: Path):
+    """Hold an exclusive lock on study folder ``out`` (``fcntl.flock`` on ``out/.lock``,
+    released by the kernel when the process dies), or raise :class:`ConfigError` naming
+    the process that holds it."""
+    import socket
+
+    path = out / _LOCK
+    fh = open(path, "a+")
+    try:
+        try:
+            import fcntl
+
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except ImportError:  # pragma: no cover - not POSIX
+            pass
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            raise ConfigError(
+                f"{out} is being written by {holder}: expected one writer per study folder; wait for it to "
+                "finish (or stop it), or use another --out"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
+
+
+def _study_info(study: Study) -> dict:
+    from .. import __version__
+
+    return {
+        "name": study.name,
+        "kind": study.kind,
+        "hash": study.hash,
+        "n_draws": study.n_draws,
+        "n_scenarios": study.n_scenarios,
+        "controllers": list(study.controllers),
+        "axes": [a.name for a in study.axes],
+        "params": [p.name for p in study.params],
+        "ehra_version": __version__,
+        "study": study.canonical(),
+        "description": study.description,
+    }
 
 
 def _prepare_out(study: Study, out: Path, table) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    """Check ``out/study.json`` against ``study`` (or write it), and delete temporary
+    files of dead processes. Called with the study lock held."""
+    from .._atomic import pid_alive, write_json
+
     _results_dir(out).mkdir(exist_ok=True)
     manifest = out / "study.json"
     if manifest.exists():
         try:
             old = json.loads(manifest.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{manifest}: unreadable ({exc}); delete it or choose another --out") from None
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            raise ConfigError(
+                f"{manifest}: unreadable ({short(str(exc))}); delete it to go on: every chunk records its study "
+                "hash and is checked against it, so chunks of another study are redone, never reused"
+            ) from None
         if old.get("hash") != study.hash:
             raise ConfigError(
-                f"{out} holds results of another study (hash {old.get('hash')}, name {old.get('name')!r}, "
-                f"{old.get('n_draws')} draws); this one has hash {study.hash} ({study.n_draws} draws): "
+                f"{out} holds results of another study (hash {short(old.get('hash'))}, name {short(old.get('name'))}, "
+                f"{short(old.get('n_draws'))} draws); this one has hash {study.hash} ({study.n_draws} draws): "
                 "use another --out directory or delete it"
             )
-    else:
-        from .. import __version__
-
-        info = {
-            "name": study.name,
-            "kind": study.kind,
-            "hash": study.hash,
-            "n_draws": study.n_draws,
-            "n_scenarios": study.n_scenarios,
-            "controllers": list(study.controllers),
-            "axes": [a.name for a in study.axes],
-            "params": [p.name for p in study.params],
-            "ehra_version": __version__,
-            "study": study.canonical(),
-            "description": study.description,
-        }
-        tmp = manifest.with_name(".tmp-study.json")
-        tmp.write_text(json.dumps(info, indent=2, default=str))
-        os.replace(tmp, manifest)
-        table.to_parquet(out / "scenarios.parquet", index=False)
-    for stale in _results_dir(out).glob(".tmp-*"):
-        try:
-            stale.unlink()
-        except OSError:  # pragma: no cover
-            pass
+    if not manifest.exists() or not (out / "scenarios.parquet").exists():
+        tmp = out / f".tmp-{os.getpid()}-scenarios.parquet"
+        table.to_parquet(tmp, index=False)
+        os.replace(tmp, out / "scenarios.parquet")
+        write_json(manifest, _study_info(study))
+    for folder in (out, _results_dir(out)):
+        for stale in folder.glob(".tmp-*"):
+            pid = stale.name.split("-")[1] if stale.name.count("-") >= 2 else ""
+            if pid.isdigit() and pid_alive(int(pid)) and int(pid) != os.getpid():
+                continue  # a live process's file (the lock makes this a process of another host or a leftover)
+            with contextlib.suppress(OSError):
+                stale.unlink()
 
 
 def _columns(study: Study) -> list[str]:
@@ -1130,20 +1271,61 @@ def _local_executor(jobs):
     from concurrent.futures import ProcessPoolExecutor
 
     return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_init)
+                               initializer=_worker_init, initargs=(os.getpid(),))
+
+
+DASK_CONNECT_TIMEOUT_S = 10
+
+
+def _check_scheduler_address(address: str) -> None:
+    from urllib.parse import urlsplit
+
+    if not isinstance(address, str) or "://" not in address:
+        raise ConfigError(
+            f"--scheduler {short(address)}: expected a Dask scheduler address such as tcp://HOST:PORT, "
+            "tls://HOST:PORT (or inproc://...)"
+        )
+    parts = urlsplit(address)
+    if parts.scheme not in ("tcp", "tls", "ucx", "ws", "wss", "inproc"):
+        raise ConfigError(f"--scheduler {short(address)}: unknown protocol {parts.scheme!r}: expected tcp:// or tls://")
+    if parts.scheme != "inproc":
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if not parts.hostname or port is None:
+            raise ConfigError(f"--scheduler {short(address)}: expected HOST:PORT after {parts.scheme}://")
 
 
 def _dask_client(address: str):
+    """A Dask client of ``address``, with a bounded connection time and a clear error for
+    an unreachable address or a service that is not a Dask scheduler. ``tls://`` uses
+    the Dask security configuration (``distributed.comm.tls.*``, see docs/security.md)."""
+    _check_scheduler_address(address)
     try:
         from distributed import Client
     except ImportError:
         raise ConfigError(
             f"--scheduler {address}: Dask is not installed; install the optional extra: pip install 'ehra[dask]'"
         ) from None
-    try:
-        return Client(address, timeout="20s")
-    except (OSError, TimeoutError) as exc:
-        raise ConfigError(f"--scheduler {address}: cannot connect to the Dask scheduler ({exc})") from None
+    import dask
+
+    # a non-Dask service on the port must not make the client read an absurd message size
+    with dask.config.set({"distributed.comm.timeouts.connect": f"{DASK_CONNECT_TIMEOUT_S}s",
+                          }):
+        try:
+            return Client(address, timeout=f"{DASK_CONNECT_TIMEOUT_S}s")
+        except (OSError, TimeoutError) as exc:
+            raise ConfigError(f"--scheduler {address}: cannot connect to a Dask scheduler ({short(str(exc), 300)})") from None
+        except (MemoryError, ValueError, TypeError, EOFError) as exc:
+            raise ConfigError(
+                f"--scheduler {address}: the service there does not speak the Dask protocol "
+                f"({type(exc).__name__}): expected a Dask distributed scheduler"
+            ) from None
+        except Exception as exc:  # distributed raises its own comm errors
+            raise ConfigError(
+                f"--scheduler {address}: cannot use it as a Dask scheduler ({type(exc).__name__}: {short(str(exc), 300)})"
+            ) from None
 
 
 def run_study(
@@ -1163,11 +1345,13 @@ def run_study(
     study : Study
     out : path
         Output directory: ``study.json``, ``scenarios.parquet``, ``results/`` (one
-        Parquet file per finished chunk).
+        Parquet file per finished chunk, recording the study hash, ehra version and a
+        checksum of its rows), ``.lock`` (one writer at a time).
     jobs : int, optional
         Worker processes (default: the number of CPUs; 1 runs in this process).
     scheduler : str, optional
-        Address of a Dask distributed scheduler (``tcp://HOST:PORT``); overrides ``jobs``.
+        Address of a Dask distributed scheduler (``tcp://HOST:PORT`` or
+        ``tls://HOST:PORT``); overrides ``jobs``.
     progress : bool
         Show a tqdm progress bar (runs done, rate, time left) on a terminal.
     retries : int
@@ -1178,26 +1362,68 @@ def run_study(
     Returns
     -------
     pandas.DataFrame
-        :func:`read_results` of ``out`` (one row per scenario x controller).
+        :func:`read_results` of ``out`` (one row per scenario x controller). A scenario
+        that fails anywhere (parameters, controller design, simulation, scoring) is a
+        ``failed`` row with its reason.
 
     Raises
     ------
     ConfigError
-        ``out`` holds another study's results, or the scheduler is unreachable.
+        ``out`` holds another study's results, is locked by another writer, or the
+        scheduler is unreachable.
     SimulationError
-        Some chunks raised an error (the others are kept; rerun to retry them).
-    KeyboardInterrupt
-        After saving every finished chunk (rerun to resume).
+        Some chunks could not be run at all (a worker died repeatedly, or a Dask task
+        was lost); the others are kept; rerun to retry them.
+    KeyboardInterrupt, ehra._pool.Terminated
+        After saving every finished chunk and stopping the workers (rerun to resume).
     """
     from ..errors import SimulationError
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a file: expected a study folder")
     table = scenario_table(study)
     chunks = plan_chunks(study, table)
-    _prepare_out(study, out, table)
+    client = _dask_client(scheduler) if scheduler else None  # before anything is written
+    try:
+        existed = out.exists()
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            from .._atomic import OutputError, describe_os_error
+
+            raise OutputError(f"--out {str(out)!r}: cannot create it ({describe_os_error(exc)})") from None
+        try:
+            with study_lock(out):
+                _prepare_out(study, out, table)
+                return _run_locked(study, out, table, chunks, client, jobs, progress, retries, log, SimulationError)
+        except EhraError:
+            if not existed:  # a failed start leaves nothing behind
+                import shutil
+
+                if not any(_results_dir(out).glob("chunk-*")):
+                    shutil.rmtree(out, ignore_errors=True)
+            raise
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_locked(study, out, table, chunks, client, jobs, progress, retries, log, SimulationError):
     columns = _columns(study)
-    todo = [c for c in chunks if not _chunk_file(out, c.id).exists()]
+    todo, redo = [], {}
+    for c in chunks:
+        f = _chunk_file(out, c.id)
+        if not f.exists():
+            todo.append(c)
+            continue
+        why = chunk_problem(f, c.id, len(c.rows), study.hash)
+        if why is not None:
+            redo.setdefault(why.split(" (")[0], []).append(c.id)
+            todo.append(c)
+    if redo:
+        log("redoing chunks that cannot be reused: " + "; ".join(f"{len(v)} {k}" for k, v in redo.items()))
     n_runs = len(table) * len(study.controllers)
     done_runs = sum(len(c.rows) for c in chunks if c not in todo)
     if done_runs:
@@ -1207,33 +1433,30 @@ def run_study(
     t0 = time.perf_counter()
 
     def finished(chunk, rows):
-        _write_chunk(out, chunk, rows, columns)
+        _write_chunk(out, chunk, rows, columns, study.hash)
         bar.update(rows)
 
+    from .._pool import Terminated
+
     try:
-        if scheduler:
-            _run_dask(study, todo, scheduler, finished, errors)
+        if client is not None:
+            _run_dask(study, todo, client, finished, errors)
         elif (jobs or os.cpu_count() or 1) <= 1 or len(todo) <= 1:
             _enable_compile_cache()
             for chunk in todo:
-                try:
-                    rows = run_chunk(study, chunk)
-                except EhraError as exc:
-                    errors[chunk.id] = f"{type(exc).__name__}: {exc}"
-                    continue
-                finished(chunk, rows)
+                finished(chunk, run_chunk(study, chunk))
         else:
             _run_pool(study, todo, jobs or os.cpu_count(), finished, errors, retries, log)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated):
         bar.close()
         n_done = sum(_chunk_file(out, c.id).exists() for c in chunks)
-        log(f"interrupted: {n_done} of {len(chunks)} chunks saved in {out}; run the same command again to resume")
+        log(f"stopped: {n_done} of {len(chunks)} chunks saved in {out}; run the same command again to resume")
         raise
     bar.close()
     if errors:
         first = next(iter(errors.items()))
         raise SimulationError(
-            f"{len(errors)} of {len(chunks)} chunks raised an error (first: {first[0]}: {first[1]}); "
+            f"{len(errors)} of {len(chunks)} chunks could not be run (first: {first[0]}: {first[1]}); "
             f"the other chunks are saved in {out}; rerun to retry"
         )
     log(f"{study.name}: {n_runs} runs in {out} ({time.perf_counter() - t0:.1f} s this session)")
@@ -1243,6 +1466,8 @@ def run_study(
 def _run_pool(study, todo, jobs, finished, errors, retries, log):
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
+
+    from .._pool import stop_pool
 
     pending = list(todo)
     attempt = 0
@@ -1258,12 +1483,12 @@ def _run_pool(study, todo, jobs, finished, errors, retries, log):
                 except BrokenProcessPool:
                     broken.append(chunk)
                     continue
-                except Exception as exc:  # an error inside the chunk: keep going
+                except Exception as exc:  # not a scenario failure (those are rows): retry on a rerun
                     errors[chunk.id] = f"{type(exc).__name__}: {exc}"
                     continue
                 finished(chunk, rows)
-        except BaseException:
-            ex.shutdown(wait=False, cancel_futures=True)
+        except BaseException:  # Ctrl-C, SIGTERM, a write error: stop every worker now
+            stop_pool(ex)
             raise
         ex.shutdown(wait=True)
         pending = broken
@@ -1276,34 +1501,31 @@ def _run_pool(study, todo, jobs, finished, errors, retries, log):
             log(f"a worker process died; restarting the pool for {len(pending)} unfinished chunks")
 
 
-def _run_dask(study, todo, address, finished, errors):
-    client = _dask_client(address)
-    try:
-        from distributed import as_completed
+def _run_dask(study, todo, client, finished, errors):
+    from distributed import as_completed
 
-        futures = {}
-        for c in todo:
-            f = client.submit(run_chunk, study, c, pure=False, key=f"ehra-{study.hash}-{c.id}-{time.time_ns()}")
-            futures[f] = c
-        try:
-            for fut in as_completed(list(futures)):
-                chunk = futures[fut]
-                try:
-                    rows = fut.result()
-                except Exception as exc:
-                    errors[chunk.id] = f"{type(exc).__name__}: {exc}"
-                    continue
-                finished(chunk, rows)
-        except BaseException:
-            client.cancel(list(futures))
-            raise
-    finally:
-        client.close()
+    futures = {}
+    for c in todo:
+        f = client.submit(run_chunk, study, c, pure=False, key=f"ehra-{study.hash}-{c.id}-{time.time_ns()}")
+        futures[f] = c
+    try:
+        for fut in as_completed(list(futures)):
+            chunk = futures[fut]
+            try:
+                rows = fut.result()
+            except Exception as exc:
+                errors[chunk.id] = f"{type(exc).__name__}: {exc}"
+                continue
+            finished(chunk, rows)
+    except BaseException:
+        client.cancel(list(futures))
+        raise
 
 
 def read_results(out):
-    """The results table of directory ``out`` (finished chunks only), sorted by
-    scenario and controller (in the study's order).
+    """The results table of directory ``out`` (finished chunks of the study in
+    ``out/study.json`` only: chunks recording another study hash, and unreadable ones,
+    are left out), sorted by scenario and controller (in the study's order).
 
     Returns
     -------
@@ -1312,12 +1534,23 @@ def read_results(out):
     """
     import pandas as pd
 
+    import pyarrow.parquet as pq
+
     out = Path(out)
-    files = sorted(_results_dir(out).glob("chunk-*.parquet"))
-    if not files:
+    info = json.loads((out / "study.json").read_text())
+    frames = []
+    for f in sorted(_results_dir(out).glob("chunk-*.parquet")):
+        try:
+            t = pq.read_table(f)
+            rec = json.loads((t.schema.metadata or {}).get(CHUNK_META_KEY, b"{}"))
+        except Exception:  # unreadable: redone by the next run
+            continue
+        if rec.get("study_hash") == info.get("hash"):  # never mix in another study's chunks
+            frames.append(t.to_pandas())
+    if not frames:
         return pd.DataFrame()
-    df = pd.concat([pd.read_parquet(f) for f in files], ignore_index=True)
-    order = {c: i for i, c in enumerate(json.loads((out / "study.json").read_text())["controllers"])}
+    df = pd.concat(frames, ignore_index=True)
+    order = {c: i for i, c in enumerate(info["controllers"])}
     df["_c"] = df["controller"].map(order)
     df = df.sort_values(["scenario", "_c"], kind="stable").drop(columns="_c").reset_index(drop=True)
     return df

@@ -3,6 +3,10 @@
 Runs every scenario of the study (grid points x repeats) for every controller, writes
 one Parquet file per finished chunk under ``DIR/results/``, then ``DIR/summary.md``
 and figures (:mod:`ehra.studies.summary`). Running the same command again resumes.
+
+Exit status: 0 done (failed runs are rows of the results, with their reason), 1 every
+run failed, 2 bad input or a folder that cannot be used, 130 interrupted (Ctrl-C),
+143 terminated (SIGTERM); after 130/143 the same command resumes.
 """
 
 from __future__ import annotations
@@ -55,8 +59,14 @@ def run_from_args(args, kind: str, n=None) -> int:
 
         path = write_summary(args.out)
         print(f"summary: {path}")
-    n_failed = int((df["status"] != "ok").sum())
+    n_failed = int((df["status"] != "ok").sum()) if len(df) else 0
     print(f"{len(df)} runs ({n_failed} failed) in {args.out}/results")
+    if len(df) == 0 or n_failed == len(df):
+        import sys
+
+        first = df["reason"].iloc[0] if len(df) else "no results"
+        print(f"ehra {kind}: every run failed (first reason: {first})", file=sys.stderr)
+        return 1
     return 0
 
 

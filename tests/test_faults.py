@@ -1,0 +1,687 @@
+"""Fault injection: interrupted, killed, disk-full and concurrent commands, and bad input.
+
+Every check is against the files left behind: an output folder is either the previous
+complete one or a new complete one (its manifest's checksums match), never a mix; a study
+folder always finishes (failed scenarios are rows), detects chunks it cannot reuse, and a
+killed driver leaves no worker process. Runs are 1 s (PID, high-fidelity plant), the
+studies a few scenarios, so most programs come from the compilation cache.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pandas as pd
+import psutil
+import pytest
+
+from ehra import _atomic
+from ehra.errors import ConfigError, EhraError
+
+PY = sys.executable
+ENV = dict(os.environ)
+ENV.setdefault("EHRA_CACHE_DIR", str(Path.home() / ".cache" / "ehra" / "jax"))
+ENV["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[1] / "src"), ENV.get("PYTHONPATH", "")])
+
+
+def _cli(*args):
+    from ehra.cli import main
+
+    return main([str(a) for a in args])
+
+
+def _popen(args, env=None, **kw):
+    return subprocess.Popen([PY, "-m", "ehra.cli", *map(str, args)], env=env or ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _wait_for(pred, proc, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.005)
+    return False
+
+
+def _manifest(folder: Path) -> dict:
+    return json.loads((folder / "manifest.json").read_text())
+
+
+def _assert_complete(folder: Path):
+    assert (folder / "manifest.json").is_file(), sorted(os.listdir(folder))
+    assert _atomic.verify_manifest(folder) == []
+    names = {f["path"] for f in _manifest(folder)["files"]} | {"manifest.json"}
+    on_disk = {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()}
+    assert on_disk == names, "files that the manifest does not list: a mix of two outputs"
+
+
+def _tmp_siblings(out: Path):
+    return [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.ehra-")]
+
+
+# --------------------------------------------------------------------------- ehra run
+
+
+@pytest.fixture(scope="module")
+def previous_run(tmp_path_factory):
+    """A complete `ehra run` output (1 s, PID) to be protected by the later commands."""
+    root = tmp_path_factory.mktemp("faults")
+    out = root / "run"
+    assert _cli("run", "--duration", "1", "--out", out) == 0
+    _assert_complete(out)
+    return out
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_run_writes_strict_json_and_a_manifest_last(previous_run):
+    m = json.loads((previous_run / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert m["status"] == "ok" and m["success"] is True
+    assert _manifest(previous_run)["ehra_output"] == "run"
+    assert not _tmp_siblings(previous_run)
+
+
+def test_strict_json_writes_null_for_non_finite_values(tmp_path):
+    p = tmp_path / "m.json"
+    _atomic.write_json(p, {"rmse_rad": float("nan"), "peak": float("inf"), "a": [1.0, -float("inf")]})
+    assert json.loads(p.read_text(), parse_constant=lambda c: pytest.fail(c)) == {"rmse_rad": None, "peak": None,
+                                                                                   "a": [1.0, None]}
+
+
+@pytest.mark.parametrize("point, sig", [
+    ("csv", signal.SIGKILL), ("png", signal.SIGKILL), ("csv", signal.SIGINT), ("png", signal.SIGTERM),
+])
+def test_run_interrupted_while_writing_leaves_the_previous_output(previous_run, tmp_path, point, sig):
+    out = _copy(previous_run, tmp_path / "run")
+    before = _manifest(out)
+    proc = _popen(["run", "--duration", "2", "--out", out])
+    tmp = out.with_name(f".run.ehra-tmp-{proc.pid}")
+    pattern = "timeseries.csv" if point == "csv" else "*.png"
+    hit = _wait_for(lambda: tmp.is_dir() and any(tmp.glob(pattern)), proc)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert hit, f"the {point} write was not seen: {err}"
+    assert proc.returncode == {signal.SIGKILL: -9, signal.SIGINT: 130, signal.SIGTERM: 143}[sig], err
+    if sig != signal.SIGKILL:
+        assert "interrupted" in err or "terminated" in err
+        assert not _tmp_siblings(out), "a clean stop removes its temporary folder"
+    _assert_complete(out)
+    assert _manifest(out) == before, "the previous output must be untouched"
+    # the next command cleans up after a killed one and replaces the output whole
+    assert _cli("run", "--duration", "2", "--out", out, "--no-plots") == 0
+    _assert_complete(out)
+    assert not _tmp_siblings(out)
+    assert not list(out.glob("*.png")), "the old plots are not mixed into the new output"
+
+
+def test_kill_between_the_two_renames_is_recovered(previous_run, tmp_path):
+    out = tmp_path / "run"
+    dead = subprocess.run([PY, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout.strip()
+    # a killed process had moved the previous output aside and not yet moved the new one in
+    _copy(previous_run, tmp_path / f".run.ehra-old-{dead}")
+    (tmp_path / f".run.ehra-tmp-{dead}").mkdir()
+    _atomic.recover(out)
+    _assert_complete(out)
+    assert _manifest(out) == _manifest(previous_run)
+    assert not _tmp_siblings(out)
+
+
+def _fsize_limit(nbytes):
+    def pre():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
+    return pre
+
+
+@pytest.mark.filterwarnings("ignore:os.fork")
+def test_disk_full_gives_a_clear_error_and_keeps_the_previous_output(previous_run, tmp_path):
+    out = _copy(previous_run, tmp_path / "run")
+    before = _manifest(out)
+    # 2 s of signals are about 0.5 MB of CSV: a 100 kB file-size limit stops the write
+    proc = _popen(["run", "--duration", "2", "--out", out, "--no-plots"], preexec_fn=_fsize_limit(100_000))
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    assert "ehra run: error:" in err and "file too large" in err and "Traceback" not in err
+    assert "previous output" in err
+    assert _manifest(out) == before
+    assert not _tmp_siblings(out)
+
+
+def test_out_is_checked_before_simulating(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    t0 = time.perf_counter()
+    assert _cli("run", "--duration", "1", "--out", f) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert _cli("run", "--duration", "1", "--out", f / "sub") == 2
+    assert "cannot create" in capsys.readouterr().err
+    assert time.perf_counter() - t0 < 30  # (no simulation ran: a sanity bound, not a timing)
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "thesis.tex").write_text("precious")
+    assert _cli("run", "--duration", "1", "--out", user) == 2
+    assert "did not write" in capsys.readouterr().err
+    assert (user / "thesis.tex").read_text() == "precious"
+
+
+# --------------------------------------------------------------------------- ehra reproduce
+
+TINY_STUDY = """
+schema = 1
+id = "tiny-faults"
+version = 1
+title = "one controller, one case"
+rig = "ehra-rig-v1"
+plant = "hifi"
+duration = 1.0
+seed = 5
+controllers = ["pid"]
+featured = "pid"
+[rig_overrides]
+[gains]
+[[cases]]
+name = "sinusoidal"
+kind = "sine"
+amplitude = 0.5
+frequency = 0.5
+[disturbance]
+step_times = [0.5]
+step_values = [20.0]
+[claims]
+position_error_pct = 0.5
+position_skip_s = 0.2
+load_step_exclusion_s = 0.1
+estimation_error_pct = 1.0
+estimation_skip_s = 0.2
+"""
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    root = tmp_path_factory.mktemp("repro")
+    study = root / "tiny.toml"
+    study.write_text(TINY_STUDY)
+    out = root / "out"
+    assert _cli("reproduce", "--study", study, "--out", out, "--jobs", "1", "--quiet") == 0
+    _assert_complete(out)
+    return study, out
+
+
+def test_reproduce_failing_in_its_write_phase_leaves_the_previous_output(reproduced, tmp_path, monkeypatch):
+    from ehra.report import figures
+
+    study, prev = reproduced
+    out = _copy(prev, tmp_path / "out")
+    before = _manifest(out)
+
+    def broken(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(figures, "study_figures", broken)
+    assert _cli("reproduce", "--study", study, "--out", out, "--jobs", "1", "--quiet", "--seed", "6") == 130
+    _assert_complete(out)
+    assert _manifest(out) == before
+    assert not _tmp_siblings(out)
+
+
+def test_reproduce_killed_in_its_write_phase_leaves_the_previous_output(reproduced, tmp_path):
+    study, prev = reproduced
+    out = _copy(prev, tmp_path / "out")
+    before = _manifest(out)
+    proc = _popen(["reproduce", "--study", study, "--out", out, "--jobs", "1", "--quiet", "--seed", "7"])
+    tmp = out.with_name(f".out.ehra-tmp-{proc.pid}")
+    hit = _wait_for(lambda: (tmp / "claims.json").exists(), proc)
+    proc.kill()
+    _, err = proc.communicate(timeout=60)
+    assert hit, err
+    _assert_complete(out)
+    assert _manifest(out) == before
+
+
+# --------------------------------------------------------------------------- studies
+
+STUDY = """
+name = "faults"
+kind = "{kind}"
+seed = 3
+controllers = {controllers}
+duration = 1.0
+chunk_size = 2
+{count}
+[reference]
+kind = "sine"
+amplitude = 0.3
+frequency = 0.5
+{items}
+"""
+
+AXIS_J = """
+[[axis]]
+name = "inertia"
+path = "rig.actuator.inertia"
+values = [0.1, 0.12]
+"""
+
+
+def _study_file(tmp_path, name="s.toml", kind="sweep", controllers='["pid"]', count="repeats = 2", items=AXIS_J):
+    f = tmp_path / name
+    f.write_text(STUDY.format(kind=kind, controllers=controllers, count=count, items=items))
+    return f
+
+
+@pytest.fixture
+def fragile_controller():
+    """PID whose controller design fails for kp above 500 (like a drawn bound above its
+    upper bound): the design failure must be a failed row, never a failed chunk."""
+    from ehra.controllers import base, get_controller
+
+    pid = get_controller("pid")
+
+    def make_params(rig, gains, period):
+        if gains.kp > 500:
+            raise ConfigError(f"gains.kp = {gains.kp}: the design needs kp <= 500")
+        return pid.make_params(rig, gains, period)
+
+    spec = dataclasses.replace(pid, name="pidfragile", make_params=make_params)
+    base.register(spec)
+    yield spec
+    base._REGISTRY.pop("pidfragile", None)
+
+
+def test_design_failure_is_a_failed_row_and_the_study_finishes(tmp_path, fragile_controller, capsys):
+    from ehra.controllers import get_controller
+
+    kp = get_controller("pid").gains_cls().kp
+    axis = f'[[axis]]\nname = "kp"\npath = "gains.pidfragile.kp"\nvalues = [{min(kp, 400.0)}, 900.0]\n'
+    f = _study_file(tmp_path, controllers='["pidfragile"]', items=axis)
+    assert _cli("sweep", f, "--out", tmp_path / "o", "--jobs", "1", "--no-progress", "--no-summary") == 0
+    from ehra.studies.sweep import read_results
+
+    df = read_results(tmp_path / "o")
+    assert len(df) == 4
+    bad = df[df["kp"] == 900.0]
+    assert (bad["status"] == "failed").all() and bad["reason"].str.contains("controller design failed").all()
+    assert (df[df["kp"] != 900.0]["status"] == "ok").all()
+
+
+def test_all_failed_sweep_exits_non_zero(tmp_path, capsys):
+    # an inertia of 1e-7 kg m^2 makes the explicit integrator diverge in every run
+    axis = '[[axis]]\nname = "inertia"\npath = "rig.actuator.inertia"\nvalues = [1e-7]\n'
+    f = _study_file(tmp_path, items=axis)
+    assert _cli("sweep", f, "--out", tmp_path / "o", "--jobs", "1", "--no-progress") == 1
+    assert "every run failed" in capsys.readouterr().err
+    assert (tmp_path / "o" / "summary.md").is_file()
+
+
+@pytest.fixture(scope="module")
+def finished_study(tmp_path_factory):
+    from ehra.studies.sweep import load_study, run_study
+
+    root = tmp_path_factory.mktemp("study")
+    f = _study_file(root)
+    df = run_study(load_study(f), root / "o", jobs=1, progress=False)
+    return f, root / "o", df
+
+
+def _fresh(finished_study, tmp_path):
+    f, out, df = finished_study
+    return f, _copy(out, tmp_path / "o"), df
+
+
+def test_truncated_chunk_is_redone(finished_study, tmp_path):
+    from ehra.studies.sweep import load_study, run_study
+
+    f, out, df = _fresh(finished_study, tmp_path)
+    chunk = sorted((out / "results").glob("chunk-*.parquet"))[0]
+    chunk.write_bytes(chunk.read_bytes()[:200])
+    msgs = []
+    got = run_study(load_study(f), out, jobs=1, progress=False, log=msgs.append)
+    assert any("1 unreadable" in m for m in msgs), msgs
+    pd.testing.assert_frame_equal(got, df, check_exact=True)
+
+
+def test_corrupt_study_json_way_forward_cannot_mix_studies(finished_study, tmp_path):
+    from ehra.studies.sweep import load_study, read_results, run_study
+
+    f, out, df = _fresh(finished_study, tmp_path)
+    (out / "study.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="delete it to go on"):
+        run_study(load_study(f), out, jobs=1, progress=False)
+    (out / "study.json").unlink()  # the advised way forward
+    other = _study_file(tmp_path, "other.toml", items=AXIS_J.replace("0.12", "0.13"))
+    msgs = []
+    got = run_study(load_study(other), out, jobs=1, progress=False, log=msgs.append)
+    assert any("foreign" in m for m in msgs), msgs
+    assert sorted(got["inertia"].unique()) == [0.1, 0.13]
+    assert len(got) == len(df) and len(read_results(out)) == len(df)
+
+
+def test_chunk_with_a_wrong_checksum_or_an_old_version_is_redone(finished_study, tmp_path, monkeypatch):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ehra.studies import sweep
+
+    f, out, df = _fresh(finished_study, tmp_path)
+    chunks = sorted((out / "results").glob("chunk-*.parquet"))
+    t = pq.read_table(chunks[0])
+    rows = t.to_pandas()
+    rows["rmse_rad"] *= 0.5  # silently changed data under an intact record
+    pq.write_table(pa.Table.from_pandas(rows, preserve_index=False).replace_schema_metadata(t.schema.metadata), chunks[0])
+    msgs = []
+    got = sweep.run_study(sweep.load_study(f), out, jobs=1, progress=False, log=msgs.append)
+    assert any("1 checksum mismatch" in m for m in msgs), msgs
+    pd.testing.assert_frame_equal(got, df, check_exact=True)
+    monkeypatch.setattr("ehra.__version__", "0.0.0-other")
+    msgs = []
+    got = sweep.run_study(sweep.load_study(f), out, jobs=1, progress=False, log=msgs.append)
+    assert any(f"{len(chunks)} stale" in m for m in msgs), msgs
+    pd.testing.assert_frame_equal(got, df, check_exact=True)
+
+
+def test_second_writer_is_refused_and_live_temp_files_survive(finished_study, tmp_path):
+    from ehra.studies.sweep import load_study, run_study
+
+    f, out, df = _fresh(finished_study, tmp_path)
+    live = out / "results" / f".tmp-{os.getppid()}-chunk-x.parquet"  # a live process (our parent)
+    live.write_bytes(b"partial")
+    # another process holds the study folder
+    code = (
+        "import sys, time; from pathlib import Path; from ehra.studies.sweep import study_lock\n"
+        "with study_lock(Path(sys.argv[1])):\n    print('locked', flush=True); time.sleep(30)\n"
+    )
+    child = subprocess.Popen([PY, "-c", code, str(out)], env=ENV, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "locked"
+        with pytest.raises(ConfigError, match="being written by process"):
+            run_study(load_study(f), out, jobs=1, progress=False)
+    finally:
+        child.kill()
+        child.wait()
+    assert live.exists(), "a refused start must not touch the other writer's files"
+    got = run_study(load_study(f), out, jobs=1, progress=False)  # the lock died with its process
+    pd.testing.assert_frame_equal(got, df, check_exact=True)
+    assert live.exists(), "a live process's temporary file is not deleted"
+    live.unlink()
+
+
+def test_failed_start_leaves_nothing_behind(tmp_path, capsys):
+    f = _study_file(tmp_path)
+    out = tmp_path / "never"
+    assert _cli("sweep", f, "--out", out, "--scheduler", "notaurl", "--no-progress") == 2
+    assert "expected a Dask scheduler address" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def _workers_with(marker, workers_only=False):
+    """Live processes started with EHRA_FAULT_MARK = marker (pool workers only: spawned
+    ones)."""
+    found = []
+    for p in psutil.process_iter(["pid", "environ", "cmdline", "status"]):
+        try:
+            if (p.info["environ"] or {}).get("EHRA_FAULT_MARK") != marker or p.info["status"] == psutil.STATUS_ZOMBIE:
+                continue
+            if not workers_only or "spawn_main" in " ".join(p.info["cmdline"] or []):
+                found.append(p)
+        except (psutil.Error, OSError):
+            continue
+    return found
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killing_the_montecarlo_driver_leaves_no_worker(tmp_path, sig):
+    f = _study_file(tmp_path, kind="montecarlo", count="n = 8", items="""
+[[param]]
+name = "J"
+path = "rig.actuator.inertia"
+op = "scale"
+dist = "uniform"
+low = 0.9
+high = 1.1
+""")
+    marker = uuid.uuid4().hex
+    env = dict(ENV, EHRA_FAULT_MARK=marker)
+    out = tmp_path / "mc"
+    proc = _popen(["montecarlo", f, "--out", out, "--jobs", "2", "--no-progress", "--no-summary"], env=env)
+    seen = _wait_for(lambda: len(_workers_with(marker, workers_only=True)) >= 2, proc, timeout=120)
+    time.sleep(1.0)  # the workers are busy (importing, compiling or running a chunk)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert seen, err
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 143 and "terminated" in err, err
+    deadline = time.monotonic() + 20
+    while _workers_with(marker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _workers_with(marker), "a worker survived its driver"
+    if sig == signal.SIGTERM:
+        return
+    # what was saved is complete and valid: a rerun finishes from there
+    rerun = _popen(["montecarlo", f, "--out", out, "--jobs", "1", "--no-progress", "--no-summary"])
+    _, err = rerun.communicate(timeout=200)
+    assert rerun.returncode == 0, err
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def _garbage_server():
+    """A TCP service that answers every connection with garbage (not Dask)."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+
+    def serve():
+        while True:
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                return
+            c.sendall(b"\xff" * 64 + b"HTTP/1.1 200 OK\r\n\r\nhello")
+            c.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return srv
+
+
+def test_scheduler_that_is_not_dask_gives_a_clear_bounded_error(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    srv = _garbage_server()
+    try:
+        f = _study_file(tmp_path)
+        port = srv.getsockname()[1]
+        t0 = time.monotonic()
+        rc = _cli("sweep", f, "--out", tmp_path / "o", "--scheduler", f"tcp://127.0.0.1:{port}", "--no-progress")
+        took = time.monotonic() - t0
+    finally:
+        srv.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and "--scheduler" in err and "Traceback" not in err, err
+    assert took < 120  # bounded (connect timeout 10 s), a sanity bound only
+    assert not (tmp_path / "o").exists()
+
+
+def _run_err(capsys, *args):
+    rc = _cli("run", "--duration", "1", "--no-plots", *args)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.startswith("ehra run: error: ") and "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--seed", str(2**63)], "[0, 2^63)"),
+    (["--seed", "-1"], "[0, 2^63)"),
+    (["--set", "rig.control.substeps=0"], "Control.substeps"),
+    (["--set", "rig.sensors.encoder_bits=0"], "Sensors.encoder_bits"),
+    (["--set", "rig.sensors.encoder_bits=2000"], "Sensors.encoder_bits"),
+    (["--set", 'disturbance.step_times=["soon"]'], "disturbance.step_times[0]"),
+    (["--set", "disturbance.step_times=[0.2, 0.4, 0.6]"], "same number"),
+    (["--case", "multistep", "--set", 'reference.levels=[0.1, "high"]'], "reference.levels[1]"),
+    (["--set", "a=" + "[" * 5000 + "]" * 5000], "nested too deeply"),
+    (["--duration", "1e6"], "--allow-large"),
+    (["--set", "delay_steps=1000000000"], "delay buffer"),
+    (["--set", "rig.control.substeps=100000000"], "integrator steps"),
+], ids=["seed-2^63", "seed-neg", "substeps-0", "bits-0", "bits-2000", "step-times-text", "steps-mismatch",
+        "levels-text", "deep", "duration-1e6", "delay-1e9", "substeps-1e8"])
+def test_bad_run_inputs_are_clear_errors(tmp_path, capsys, args, needle):
+    err = _run_err(capsys, "--out", tmp_path / "o", *args)
+    assert needle in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_config_files_are_clear_errors(tmp_path, capsys):
+    cases = {
+        "binary.toml": b"\x00\x01\x02ELF",
+        "latin1.toml": "controller = 'pid' # caf\xe9".encode("latin-1"),
+        "deep.toml": ("a = " + "[" * 5000 + "]" * 5000).encode(),
+        "huge.toml": ("seed = [" + ", ".join(["1.5"] * 200_000) + "]").encode(),
+    }
+    needles = {"binary.toml": "binary", "latin1.toml": "not UTF-8", "deep.toml": "nested too deeply",
+               "huge.toml": "expected int"}
+    for name, data in cases.items():
+        p = tmp_path / name
+        p.write_bytes(data)
+        err = _run_err(capsys, "--out", tmp_path / "o", "--config", p)
+        assert needles[name] in err, err
+        assert len(err) < 600, "a huge value is not echoed whole"
+
+
+def test_set_changes_one_field_of_the_preset_disturbance():
+    from ehra.config import apply_override, parse_override, resolve
+    from ehra.params import to_dict
+
+    t = {}
+    apply_override(t, *parse_override("disturbance.noise_std=0.25"))
+    got, paper = to_dict(resolve(t).disturbance), to_dict(resolve({}).disturbance)
+    assert got["noise_std"] == 0.25
+    assert {k: v for k, v in got.items() if k != "noise_std"} == {k: v for k, v in paper.items() if k != "noise_std"}
+    t = {}
+    apply_override(t, *parse_override("reference.amplitude=0.2"))
+    ref = resolve(t).reference
+    assert ref.amplitude == 0.2 and ref.frequency == resolve({}).reference.frequency
+
+
+def test_csv_reference_must_cover_the_run_or_say_how_it_is_extended(tmp_path, capsys):
+    import numpy as np
+
+    p = tmp_path / "ref.csv"
+    t = np.linspace(0.0, 0.5, 51)
+    p.write_text("t,theta\n" + "\n".join(f"{a},{0.1 * np.sin(a)}" for a in t))
+    err = _run_err(capsys, "--out", tmp_path / "o", "--reference-csv", p)
+    assert "covers [0, 0.5] s but the run is [0, 1] s" in err and 'extend = "hold"' in err
+    from ehra.config import resolve
+
+    rc = resolve({"duration": 1.0, "reference": {"kind": "csv", "path": str(p), "extend": "hold"}})
+    assert rc.reference.x[-1] == 0.5
+
+
+FMU_MAP = {
+    "inputs": {"pump_speed": {"name": "pump_speed"}},
+    "outputs": {"theta": {"name": "theta"}, "omega": {"name": "omega"}, "p1": {"name": "p1"}, "p2": {"name": "p2"}},
+}
+
+
+def test_fmu_members_with_absolute_paths_or_a_huge_size_are_refused(tmp_path, monkeypatch):
+    import zipfile
+
+    from ehra.interop.fmu_plant import FmuError
+
+    def inspect_fmu(path, _):
+        from ehra.interop.fmu_plant import inspect_fmu as inspect
+
+        return inspect(path, FMU_MAP)
+
+    evil = tmp_path / "evil.fmu"
+    with zipfile.ZipFile(evil, "w") as zf:
+        zf.writestr("modelDescription.xml", "<fmiModelDescription/>")
+        zf.writestr("/etc/ehra-owned", "x")
+    with pytest.raises(FmuError, match="absolute path"):
+        inspect_fmu(evil, {})
+    bomb = tmp_path / "bomb.fmu"
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("modelDescription.xml", "<fmiModelDescription/>")
+        zf.writestr("binaries/blob", b"\0" * 3_000_000)
+    monkeypatch.setenv("EHRA_FMU_MAX_BYTES", "1000000")
+    with pytest.raises(FmuError, match="above the limit"):
+        inspect_fmu(bomb, {})
+    corrupt = tmp_path / "crc.fmu"
+    with zipfile.ZipFile(corrupt, "w") as zf:
+        zf.writestr("modelDescription.xml", "<fmiModelDescription/>" + "x" * 100)
+    data = bytearray(corrupt.read_bytes())
+    i = data.find(b"xxxx")
+    data[i] = ord("y")
+    corrupt.write_bytes(bytes(data))
+    with pytest.raises(FmuError, match="CRC|corrupt"):
+        inspect_fmu(corrupt, {})
+
+
+def test_unmapped_fmu_disturbance_inputs_are_warned_about():
+    from ehra.disturbances import Disturbance, paper_disturbance
+    from ehra.interop.fmu_plant import _warn_unmapped
+
+    with pytest.warns(UserWarning, match="leakage_factor.*load_torque|leakage drift"):
+        _warn_unmapped(["pump_speed"], paper_disturbance(40.0, 10.0), "x.fmu")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _warn_unmapped(["pump_speed"], Disturbance(), "x.fmu")
+        _warn_unmapped(["pump_speed", "load_torque", "leakage_factor"], paper_disturbance(40.0, 10.0), "x.fmu")
+
+
+def test_fmu_run_records_the_fmu_and_map_in_the_replayable_config(tmp_path):
+    from ehra.config import dump_toml, resolve
+
+    fmu, mp = tmp_path / "p.fmu", tmp_path / "map.toml"
+    fmu.write_bytes(b"PK fake")
+    mp.write_text("")
+    table = {"plant": "fmu", "fmu": {"path": str(fmu), "map": str(mp), "sha256": _atomic.sha256(fmu)}}
+    rc = resolve(table)
+    assert rc.plant == "fmu" and "[fmu]" in dump_toml(rc.table)
+    fmu.write_bytes(b"PK other")
+    with pytest.raises(ConfigError, match="has changed"):
+        resolve(table)
+    with pytest.raises(ConfigError, match="plant = \"fmu\""):
+        resolve({"fmu": {"path": str(fmu), "map": str(mp)}})
+
+
+def test_world_writable_compilation_cache_is_not_used(tmp_path):
+    from ehra._cache import unsafe_cache_reason
+
+    d = tmp_path / "cache"
+    d.mkdir()
+    os.chmod(d, 0o777)
+    assert "writable by group or others" in unsafe_cache_reason(d)
+    os.chmod(d, 0o700)
+    assert unsafe_cache_reason(d) == ""
+
+
+def test_cost_guard_names_the_numbers_and_the_override():
+    from ehra._guard import CostError, check_cost, estimate_cost
+
+    est = estimate_cost(n_steps=10_000, substeps=10)
+    assert est["steps"] == 1e5 and est["bytes"] == 8 * (10_000 * 24 + 1)
+    with pytest.raises(CostError, match=r"1e\+10 integrator steps.*--allow-large"):
+        check_cost(10**9, 10)
+    assert check_cost(10**9, 10, allow_large=True)["steps"] == 1e10
+    assert isinstance(CostError("x"), EhraError)
