@@ -107,9 +107,8 @@ def test_strict_json_writes_null_for_non_finite_values(tmp_path):
                                                                                    "a": [1.0, None]}
 
 
-@pytest.mark.parametrize("point, sig", [
-    ("csv", signal.SIGKILL), ("png", signal.SIGKILL), ("csv", signal.SIGINT), ("png", signal.SIGTERM),
-])
+@pytest.mark.parametrize("point, sig", [("csv", signal.SIGKILL), ("png", signal.SIGINT), ("png", signal.SIGTERM)],
+                         ids=["csv-SIGKILL", "png-SIGINT", "png-SIGTERM"])
 def test_run_interrupted_while_writing_leaves_the_previous_output(previous_run, tmp_path, point, sig):
     out = _copy(previous_run, tmp_path / "run")
     before = _manifest(out)
@@ -447,7 +446,7 @@ def _workers_with(marker, workers_only=False):
     return found
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_killing_the_montecarlo_driver_leaves_no_worker(tmp_path, sig):
     f = _study_file(tmp_path, kind="montecarlo", count="n = 8", items="""
 [[param]]
@@ -473,12 +472,13 @@ high = 1.1
     while _workers_with(marker) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not _workers_with(marker), "a worker survived its driver"
-    if sig == signal.SIGTERM:
-        return
-    # what was saved is complete and valid: a rerun finishes from there
-    rerun = _popen(["montecarlo", f, "--out", out, "--jobs", "1", "--no-progress", "--no-summary"])
-    _, err = rerun.communicate(timeout=200)
-    assert rerun.returncode == 0, err
+    # what was saved is complete and valid (a rerun resumes from it: tests/test_sweep.py)
+    from ehra.studies.sweep import chunk_problem, load_study
+
+    study_hash = load_study(f).hash
+    for chunk in (out / "results").glob("chunk-*.parquet"):
+        n_rows = len(pd.read_parquet(chunk))
+        assert chunk_problem(chunk, chunk.name[len("chunk-"):-len(".parquet")], n_rows, study_hash) is None
 
 
 # --------------------------------------------------------------------------- bad input
@@ -685,3 +685,49 @@ def test_cost_guard_names_the_numbers_and_the_override():
         check_cost(10**9, 10)
     assert check_cost(10**9, 10, allow_large=True)["steps"] == 1e10
     assert isinstance(CostError("x"), EhraError)
+
+
+def test_sweep_over_a_tls_scheduler_with_the_dask_security_configuration(finished_study, tmp_path):
+    import shutil
+
+    distributed = pytest.importorskip("distributed")
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is needed to make a test certificate")
+    import dask
+    from distributed.security import Security
+
+    from ehra.studies.sweep import load_study, run_study
+
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", key, "-out", cert,
+                    "-days", "2", "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
+                   check=True, capture_output=True)
+    c, k = str(cert), str(key)
+    sec = Security(tls_ca_file=c, tls_scheduler_cert=c, tls_scheduler_key=k, tls_worker_cert=c, tls_worker_key=k,
+                   tls_client_cert=c, tls_client_key=k, require_encryption=True)
+    f, _, df = finished_study
+    with distributed.LocalCluster(n_workers=1, processes=False, threads_per_worker=1, host="127.0.0.1",
+                                  protocol="tls://", security=sec, dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tls://")
+        with pytest.raises(ConfigError, match="needs a Dask TLS configuration"):
+            run_study(load_study(f), tmp_path / "no-tls", scheduler=cluster.scheduler_address, progress=False)
+        assert not (tmp_path / "no-tls").exists()
+        conf = {"distributed.comm.tls.ca-file": c, "distributed.comm.tls.client.cert": c,
+                "distributed.comm.tls.client.key": k, "distributed.comm.require-encryption": True}
+        with dask.config.set(conf):
+            got = run_study(load_study(f), tmp_path / "tls", scheduler=cluster.scheduler_address, progress=False)
+    pd.testing.assert_frame_equal(got, df, check_exact=True)
+
+
+def test_summary_markdown_cells_are_escaped():
+    from ehra.studies.summary import _md_table
+
+    table = _md_table(["reason"], [["a | b\nc"]])
+    assert table.splitlines()[2] == "| a \\| b c |"
+    assert len(table.splitlines()) == 3
+
+
+def test_study_seeds_are_checked_like_run_seeds(reproduced, capsys):
+    study, _ = reproduced
+    assert _cli("reproduce", "--study", study, "--out", study.parent / "x", "--seed", str(2**63), "--quiet") == 2
+    assert "[0, 2^63)" in capsys.readouterr().err

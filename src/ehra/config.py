@@ -239,7 +239,7 @@ def _build_reference(table: dict | None, case: str):
     kinds = {"Sine": R.Sine, "Chirp": R.Chirp, "MultiStep": R.MultiStep, "Sawtooth": R.Sawtooth, "csv": None}
     if "kind" not in table:  # fields of the case's reference (e.g. --set reference.amplitude=0.3)
         base = R.paper_case(case)
-        if "levels" in table:
+        if "levels" in table and "levels" in {f.name for f in dataclasses.fields(base)}:
             base = dataclasses.replace(base, levels=_floats(table.pop("levels"), "reference.levels"))
         return from_dict(type(base), table, base=base, prefix="reference")
     kind = table.pop("kind")
@@ -258,7 +258,7 @@ def _build_reference(table: dict | None, case: str):
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0):
                 raise ConfigError(f"reference.{key} = {short(v)}: expected a non-negative number")
         return R.load_csv(table["path"], smoothing=table.get("smoothing"), period=float(table.get("period", 0.0)))
-    if "levels" in table:
+    if "levels" in table and "levels" in {f.name for f in dataclasses.fields(kinds[kind])}:
         levels = _floats(table.pop("levels"), "reference.levels")
         base = kinds[kind](levels=levels)
     else:

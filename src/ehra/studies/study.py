@@ -390,6 +390,9 @@ def parse_study(data: dict[str, Any], source: str = "") -> Study:
     get_plant(plant)
     duration = _number(data["duration"], "duration", lo=0.0)
     seed = _number(data["seed"], "seed", lo=0, lo_open=False, integer=True)
+    from ..config import check_seed
+
+    seed = check_seed(seed, "seed")  # [0, 2^63), as for every other seed
     ctrls = data["controllers"]
     if not isinstance(ctrls, list) or not ctrls or not all(isinstance(c, str) and c for c in ctrls):
         raise ConfigError(f"controllers = {ctrls!r}: expected a non-empty list of controller names")

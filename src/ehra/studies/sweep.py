@@ -1309,12 +1309,17 @@ def _dask_client(address: str):
             f"--scheduler {address}: Dask is not installed; install the optional extra: pip install 'ehra[dask]'"
         ) from None
     import dask
+    from distributed.security import Security
 
-    # a non-Dask service on the port must not make the client read an absurd message size
-    with dask.config.set({"distributed.comm.timeouts.connect": f"{DASK_CONNECT_TIMEOUT_S}s",
-                          }):
+    security = Security()  # from the Dask configuration (distributed.comm.tls.*, docs/security.md)
+    if address.startswith("tls://") and security.get_connection_args("client").get("ssl_context") is None:
+        raise ConfigError(
+            f"--scheduler {address}: tls:// needs a Dask TLS configuration: set distributed.comm.tls.ca-file, "
+            "distributed.comm.tls.client.cert and .key (e.g. DASK_DISTRIBUTED__COMM__TLS__CA_FILE=...; docs/security.md)"
+        )
+    with dask.config.set({"distributed.comm.timeouts.connect": f"{DASK_CONNECT_TIMEOUT_S}s"}):
         try:
-            return Client(address, timeout=f"{DASK_CONNECT_TIMEOUT_S}s")
+            return Client(address, timeout=f"{DASK_CONNECT_TIMEOUT_S}s", security=security)
         except (OSError, TimeoutError) as exc:
             raise ConfigError(f"--scheduler {address}: cannot connect to a Dask scheduler ({short(str(exc), 300)})") from None
         except (MemoryError, ValueError, TypeError, EOFError) as exc:
