@@ -18,6 +18,8 @@ import numpy as np
 from .. import __version__
 from ..controllers import get_controller, make_gains
 from ..disturbances import Disturbance, paper_disturbance
+from .._guard import check_cost
+from ..config import check_seed
 from ..errors import ConfigError, ReferenceSpecError, SimulationError
 from ..params import Rig, to_dict
 from ..plant import get_plant
@@ -199,6 +201,7 @@ def simulate(
     allow_infeasible: bool = False,
     raise_on_nonfinite: bool = False,
     segment_steps: int | None = None,
+    allow_large: bool = False,
 ) -> Result:
     """Simulate one closed-loop run.
 
@@ -237,6 +240,9 @@ def simulate(
         Control steps per compiled segment (default: about half a second of work each,
         :func:`ehra.sim.loop.segment_steps_for`; 0: one segment). Ctrl-C stops a run
         between two segments; the result does not depend on the segmentation.
+    allow_large : bool
+        Skip the cost guard (:mod:`ehra._guard`: integrator steps and stored memory
+        are checked against documented limits before compiling).
 
     Returns
     -------
@@ -249,6 +255,8 @@ def simulate(
     dt = float(rig.control.sample_time)
     n_steps = n_steps_for(duration, dt)
     _check_options(store_every, delay_steps, n_steps)
+    check_seed(seed)
+    check_cost(n_steps, rig.control.substeps, store_every, delay_steps, 1, allow_large)
     dist = _resolve_disturbance(disturbance, rig, duration)
     g = _gains_for(spec, gains)
     cparams = spec.make_params(rig, g, _period(reference))
@@ -304,6 +312,7 @@ def simulate_batch(
     design_rigs=None,
     signals: Sequence[str] | None = None,
     segment_steps: int | None = None,
+    allow_large: bool = False,
 ) -> Result:
     """Simulate a batch of scenarios in one vmapped, compiled program.
 
@@ -314,7 +323,8 @@ def simulate_batch(
     share their static structure (switches, reference kind, number of load steps).
     ``design_rigs`` (one rig or a list, default: ``rigs``) are the rigs the controllers
     are designed on (``spec.make_params``): pass the nominal rig to run controllers tuned
-    on nominal values against perturbed plants (Monte Carlo).
+    on nominal values against perturbed plants (Monte Carlo). ``allow_large`` skips the
+    cost guard (:mod:`ehra._guard`).
 
     Only what differs between members is mapped: every parameter (leaf of the stacked
     rigs, controller parameters, references, disturbances, initial states, keys) with
@@ -348,7 +358,7 @@ def simulate_batch(
         size = n if n is not None else 1
     if seeds is None:
         seeds = list(range(size))
-    seeds = [int(s) for s in seeds]
+    seeds = [check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
     if len(seeds) != size:
         raise ConfigError(f"seeds has {len(seeds)} entries: expected {size} (the batch size)")
     rig_in = _as_list(rigs, size, "rigs")
@@ -369,6 +379,9 @@ def simulate_batch(
     dt = dts.pop()
     n_steps = n_steps_for(duration, dt)
     _check_options(store_every, delay_steps, n_steps)
+    # nothing stored per step when only scores are asked for (signals=())
+    stored_every = n_steps if signals is not None and len(signals) == 0 else store_every
+    check_cost(n_steps, max(r.control.substeps for r in rig_list), stored_every, delay_steps, size, allow_large)
     dist_list = [_resolve_disturbance(d, r, duration) for d, r in zip(_as_list(disturbances, size, "disturbances"), rig_list)]
     gains_in = _as_list(gains, size, "gains")
     gain_list = [once("gains", g, lambda g: _gains_for(spec, g)) for g in gains_in]

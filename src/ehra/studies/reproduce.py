@@ -327,7 +327,10 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
     return out
 
 
-def _init_worker(cache_dir):
+def _init_worker(cache_dir, parent_pid=None):
+    from .._pool import worker_setup
+
+    worker_setup(parent_pid)  # dies with the driver, leaves Ctrl-C to it
     set_compilation_cache(cache_dir)
 
 
@@ -411,7 +414,11 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(cache_dir,)) as pool:
+        from .._pool import stop_pool
+
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                   initargs=(cache_dir, os.getpid()))
+        try:
             futs = {pool.submit(run_cell, study, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
 
             def running():
@@ -427,6 +434,10 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
                 if bar is not None:
                     bar.set_postfix_str(running())
                     bar.update(1)
+        except BaseException:  # Ctrl-C, SIGTERM, a failed run: stop every worker now
+            stop_pool(pool)
+            raise
+        pool.shutdown(wait=True)
     if bar is not None:
         bar.close()
     return [results[t] for t in tasks]
@@ -694,24 +705,19 @@ def _sha256(path: Path) -> str:
 
 
 def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
+    from .._atomic import jsonable
+
+    return jsonable(obj)
 
 
 def _write_json(path: Path, data) -> None:
-    path.write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
+    from .._atomic import write_json
+
+    write_json(path, data)
+
+
+# what `ehra reproduce` writes into its folder (a folder holding other files is refused)
+REPRODUCE_FILES = ("table1.csv", "table1.md", "claims.json", "report.html", "manifest.json", "signals", "*.png", "*.svg")
 
 
 def reproduce(
@@ -754,8 +760,9 @@ def reproduce(
         study = load_study(study)
     if not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"jobs = {jobs!r}: expected a positive integer")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from .._atomic import atomic_dir, check_out_dir
+
+    out = check_out_dir(out, "out", owned=REPRODUCE_FILES)  # before any simulation
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     cells = run_study(study, jobs=jobs, progress=progress, keep_signals=save_signals, cache_dir=cache_dir)
@@ -767,41 +774,44 @@ def reproduce(
     def wrote(name):
         files.append(name)
 
-    write_csv(out / "table1.csv", rows)
-    wrote("table1.csv")
-    (out / "table1.md").write_text(table_markdown(study, rows))
-    wrote("table1.md")
-    claims = build_claims(study, cells, rows)
-    _write_json(out / "claims.json", claims)
-    wrote("claims.json")
-    if save_signals:
-        (out / "signals").mkdir(exist_ok=True)
-        for c in cells:
-            name = f"signals/{c['case']}_{c['controller']}.npz"
-            np.savez_compressed(out / name, **c["signals"])
-            wrote(name)
-    figures = figs.study_figures(study, cells, out)
-    for f in figures:
-        wrote(f["file"])
-    notes = honesty_notes(study, rows, cells)
-    wall = time.perf_counter() - t0
-    prov = provenance(study, jobs, wall, started)
-    prov["simulation_s"] = round(sim_s, 3)
-    prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
-    prov["failed_runs"] = bad
-    html = html_report.render(
-        study=study, rows=rows, claims=claims, figures=figures, notes=notes, provenance=prov, out=out,
-        table_md=(out / "table1.md").read_text(),
-    )
-    (out / "report.html").write_text(html, encoding="utf-8")
-    wrote("report.html")
-    manifest = {
-        "ehra_reproduce": 1,
-        "study": study.resolved(),
-        "provenance": prov,
-        "files": [{"path": f, "bytes": (out / f).stat().st_size, "sha256": _sha256(out / f)} for f in files],
-    }
-    _write_json(out / "manifest.json", manifest)
+    # every file goes into a temporary sibling folder, the manifest last; the folder is
+    # swapped into place only when complete (ehra._atomic)
+    with atomic_dir(out, "out", owned=REPRODUCE_FILES) as tmp:
+        write_csv(tmp / "table1.csv", rows)
+        wrote("table1.csv")
+        (tmp / "table1.md").write_text(table_markdown(study, rows))
+        wrote("table1.md")
+        claims = build_claims(study, cells, rows)
+        _write_json(tmp / "claims.json", claims)
+        wrote("claims.json")
+        if save_signals:
+            (tmp / "signals").mkdir(exist_ok=True)
+            for c in cells:
+                name = f"signals/{c['case']}_{c['controller']}.npz"
+                np.savez_compressed(tmp / name, **c["signals"])
+                wrote(name)
+        figures = figs.study_figures(study, cells, tmp)
+        for f in figures:
+            wrote(f["file"])
+        notes = honesty_notes(study, rows, cells)
+        wall = time.perf_counter() - t0
+        prov = provenance(study, jobs, wall, started)
+        prov["simulation_s"] = round(sim_s, 3)
+        prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
+        prov["failed_runs"] = bad
+        html = html_report.render(
+            study=study, rows=rows, claims=claims, figures=figures, notes=notes, provenance=prov, out=tmp,
+            table_md=(tmp / "table1.md").read_text(),
+        )
+        (tmp / "report.html").write_text(html, encoding="utf-8")
+        wrote("report.html")
+        manifest = {
+            "ehra_reproduce": 1,
+            "study": study.resolved(),
+            "provenance": prov,
+            "files": [{"path": f, "bytes": (tmp / f).stat().st_size, "sha256": _sha256(tmp / f)} for f in files],
+        }
+        _write_json(tmp / "manifest.json", manifest)
     return {"rows": rows, "claims": claims, "files": files + ["manifest.json"], "provenance": prov, "notes": notes}
 
 
