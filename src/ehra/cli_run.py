@@ -87,7 +87,8 @@ def main(args) -> int:
         )
     wall = time.perf_counter() - t0
     res.to_pandas().to_csv(out / "timeseries.csv", index=False)
-    metrics = {"status": res.message, "success": bool(res.success), **res.metrics}
+    metrics = {"status": res.status, "message": res.message, "success": bool(res.success),
+               "verdict": res.verdict.to_dict(), **res.metrics}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     resolved = dict(rc.table)
     resolved["rig"] = to_dict(rc.rig)
@@ -106,4 +107,6 @@ def main(args) -> int:
         f"{rc.controller} on {rc.plant} ({rc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "
         f"max |e| {res.metrics['max_abs_err_rad']:.6g} rad, status {res.message}; wrote {out}"
     )
-    return 0 if res.success else 1
+    from .verdict import EXIT_CODES
+
+    return EXIT_CODES[res.status]  # 0 ok; documented per status in ehra.verdict.EXIT_CODES

@@ -35,7 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["MetricState", "init", "update", "finalize", "from_signals", "METRIC_NAMES", "final_window"]
+__all__ = [
+    "MetricState", "init", "update", "finalize", "from_signals", "METRIC_NAMES", "final_window",
+    "HealthState", "health_init", "health_update", "health_finalize", "health_limits", "health_from_signals",
+]
 
 _HIST_LO, _HIST_HI, _HIST_BINS = 1e-6, 1e4, 1000
 _LOG_LO, _LOG_HI = np.log10(_HIST_LO), np.log10(_HIST_HI)
@@ -198,3 +201,206 @@ def from_signals(t, r, theta, u, power, u_limit, dt, duration=None) -> dict:
 
     s, _ = jax.lax.scan(body, init(), (t, r, jnp.asarray(theta, float), u, du, jnp.asarray(power, float)))
     return {k: float(v) for k, v in finalize(s).items()}
+
+
+# ---------------------------------------------------------------------------
+# Health accumulators of the verdict (ehra.verdict): separate from the scores above
+# ---------------------------------------------------------------------------
+
+N_SEGMENTS = 8
+"""Number of equal time segments of the per-segment oscillation and error figures."""
+
+BAND_LO_FRACTION = 1.0 / 3.0
+"""Lower edge of the oscillation band, as a fraction of the design model's hydraulic
+natural frequency ``w_h`` (two cascaded first-order high-passes)."""
+
+BAND_HI_HZ_DT = 0.1
+"""Upper edge of the oscillation band, ``0.1 / dt`` Hz (one first-order low-pass: it keeps
+sample-rate noise and chatter of the command out of the band)."""
+
+
+class HealthState(NamedTuple):
+    """Streaming figures the verdict needs (:mod:`ehra.verdict`); every field a scalar
+    except the per-segment sums, shape ``(N_SEGMENTS,)``. Times in s, ``-1`` = never."""
+
+    n: jax.Array
+    p_max: jax.Array  # max true chamber pressure [Pa]
+    t_p_max: jax.Array
+    t_p_over: jax.Array  # first time a true chamber pressure exceeded p_limit
+    sat_n: jax.Array  # samples with |u| at the drive speed limit
+    t_sat: jax.Array  # first saturated sample
+    th_min: jax.Array
+    th_max: jax.Array
+    th_first: jax.Array
+    t_th_out: jax.Array  # first time theta left the stroke by more than half its length
+    e_max: jax.Array
+    t_e_max: jax.Array
+    r_min: jax.Array
+    r_max: jax.Array
+    u2: jax.Array
+    filt_u: jax.Array  # (3,) band-filter state of u: hp1, hp2, lp
+    filt_r: jax.Array  # (3,) band-filter state of the reference's command (D_a/D_p) r'
+    prev: jax.Array  # (2,) previous u, previous reference command
+    seg_n: jax.Array  # (N_SEGMENTS,)
+    seg_bu2: jax.Array  # sum of band-passed u^2 per segment
+    seg_br2: jax.Array  # sum of band-passed reference command^2 per segment
+    seg_e2: jax.Array  # sum of e^2 per segment
+    seg_bu_max: jax.Array  # max |band-passed u| per segment
+
+
+def health_init() -> HealthState:
+    """Empty health accumulator."""
+    z = jnp.asarray(0.0)
+    m = jnp.asarray(-1.0)
+    zs = jnp.zeros(N_SEGMENTS)
+    return HealthState(
+        n=z, p_max=jnp.asarray(-jnp.inf), t_p_max=m, t_p_over=m, sat_n=z, t_sat=m,
+        th_min=jnp.asarray(jnp.inf), th_max=jnp.asarray(-jnp.inf), th_first=jnp.asarray(jnp.nan), t_th_out=m,
+        e_max=z, t_e_max=m, r_min=jnp.asarray(jnp.inf), r_max=jnp.asarray(-jnp.inf), u2=z,
+        filt_u=jnp.zeros(3), filt_r=jnp.zeros(3), prev=jnp.full(2, jnp.nan),
+        seg_n=zs, seg_bu2=zs, seg_br2=zs, seg_e2=zs, seg_bu_max=zs,
+    )
+
+
+def health_limits(rig) -> dict:
+    """Thresholds the health figures are taken against, from ``rig`` (scalars, SI):
+
+    ``p_limit`` [Pa] the charge pressure plus the relief setting at full flow
+    (``relief_crack + relief_range``): above it the relief valve can no longer hold the
+    chamber; ``u_limit`` [rad/s] the drive speed limit; ``stroke`` [rad] and its ends;
+    ``w_h`` [rad/s] the design model's hydraulic natural frequency at mid stroke
+    ``sqrt(beta D_a^2 (1/V01 + 1/V02) / J)``; ``f_lo``, ``f_hi`` [Hz] the oscillation
+    band (:data:`BAND_LO_FRACTION` ``w_h / 2 pi`` .. :data:`BAND_HI_HZ_DT` ``/ dt``);
+    ``u_per_ref_speed`` ``D_a / D_p`` (pump speed per actuator speed).
+    """
+    d = rig.design()
+    w_h = jnp.sqrt(d.bulk_modulus * d.displacement**2 * (1.0 / d.volume_1 + 1.0 / d.volume_2) / d.inertia)
+    return {
+        "p_limit": rig.valves.charge_pressure + rig.valves.relief_crack + rig.valves.relief_range,
+        "u_limit": rig.drive.speed_limit,
+        "theta_min": rig.actuator.theta_min,
+        "theta_max": rig.actuator.theta_max,
+        "w_h": w_h,
+        "f_lo": BAND_LO_FRACTION * w_h / (2.0 * jnp.pi),
+        "f_hi": BAND_HI_HZ_DT / rig.control.sample_time,
+        "u_per_ref_speed": rig.actuator.displacement / rig.pump.displacement,
+    }
+
+
+def _band(state, x, x_prev, a_hp, a_lp):
+    """Two first-order high-passes and one first-order low-pass (state (3,))."""
+    h1 = a_hp * (state[0] + x - x_prev)
+    h2 = a_hp * (state[1] + h1 - state[0])
+    lp = state[2] + a_lp * (h2 - state[2])
+    return jnp.stack([h1, h2, lp]), lp
+
+
+def health_update(h: HealthState, t, e, r, r1, theta, u, p1, p2, rig, duration) -> HealthState:
+    """Add one sample (called in the loop with the *true* plant signals).
+
+    Parameters
+    ----------
+    t : float
+        Time [s].
+    e, r, r1 : float
+        Error ``r - theta`` [rad], reference [rad] and its speed [rad/s].
+    theta : float
+        True angle [rad].
+    u : float
+        Command [rad/s].
+    p1, p2 : float
+        True chamber pressures [Pa].
+    rig : Rig
+    duration : float
+        Run length [s] (static), which sets the segments.
+    """
+    lim = health_limits(rig)
+    dt = rig.control.sample_time
+    u_r = lim["u_per_ref_speed"] * r1
+    first = h.n == 0
+    p = jnp.maximum(p1, p2)
+    p_new = p > h.p_max
+    over = (p > lim["p_limit"]) & (h.t_p_over < 0)
+    sat = jnp.abs(u) >= lim["u_limit"] * (1.0 - 1e-9)
+    stroke = lim["theta_max"] - lim["theta_min"]
+    out = ((theta > lim["theta_max"] + 0.5 * stroke) | (theta < lim["theta_min"] - 0.5 * stroke)) & (h.t_th_out < 0)
+    ae = jnp.abs(e)
+    e_new = ae > h.e_max
+    tau_hp = 1.0 / (2.0 * jnp.pi * lim["f_lo"])
+    tau_lp = 1.0 / (2.0 * jnp.pi * lim["f_hi"])
+    a_hp = tau_hp / (tau_hp + dt)
+    a_lp = dt / (tau_lp + dt)
+    u_prev = jnp.where(first, u, h.prev[0])
+    r_prev = jnp.where(first, u_r, h.prev[1])
+    fu, bu = _band(h.filt_u, u, u_prev, a_hp, a_lp)
+    fr, br = _band(h.filt_r, u_r, r_prev, a_hp, a_lp)
+    seg = jnp.clip(jnp.floor(t / duration * N_SEGMENTS).astype(int), 0, N_SEGMENTS - 1)
+    one = jax.nn.one_hot(seg, N_SEGMENTS)
+    return HealthState(
+        n=h.n + 1.0,
+        p_max=jnp.where(p_new, p, h.p_max),
+        t_p_max=jnp.where(p_new, t, h.t_p_max),
+        t_p_over=jnp.where(over, t, h.t_p_over),
+        sat_n=h.sat_n + sat,
+        t_sat=jnp.where(sat & (h.t_sat < 0), t, h.t_sat),
+        th_min=jnp.minimum(h.th_min, theta),
+        th_max=jnp.maximum(h.th_max, theta),
+        th_first=jnp.where(first, theta, h.th_first),
+        t_th_out=jnp.where(out, t, h.t_th_out),
+        e_max=jnp.where(e_new, ae, h.e_max),
+        t_e_max=jnp.where(e_new, t, h.t_e_max),
+        r_min=jnp.minimum(h.r_min, r),
+        r_max=jnp.maximum(h.r_max, r),
+        u2=h.u2 + u * u,
+        filt_u=fu,
+        filt_r=fr,
+        prev=jnp.stack([jnp.asarray(u, float), jnp.asarray(u_r, float)]),
+        seg_n=h.seg_n + one,
+        seg_bu2=h.seg_bu2 + one * bu * bu,
+        seg_br2=h.seg_br2 + one * br * br,
+        seg_e2=h.seg_e2 + one * e * e,
+        seg_bu_max=jnp.maximum(h.seg_bu_max, one * jnp.abs(bu)),
+    )
+
+
+def health_finalize(h: HealthState, rig) -> dict:
+    """Health figures (a dict of scalars and ``(N_SEGMENTS,)`` arrays) with the limits
+    of :func:`health_limits`; judged by :func:`ehra.verdict.judge`."""
+    n = jnp.maximum(h.n, 1.0)
+    sn = jnp.maximum(h.seg_n, 1.0)
+    out = {
+        "n": h.n,
+        "p_max": h.p_max,
+        "t_p_max": h.t_p_max,
+        "t_p_over": h.t_p_over,
+        "saturated_frac": h.sat_n / n,
+        "t_sat": h.t_sat,
+        "theta_low": h.th_min,
+        "theta_high": h.th_max,
+        "theta_first": h.th_first,
+        "t_theta_out": h.t_th_out,
+        "e_max": h.e_max,
+        "t_e_max": h.t_e_max,
+        "r_range": h.r_max - h.r_min,
+        "u_rms": jnp.sqrt(h.u2 / n),
+        "seg_band_u_rms": jnp.sqrt(h.seg_bu2 / sn),
+        "seg_band_ref_rms": jnp.sqrt(h.seg_br2 / sn),
+        "seg_e_rms": jnp.sqrt(h.seg_e2 / sn),
+        "seg_band_u_max": h.seg_bu_max,
+    }
+    lim = health_limits(rig)
+    out.update({k: jnp.asarray(v, float) for k, v in lim.items()})
+    return out
+
+
+def health_from_signals(signals: dict, rig, duration: float) -> dict:
+    """Health figures from stored full-rate signals (``t, ref, ref_d, theta, u, p1, p2``,
+    true values, shape (n,)), via :func:`health_update` (used by the FMU runs)."""
+    xs = tuple(jnp.asarray(signals[k], float) for k in ("t", "ref", "ref_d", "theta", "u", "p1", "p2"))
+
+    def body(h, x):
+        t, r, r1, th, u, p1, p2 = x
+        return health_update(h, t, r - th, r, r1, th, u, p1, p2, rig, duration), None
+
+    h, _ = jax.lax.scan(body, health_init(), xs)
+    return {k: np.asarray(v) for k, v in health_finalize(h, rig).items()}

@@ -649,7 +649,8 @@ def simulate_fmu(
         "ehra_us_per_step": 1e6 * (loop_s - fmu_s) / n_steps,
         "compile_s": compile_s,
     }
-    return Result(signals=signals, metrics=metrics, meta=meta, first_bad_step=-1, final_state=None)
+    health = met.health_from_signals(signals, rig, float(duration))
+    return Result(signals=signals, metrics=metrics, meta=meta, first_bad_step=-1, final_state=None, health=health)
 
 
 def _input_vector(roles, u, tl, lf) -> np.ndarray:

@@ -250,6 +250,7 @@ def simulate(
         meta=_meta(rig, spec, g, model, reference, dist, duration, dt, store_every, delay_steps, seed=int(seed)),
         first_bad_step=int(out["first_bad_step"]),
         final_state=np.asarray(out["final_state"]),
+        health={k: np.asarray(v) for k, v in out["health"].items()},
     )
     if raise_on_nonfinite and not res.success:
         raise SimulationError(res.message)
@@ -349,6 +350,7 @@ def simulate_batch(
         meta=meta,
         first_bad_step=np.asarray(out["first_bad_step"]),
         final_state=np.asarray(out["final_state"]),
+        health={k: np.asarray(v) for k, v in out["health"].items()},
     )
 
 

@@ -71,10 +71,10 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
     c0 = ctrl.init(cparams)
     s0 = sensor_init(jnp.asarray(theta0, float), rig)
     ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
-    carry0 = (x0, c0, s0, noise0, ubuf0, jnp.asarray(0.0), jnp.asarray(0.0), met.init(), jnp.asarray(-1))
+    carry0 = (x0, c0, s0, noise0, ubuf0, jnp.asarray(0.0), jnp.asarray(0.0), met.init(), jnp.asarray(-1), met.health_init())
 
     def step(carry, k):
-        x, c, s, noise, ubuf, u_prev, u_held, ms, bad_k = carry
+        x, c, s, noise, ubuf, u_prev, u_held, ms, bad_k, hs = carry
         t = k * dt
         ref = evaluate(reference, t)
         if cfg.stochastic:
@@ -100,6 +100,7 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
             ms, e, ref.r, u, u - u_prev, jnp.abs(u) >= u_limit * (1 - 1e-12), pump_power, t >= w_start - 1e-9,
             r_thresh, dt,
         )
+        hs = met.health_update(hs, t, e, ref.r, ref.r1, true["theta"], u, true["p1"], true["p2"], rig, cfg.duration)
         record = {
             "t": t,
             "ref": ref.r,
@@ -124,7 +125,7 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
             noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
         finite = jnp.all(jnp.isfinite(x_new)) & jnp.isfinite(u)
         bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
-        return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k), record
+        return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k, hs), record
 
     n_blocks = cfg.n_steps // cfg.store_every
     if cfg.store_every == 1:
@@ -137,8 +138,11 @@ def _loop(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, re
             return carry, jax.tree.map(lambda a: a[0], recs)
 
         carry, rec = jax.lax.scan(block, carry0, jnp.arange(n_blocks))
-    x_f, c_f, *_rest, ms, bad_k = carry
-    return {"signals": rec, "metrics": met.finalize(ms), "final_state": x_f, "first_bad_step": bad_k}
+    x_f, c_f, *_rest, ms, bad_k, hs = carry
+    return {
+        "signals": rec, "metrics": met.finalize(ms), "final_state": x_f, "first_bad_step": bad_k,
+        "health": met.health_finalize(hs, rig),
+    }
 
 
 @partial(jax.jit, static_argnums=0)
@@ -165,7 +169,8 @@ def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_
     -------
     dict
         ``signals`` (dict of arrays (n_store,)), ``metrics`` (dict of scalars),
-        ``final_state`` (n_x,), ``first_bad_step`` (-1 if every state stayed finite).
+        ``final_state`` (n_x,), ``first_bad_step`` (-1 if every state stayed finite),
+        ``health`` (the verdict's streaming figures, :func:`ehra.metrics.health_finalize`).
     """
     return _loop(cfg, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
 

@@ -45,6 +45,12 @@ class Result:
         configuration.
     first_bad_step : int or ndarray
         Control step at which a state first became non-finite, -1 if never.
+    final_state : ndarray, optional
+        Plant state at the end of the run.
+    health : dict, optional
+        Streaming figures of the verdict (:func:`ehra.metrics.health_finalize`), scalars
+        and ``(N_SEGMENTS,)`` arrays, or with a leading batch axis; ``None``: the verdict
+        judges finiteness only.
     """
 
     signals: dict[str, np.ndarray]
@@ -52,6 +58,7 @@ class Result:
     meta: dict[str, Any] = field(default_factory=dict)
     first_bad_step: Any = -1
     final_state: Any = None
+    health: dict | None = None
 
     def __post_init__(self):
         order = [k for k in SIGNAL_UNITS if k in self.signals]
@@ -63,22 +70,47 @@ class Result:
         return np.ndim(self.first_bad_step) > 0
 
     @property
+    def verdict(self):
+        """:class:`ehra.verdict.Verdict` of the run (a list of them for a batch), from the
+        streaming health figures (``health``) and ``first_bad_step``."""
+        cached = self.__dict__.get("_verdict")
+        if cached is None:
+            from ..verdict import judge, judge_batch
+
+            dt = float(self.meta.get("sample_time", float("nan")))
+            if self.batched:
+                cached = judge_batch(self.health, self.first_bad_step, dt)
+            else:
+                cached = judge(self.health, int(self.first_bad_step), dt)
+            self.__dict__["_verdict"] = cached
+        return cached
+
+    @property
+    def status(self):
+        """Verdict status (``ok``, ``nonfinite``, ``diverged``, ``frozen``, ``unstable``,
+        ``overpressure``, ``saturated``; :mod:`ehra.verdict`); an array of them for a batch."""
+        v = self.verdict
+        return np.array([x.status for x in v]) if self.batched else v.status
+
+    @property
     def success(self):
-        """True (or a boolean array for a batch) where every state stayed finite."""
-        return np.asarray(self.first_bad_step) < 0
+        """True (or a boolean array for a batch) where the verdict is ``ok``: finite,
+        stable, within pressure and not pinned at the speed limit."""
+        v = self.verdict
+        return np.array([x.ok for x in v]) if self.batched else v.ok
 
     @property
     def message(self) -> str:
-        """Human-readable status."""
-        bad = np.atleast_1d(np.asarray(self.first_bad_step))
-        dt = self.meta.get("sample_time", float("nan"))
-        if np.all(bad < 0):
+        """Human-readable status: ``ok`` or every finding of the verdict (for a batch,
+        the count of failed runs and the first failed run's findings)."""
+        v = self.verdict
+        if not self.batched:
+            return v.message
+        failed = [i for i, x in enumerate(v) if not x.ok]
+        if not failed:
             return "ok"
-        i = int(np.argmax(bad >= 0))
-        return (
-            f"{int(np.sum(bad >= 0))} run(s) produced a non-finite state; first: run {i} at "
-            f"step {int(bad[i])} (t = {bad[i] * dt:.6g} s)"
-        )
+        i = failed[0]
+        return f"{len(failed)} run(s) failed; first: run {i}: {v[i].message}"
 
     def __len__(self) -> int:
         return int(np.shape(self.first_bad_step)[0]) if self.batched else 1
@@ -96,6 +128,7 @@ class Result:
             meta=meta,
             first_bad_step=int(np.asarray(self.first_bad_step)[i]),
             final_state=None if self.final_state is None else np.asarray(self.final_state)[i],
+            health=None if self.health is None else {k: np.asarray(v)[i] for k, v in self.health.items()},
         )
 
     def to_pandas(self):

@@ -312,6 +312,7 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
         "learns": bool(spec.learns),
         "seed": int(seed),
         "success": bool(res.success),
+        "status": res.status,
         "message": res.message,
         "metrics": {k: float(v) for k, v in res.metrics.items()},
         "claim1": claim1,
@@ -454,6 +455,7 @@ def table_rows(study: Study, cells: list) -> list[dict]:
                 row[k] = c["metrics"][k]
             row["rank_rmse"] = r
             row["success"] = c["success"]
+            row["status"] = c.get("status", "ok" if c["success"] else "failed")
             rows.append(row)
     return rows
 
@@ -488,7 +490,8 @@ def table_markdown(study: Study, rows: list[dict]) -> str:
         cells = []
         for c in ctrls:
             r = group.get(c)
-            cells.append("n/a" if r is None else f"{r['rmse_rad']:.6f} / {r['are_pct']:.4f} (#{r['rank_rmse']})")
+            mark = "" if r is None or r.get("status", "ok") == "ok" else f" **{r['status'].upper()}**"
+            cells.append("n/a" if r is None else f"{r['rmse_rad']:.6f} / {r['are_pct']:.4f} (#{r['rank_rmse']}){mark}")
         best = min(group.values(), key=lambda r: r["rank_rmse"])["controller"].upper() if group else "n/a"
         lines.append(f"| {case} | ours | " + " | ".join(cells) + f" | {best} |")
         paper = study.paper_table1.get(case, {})
@@ -504,6 +507,8 @@ def table_markdown(study: Study, rows: list[dict]) -> str:
         "",
         "ARE (paper eq. 45) excludes samples where |r| < 1 % of the peak reference; the fraction "
         "excluded is `are_excluded_frac` in table1.csv. The paper's ARE column is reproduced as printed.",
+        "A cell marked **UNSTABLE**, **OVERPRESSURE**, **SATURATED** (or another failed verdict, `status` in "
+        "table1.csv; ehra.verdict) is not a valid result: its RMSE is shown but does not rank a working controller.",
         "",
     ]
     return "\n".join(lines)
@@ -580,6 +585,11 @@ def honesty_notes(study: Study, rows: list[dict], cells: list | None = None) -> 
     share = {(c["case"], c["controller"]): c.get("err_share_disturbance_freq") for c in (cells or [])}
     fdist = float(study.disturbance_obj().sine_frequency)
     notes = []
+    msg = {(c["case"], c["controller"]): c.get("message", "") for c in (cells or [])}
+    for r in rows:  # the diagnostics come first: a failed verdict explains a cell before any ranking does
+        if r.get("status", "ok") != "ok":
+            notes.append(f"{r['case']}/{r['controller'].upper()}: verdict {r['status']} -- "
+                         f"{msg.get((r['case'], r['controller'])) or r['status']}.")
     for case in study.case_names:
         group = {r["controller"]: r for r in rows if r["case"] == case}
         win = min(group.values(), key=lambda r: r["rank_rmse"])

@@ -45,7 +45,9 @@ finished chunks. ``DIR/study.json`` holds the study and its hash; a rerun with a
 different study in the same directory is an error.
 
 Status: a run is ``failed`` (with its reason, never dropped) when its state became
-non-finite (``Result.first_bad_step >= 0``), a score is not finite, or its max |e|
+non-finite (``Result.first_bad_step >= 0``), its verdict is not ``ok`` (unstable,
+overpressure, saturated, ...: :mod:`ehra.verdict`, the reason is the verdict's
+message), a score is not finite, or its max |e|
 exceeds ``fail_error_rad`` (default: half the stroke, i.e. the actuator ran away);
 a scenario whose drawn parameters are invalid is ``failed`` for every controller.
 """
@@ -995,7 +997,7 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
         dt = float(res.meta["sample_time"])
         for j, (i, _) in enumerate(built):
             metrics[i] = {k: float(np.asarray(res.metrics[k])[j]) for k in METRIC_NAMES}
-            fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt)
+            fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt, res.verdict[j])
     for i, row in enumerate(chunk.rows):
         rec = {k: _clean(v) for k, v in row.items()}
         rec["controller"] = chunk.controller
@@ -1005,10 +1007,12 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
             rec.update({k: float("nan") for k in METRIC_NAMES})
         else:
             m = metrics[i]
-            k_bad, dt = fbs[i]
+            k_bad, dt, verdict = fbs[i]
             reason = ""
             if k_bad >= 0:
                 reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
+            elif not verdict.ok:
+                reason = verdict.message
             elif not all(math.isfinite(v) for v in m.values()):
                 reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
             elif m["max_abs_err_rad"] > study.fail_error_rad:

@@ -1,0 +1,134 @@
+"""The verdict (ehra.verdict): every failure built deliberately, judged from the in-loop
+streaming figures, the same for decimated and batched runs and for stored signals."""
+
+import dataclasses
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+import ehra  # noqa: F401
+from ehra import metrics as met
+from ehra import verdict as vd
+from ehra.params import replace_path
+from ehra.presets import get_preset
+from ehra.references import Sine
+from ehra.sim import simulate, simulate_batch
+
+DUR = 2.0
+
+
+@pytest.fixture(scope="module")
+def batch():
+    """One compiled batch: a healthy default run, a huge-gain PID, a too-fast reference
+    for a small speed limit."""
+    base = get_preset("ehra-rig-v1")
+    slow = replace_path(base, "drive.speed_limit", 60.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate_batch(
+            [base, base, slow], "pid",
+            [Sine(amplitude=0.5, frequency=0.5), Sine(amplitude=0.5, frequency=0.5), Sine(amplitude=0.5, frequency=1.0)],
+            gains=[None, {"kp": 3000.0}, None], duration=DUR, store_every=100, allow_infeasible=True,
+        )
+
+
+def test_healthy_run_is_ok(batch):
+    assert batch.status[0] == "ok"
+    assert batch[0].success and batch[0].message == "ok"
+
+
+def test_huge_gain_pid_is_unstable(batch):
+    v = batch.verdict[1]
+    assert v.status == "unstable" and not batch.success[1]
+    un = v.findings[0]
+    assert un.signal.startswith("u band-passed") and un.value > un.threshold
+    assert 0.0 <= un.time_s < DUR
+    # a pinned command is listed as well, after the instability that caused it
+    assert "saturated" in [f.status for f in v.findings]
+
+
+def test_too_fast_reference_is_saturated(batch):
+    v = batch.verdict[2]
+    assert v.status == "saturated"
+    f = v.findings[0]
+    assert f.signal == "u" and f.value > vd.SATURATED_FRACTION and f.threshold == vd.SATURATED_FRACTION
+    assert f.value == pytest.approx(batch.metrics["saturated_frac"][2])  # the score agrees
+    assert "60 rad/s" in f.text
+
+
+def test_batch_member_equals_single_and_decimation_does_not_matter(batch):
+    base = get_preset("ehra-rig-v1")
+    one = simulate(base, "pid", Sine(amplitude=0.5, frequency=0.5), gains={"kp": 3000.0}, duration=DUR)
+    assert one.status == "unstable"
+    for k, v in one.health.items():
+        np.testing.assert_allclose(batch.health[k][1], v, rtol=1e-9, atol=1e-12, err_msg=k)
+    # the full-rate stored signals give the same figures (the FMU path)
+    h = met.health_from_signals(one.signals, base, DUR)
+    for k, v in one.health.items():
+        np.testing.assert_allclose(h[k], v, rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+def test_locked_actuator_without_relief_is_overpressure():
+    rig = get_preset("ehra-rig-v1")
+    rig = dataclasses.replace(rig, effects=dataclasses.replace(rig.effects, relief_valves=False))
+    rig = replace_path(rig, "actuator.theta_max", 0.1)  # the end stop locks the vane at 0.1 rad
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = simulate(rig, "pid", Sine(amplitude=0.5, frequency=0.5), duration=DUR, store_every=100,
+                       allow_infeasible=True)
+    assert res.status == "overpressure"
+    f = res.verdict.findings[0]
+    limit = 0.5e6 + 21e6 + 1e6  # charge + relief crack + range
+    assert f.threshold == pytest.approx(limit) and f.value > limit
+    assert 0.0 < f.time_s < DUR and f.signal == "p1/p2 (true)"
+
+
+def _health(**kw):
+    """Figures of a healthy synthetic run, updated by ``kw``."""
+    n = met.N_SEGMENTS
+    h = {
+        "n": 1000.0, "p_max": 6e6, "t_p_max": 0.5, "t_p_over": -1.0, "saturated_frac": 0.0, "t_sat": -1.0,
+        "theta_low": -0.5, "theta_high": 0.5, "theta_first": 0.0, "t_theta_out": -1.0, "e_max": 0.01,
+        "t_e_max": 0.2, "r_range": 1.0, "u_rms": 30.0, "seg_band_u_rms": np.full(n, 2.0),
+        "seg_band_ref_rms": np.full(n, 0.2), "seg_e_rms": np.full(n, 0.005), "seg_band_u_max": np.full(n, 6.0),
+        "p_limit": 22.5e6, "u_limit": 314.0, "theta_min": -2.0, "theta_max": 2.0, "w_h": 115.0, "f_lo": 6.1,
+        "f_hi": 100.0, "u_per_ref_speed": 31.25,
+    }
+    h.update(kw)
+    return h
+
+
+def test_synthetic_findings():
+    dt = 1e-3
+    assert vd.judge(_health(), -1, dt).status == "ok"
+    # growing oscillation still below the sustained threshold: caught by the growth rule
+    grow = np.array([2.0, 1.0, 1.0, 1.0, 1.0, 2.0, 3.5, 6.0])
+    v = vd.judge(_health(seg_band_u_rms=grow), -1, dt)
+    assert v.status == "unstable" and "growing" in v.message
+    assert v.findings[0].time_s == pytest.approx(5 * 1000 * dt / 8)
+    # the same growth explained by the reference (a chirp) is not an instability
+    assert vd.judge(_health(seg_band_u_rms=grow, seg_band_ref_rms=grow), -1, dt).status == "ok"
+    # frozen plant, divergence, absurd error, non-finite
+    assert vd.judge(_health(theta_low=0.3, theta_high=0.3), -1, dt).status == "frozen"
+    assert vd.judge(_health(t_theta_out=0.7, theta_high=4.5), -1, dt).status == "diverged"
+    v = vd.judge(_health(e_max=50.0, t_e_max=0.9), -1, dt)
+    assert v.status == "diverged" and v.findings[0].signal == "error" and v.findings[0].time_s == 0.9
+    v = vd.judge(_health(), 123, dt)
+    assert v.status == "nonfinite" and v.findings[0].time_s == pytest.approx(0.123)
+    assert vd.judge(None, -1, dt).status == "ok"
+
+
+def test_cli_run_exits_with_the_verdict_code(tmp_path):
+    from ehra.cli import main
+
+    out = tmp_path / "sat"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc = main(["run", "--controller", "pid", "--duration", str(DUR), "--out", str(out), "--no-plots",
+                   "--set", "rig.drive.speed_limit=30.0", "--set", "allow_infeasible=true"])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "saturated" and not m["success"]
+    assert rc == vd.EXIT_CODES["saturated"] != 0
+    assert m["verdict"]["findings"][0]["signal"] == "u"
