@@ -23,7 +23,7 @@ def _analytic_poles(rig, theta):
     """Poles from the rig's raw parameters (not from DesignParams): 0 and the
     hydraulic mode with viscous and leakage damping."""
     a, fl, fr = rig.actuator, rig.fluid, rig.friction
-    beta, da, j = fl.bulk_modulus_design, a.displacement, a.inertia
+    beta, da, j = rig.design_bulk_modulus(), a.displacement, a.inertia
     v1 = a.volume_1 + da * theta
     v2 = a.volume_2 - da * theta
     wh2 = beta * da**2 * (1 / v1 + 1 / v2) / j
@@ -52,7 +52,7 @@ def test_linearized_poles_match_the_hydraulic_mode(theta):
 
 def test_linearization_varies_with_stiffer_oil_and_matches_python_control():
     rig = ehra.get_preset("ehra-rig-v1")
-    stiff = dataclasses.replace(rig, fluid=dataclasses.replace(rig.fluid, bulk_modulus_design=1.6e9))
+    stiff = dataclasses.replace(rig, fluid=dataclasses.replace(rig.fluid, bulk_modulus_design=2 * float(rig.design_bulk_modulus())))
     w1 = np.max(np.abs(ec.linearize(rig).poles()))
     w2 = np.max(np.abs(ec.linearize(stiff).poles()))
     assert w2 / w1 == pytest.approx(np.sqrt(2.0), rel=1e-4)

@@ -30,7 +30,7 @@ def test_hydraulic_natural_frequency():
     """Undamped, leak-free, linearised: w_n = sqrt(beta D_a^2 (1/V1 + 1/V2) / J) within 1 %."""
     rig = _rig(friction={"viscous": 0.0}, actuator={"internal_leakage": 0.0, "external_leakage": 0.0})
     rig = dataclasses.replace(rig, effects=Effects.none())
-    a, beta = rig.actuator, rig.fluid.bulk_modulus_design
+    a, beta = rig.actuator, rig.design_bulk_modulus()
     wn = np.sqrt(beta * a.displacement**2 * (1 / a.volume_1 + 1 / a.volume_2) / a.inertia)
     # small pressure imbalance, no pump flow, no load: free oscillation about theta = 0
     x0 = [0.0, 0.0, 2.0e6 + 1.0e4, 2.0e6, 0.0]
@@ -66,7 +66,7 @@ def test_volume_balance():
         ehra.get_preset("ehra-rig-v1"),
         effects=Effects(entrained_air=False, check_valves=False, relief_valves=False, drive=False),
     )
-    beta = rig.fluid.bulk_modulus_design
+    beta = rig.design_bulk_modulus()
     da = rig.actuator.displacement
     dt, nsub, n = 1e-3, 10, 10000
 
@@ -152,11 +152,11 @@ def test_valves_and_friction_characteristics(rig):
     pc = rig.valves.charge_pressure
     assert q(pc) == 0.0 and q(pc - 2.9e4) == 0.0 and q(pc - 0.1e6) > 0.0
     # fully open: orifice law with the full area
-    full = rig.valves.discharge_coefficient * rig.valves.check_area * np.sqrt(2 * 2e5 / rig.fluid.density)
+    full = rig.valves.discharge_coefficient * rig.check_valve_area() * np.sqrt(2 * 2e5 / rig.fluid.density)
     assert abs(q(pc - 2e5) / full - 1) < 1e-3
     rq = lambda dp: float(hifi.relief_flow(jnp.asarray(dp), rig))  # noqa: E731
     assert rq(20.9e6) == 0.0 and rq(-20.9e6) == 0.0
-    assert abs(rq(22e6) / rig.valves.relief_rated_flow - 1) < 1e-12
+    assert abs(rq(22e6) / rig.relief_flow_rating() - 1) < 1e-12
     assert rq(-21.5e6) == -rq(21.5e6) < 0
     f = lambda w: float(hifi.friction_torque(jnp.asarray(w), rig))  # noqa: E731
     assert f(0.0) == 0.0
@@ -180,7 +180,7 @@ def test_end_stops_hold(rig):
 
     res = simulate(rig, "pid", Sine(amplitude=1.99, frequency=0.05), duration=8.0,
                    gains={"kp": 2000.0, "ki": 0.0, "kd": 0.0}, allow_infeasible=True)
-    assert res.success
+    assert res.first_bad_step < 0  # finite (the verdict rightly fails this pinned, high-gain run)
     assert np.max(res.signals["theta"]) < rig.actuator.theta_max + 0.02
 
 

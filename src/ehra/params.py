@@ -207,7 +207,30 @@ class Fluid:
     air_fraction: float = param(0.005, "-", 0.0, 1.0, lo_open=False, doc="entrained air volume fraction at p_atm")
     polytropic_index: float = param(1.4, "-", 0.0)
     atmospheric_pressure: float = param(101325.0, "Pa", 0.0)
-    bulk_modulus_design: float = param(0.8e9, "Pa", 0.0, doc="nominal effective bulk modulus of the design model")
+    bulk_modulus_design: float | None = param(
+        None, "Pa", 0.0,
+        doc="effective bulk modulus of the design model (None: from the liquid modulus, the air and "
+        "design_pressure, see Rig.design_bulk_modulus)",
+    )
+    design_pressure: float | None = param(
+        None, "Pa", 0.0, lo_open=False,
+        doc="gauge pressure at which the design bulk modulus is taken (None: the two chambers at the "
+        "holding point, see Rig.design_bulk_modulus)",
+    )
+
+    def effective_bulk_modulus(self, p):
+        """Effective bulk modulus [Pa] of the oil with entrained air at gauge pressure ``p`` [Pa].
+
+        Air-to-liquid volume ratio ``R = alpha0/(1-alpha0) (p_atm/p_abs)^(1/n)`` and the
+        mixture law ``B_e = (1 + R) / (1/B_l + R/(n p_abs))`` (``p_abs`` kept above 1 kPa).
+        """
+        import jax.numpy as jnp
+
+        p_abs = jnp.maximum(p + self.atmospheric_pressure, 1.0e3)
+        ratio = self.air_fraction / (1.0 - self.air_fraction) * (self.atmospheric_pressure / p_abs) ** (
+            1.0 / self.polytropic_index
+        )
+        return (1.0 + ratio) / (1.0 / self.bulk_modulus_liquid + ratio / (self.polytropic_index * p_abs))
 
 
 @params_dataclass
@@ -217,11 +240,18 @@ class ValveBlock:
     charge_pressure: float = param(5.0e5, "Pa", 0.0, lo_open=False, doc="accumulator / reservoir pressure")
     check_crack: float = param(3.0e4, "Pa", 0.0, lo_open=False, doc="check-valve cracking pressure drop")
     check_full_open: float = param(1.0e5, "Pa", 0.0, doc="pressure drop at which the check valve is fully open")
-    check_area: float = param(5.0e-6, "m^2", 0.0, doc="check-valve full opening area")
+    check_area: float | None = param(
+        None, "m^2", 0.0,
+        doc="check-valve full opening area (None: passes the pump's full flow from the charge pressure, "
+        "see Rig.check_valve_area)",
+    )
     discharge_coefficient: float = param(0.61, "-", 0.0, 1.0, hi_open=False)
     relief_crack: float = param(21.0e6, "Pa", 0.0, doc="relief-valve cracking pressure difference")
     relief_range: float = param(1.0e6, "Pa", 0.0, doc="pressure regulation range (crack to full flow)")
-    relief_rated_flow: float = param(1.2e-4, "m^3/s", 0.0, doc="relief flow at crack + range")
+    relief_rated_flow: float | None = param(
+        None, "m^3/s", 0.0,
+        doc="relief flow at crack + range (None: 1.2 x the pump's full flow, see Rig.relief_flow_rating)",
+    )
     laminar_pressure: float = param(
         1.0e3, "Pa", 0.0, doc="pressure drop below which orifice flow is regularised (laminar)"
     )
@@ -309,6 +339,51 @@ class Rig:
     effects: Effects = field(default_factory=Effects)
     preset: str = static("custom", doc="id of the preset this rig came from")
 
+    def design_bulk_modulus(self):
+        """Effective bulk modulus of the design model [Pa].
+
+        ``fluid.bulk_modulus_design`` when given. Otherwise, with ``fluid.design_pressure``
+        given, the effective modulus of the oil with its entrained air at that pressure
+        (:meth:`Fluid.effective_bulk_modulus`); with neither, the mean of the effective
+        moduli of the two chambers at the holding point (low chamber at the charge pressure,
+        high chamber higher by ``|T_L| / D_a``), which gives the linearised two-chamber model
+        the design model's stiffness ``beta (1/V1 + 1/V2)`` at mid stroke for equal chambers.
+        ``ehra-rig-v1``: 0.911 GPa (0.428 and 1.394 GPa).
+        """
+        fl = self.fluid
+        if fl.bulk_modulus_design is not None:
+            return fl.bulk_modulus_design
+        if fl.design_pressure is not None:
+            return fl.effective_bulk_modulus(fl.design_pressure)
+        import jax.numpy as jnp
+
+        pc = self.valves.charge_pressure
+        dp = jnp.abs(self.load.torque) / self.actuator.displacement
+        return 0.5 * (fl.effective_bulk_modulus(pc) + fl.effective_bulk_modulus(pc + dp))
+
+    def pump_full_flow(self):
+        """Pump flow at the drive speed limit ``D_p w_max`` [m^3/s] (leakage-free)."""
+        return self.pump.displacement * self.drive.speed_limit
+
+    def relief_flow_rating(self):
+        """Relief flow at crack + range [m^3/s]: ``valves.relief_rated_flow``, or (None)
+        1.2 x :meth:`pump_full_flow` so that one relief valve takes the whole pump flow
+        within its regulation range."""
+        v = self.valves.relief_rated_flow
+        return 1.2 * self.pump_full_flow() if v is None else v
+
+    def check_valve_area(self):
+        """Check-valve full opening area [m^2]: ``valves.check_area``, or (None) the area
+        that passes :meth:`pump_full_flow` with the charge pressure as the pressure drop,
+        ``D_p w_max / (C_d sqrt(2 p_charge / rho))`` (a chamber at 0 Pa gauge is refilled as
+        fast as the pump can empty it)."""
+        import jax.numpy as jnp
+
+        v = self.valves
+        if v.check_area is not None:
+            return v.check_area
+        return self.pump_full_flow() / (v.discharge_coefficient * jnp.sqrt(2.0 * v.charge_pressure / self.fluid.density))
+
     def design(self) -> "DesignParams":
         """Nominal parameters of the design model (paper eq. 1-5) derived from this rig."""
         a = self.actuator
@@ -316,7 +391,7 @@ class Rig:
             inertia=a.inertia,
             displacement=a.displacement,
             pump_displacement=self.pump.displacement,
-            bulk_modulus=self.fluid.bulk_modulus_design,
+            bulk_modulus=self.design_bulk_modulus(),
             volume_1=a.volume_1,
             volume_2=a.volume_2,
             leakage=a.internal_leakage,

@@ -15,7 +15,7 @@ Effects (each switched by :class:`ehra.params.Effects`):
 * external load torque input.
 
 With every effect off the model equals the design model exactly (same equations,
-``beta = fluid.bulk_modulus_design``); a test checks it to 1e-9.
+``beta = rig.design_bulk_modulus()``); a test checks it to 1e-9.
 """
 
 from __future__ import annotations
@@ -48,14 +48,11 @@ def bulk_modulus(p, rig):
     With entrained air (volume fraction ``alpha0`` at atmospheric pressure, polytropic
     index ``n``), the air-to-liquid volume ratio is ``R = alpha0/(1-alpha0) (p_atm/p_abs)^(1/n)``
     and the mixture law gives ``B_e = (1 + R) / (1/B_l + R/(n p_abs))``. Without
-    entrained air the design value ``fluid.bulk_modulus_design`` is used.
+    entrained air the design value ``rig.design_bulk_modulus()`` is used.
     """
-    fl = rig.fluid
     if not rig.effects.entrained_air:
-        return jnp.full_like(jnp.asarray(p, float), fl.bulk_modulus_design)
-    p_abs = jnp.maximum(p + fl.atmospheric_pressure, 1.0e3)
-    ratio = fl.air_fraction / (1.0 - fl.air_fraction) * (fl.atmospheric_pressure / p_abs) ** (1.0 / fl.polytropic_index)
-    return (1.0 + ratio) / (1.0 / fl.bulk_modulus_liquid + ratio / (fl.polytropic_index * p_abs))
+        return jnp.full_like(jnp.asarray(p, float), rig.design_bulk_modulus())
+    return rig.fluid.effective_bulk_modulus(p)
 
 
 def check_valve_flow(p, rig):
@@ -65,7 +62,7 @@ def check_valve_flow(p, rig):
     opening = _smoothstep((dp - v.check_crack) / (v.check_full_open - v.check_crack))
     # (dp^2 + p_lam^2)^(1/4) as two square roots: the same value, far cheaper than pow
     orifice = jnp.sqrt(2.0 / rig.fluid.density) * dp / jnp.sqrt(jnp.sqrt(dp * dp + v.laminar_pressure**2))
-    return v.discharge_coefficient * v.check_area * opening * orifice
+    return v.discharge_coefficient * rig.check_valve_area() * opening * orifice
 
 
 def relief_flow(dp, rig):
@@ -73,7 +70,7 @@ def relief_flow(dp, rig):
     v = rig.valves
     mag = jnp.abs(dp)
     opening = _smoothstep((mag - v.relief_crack) / v.relief_range)
-    return jnp.sign(dp) * v.relief_rated_flow * opening * jnp.sqrt(mag / (v.relief_crack + v.relief_range))
+    return jnp.sign(dp) * rig.relief_flow_rating() * opening * jnp.sqrt(mag / (v.relief_crack + v.relief_range))
 
 
 def friction_torque(omega, rig):

@@ -719,7 +719,10 @@ def _apply(op, base, v):
     if isinstance(base, (bool, str, int)) or dataclasses.is_dataclass(base) or isinstance(base, tuple):
         raise ConfigError(f"not a float parameter (value {base!r}): switches, sizes and names are compile-time "
                           "constants and cannot vary within a study")
-    base = float(base)
+    if base is None and op != "set":
+        raise ConfigError(f"op = {op!r} needs a nominal value, but the parameter is derived from the rig (None): "
+                          "use op = 'set', or give the nominal value in the study's [rig] table")
+    base = float(base) if base is not None else None
     if op == "set":
         return float(v)
     if op == "scale":
