@@ -19,6 +19,7 @@ COMMANDS = {
     "montecarlo": ("ehra.studies.montecarlo_cli", "run a Monte Carlo study over perturbed plants"),
     "export-fmu": ("ehra.interop.fmu_export", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),
     "presets": ("ehra.cli_run", "list the rig presets"),
+    "margins": ("ehra.cli_margins", "gain, phase and delay margins of the linearised loop of each controller"),
 }
 
 

@@ -1,6 +1,7 @@
 """Controllers: ``init`` / ``step`` over explicit state, one module each.
 
-Registered names: ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc``.
+Registered names: ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc``, ``pidff``. Default gains
+follow the rig by the rules of :mod:`ehra.controllers.design`.
 """
 
 from .base import ControllerSpec, get_controller, list_controllers, make_gains, register

@@ -43,6 +43,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..params import DesignParams, param, params_dataclass, static
+from . import design as design_rules
 from . import ilc as ilc_mod
 from . import observers as obs_mod
 from .base import ControllerSpec, register
@@ -55,15 +56,18 @@ class IBSOCGains:
     """Gains and options of the iterative backstepping controllers (IBSOC defaults).
 
     The paper's ranges: feedback gains 5-100, observer gain 10-100, learning rate
-    0.3-0.8 (see ``docs/controllers-backstepping.md`` for the values chosen).
+    0.3-0.8 (see ``docs/controllers-backstepping.md`` for the values chosen). The rates left
+    ``None`` (``k1, k2, k3, l, omega_o, h_p``) follow the rig:
+    :func:`ehra.controllers.design.backstepping_defaults` (100, 100, 100, 100, 700, 200 on
+    ``ehra-rig-v1``).
     """
 
-    k1: float = param(100.0, "1/s", 0.0, doc="position-error gain (paper 5..100)")
-    k2: float = param(100.0, "1/s", 0.0, doc="speed-error gain (paper 5..100, > 1/2)")
-    k3: float = param(100.0, "1/s", 0.0, doc="pressure-error gain (paper 5..100)")
-    l: float = param(100.0, "1/s", 0.0, doc="disturbance-observer gain / ESO disturbance pole (paper 10..100)")
-    omega_o: float = param(700.0, "rad/s", 0.0, doc="ESO state poles")
-    h_p: float = param(200.0, "1/s", 0.0, doc="ESO pressure-innovation rate (use_pressure)")
+    k1: float | None = param(None, "1/s", 0.0, doc="position-error gain (paper 5..100)")
+    k2: float | None = param(None, "1/s", 0.0, doc="speed-error gain (paper 5..100, > 1/2)")
+    k3: float | None = param(None, "1/s", 0.0, doc="pressure-error gain (paper 5..100)")
+    l: float | None = param(None, "1/s", 0.0, doc="disturbance-observer gain / ESO disturbance pole (paper 10..100)")
+    omega_o: float | None = param(None, "rad/s", 0.0, doc="ESO state poles")
+    h_p: float | None = param(None, "1/s", 0.0, doc="ESO pressure-innovation rate (use_pressure)")
     gamma_a: float = param(1.0e-4, "s^5/rad^2", 0.0, lo_open=False, doc="adaptation gain of eta = k_l_hat/k_l_nom")
     eta_min: float = param(0.2, "-", 0.0, doc="lower projection bound of k_l_hat / k_l_nom")
     eta_max: float = param(5.0, "-", 1.0, lo_open=False, doc="upper projection bound of k_l_hat / k_l_nom")
@@ -136,6 +140,8 @@ def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
         Reference period [s]; ``None`` switches learning off. Must be a multiple of
         the sample time.
     """
+    if any(getattr(gains, k) is None for k in ("k1", "k2", "k3", "l", "omega_o", "h_p")):
+        gains = design_rules.fill(gains, design_rules.backstepping_defaults(rig))
     design = rig.design()
     dt = rig.control.sample_time
     u_max = gains.u_max if float(gains.u_max) > 0 else rig.drive.speed_limit

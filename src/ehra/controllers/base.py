@@ -96,7 +96,7 @@ def make_gains(spec: ControllerSpec, overrides: dict[str, Any] | None = None, ba
     return from_dict(spec.gains_cls, overrides, base=base, prefix=f"gains.{spec.name}")
 
 
-_BUILTIN = ("pid", "fpid", "fsmc", "backstepping")
+_BUILTIN = ("pid", "fpid", "fsmc", "backstepping", "pidff")
 
 
 def _load_builtin():

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 from ..errors import ParameterError
 from ..params import param, params_dataclass, static
 from . import fuzzy
+from . import design
 from .base import ControllerSpec, register
 
 
@@ -44,20 +45,20 @@ from .base import ControllerSpec, register
 class FPIDGains:
     """Base gains, fuzzy correction ranges, normalisation scales and options."""
 
-    kp: float = param(1000.0, "(rad/s)/rad", 0.0, lo_open=False, doc="base proportional gain kp0")
-    ki: float = param(5000.0, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="base integral gain ki0")
-    kd: float = param(0.3, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="base derivative gain kd0")
-    dkp: float = param(500.0, "(rad/s)/rad", 0.0, lo_open=False, doc="range of the fuzzy kp correction")
-    dki: float = param(2500.0, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="range of the fuzzy ki correction")
-    dkd: float = param(0.2, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="range of the fuzzy kd correction")
+    kp: float | None = param(None, "(rad/s)/rad", 0.0, lo_open=False, doc="base proportional gain kp0")
+    ki: float | None = param(None, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="base integral gain ki0")
+    kd: float | None = param(None, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="base derivative gain kd0")
+    dkp: float | None = param(None, "(rad/s)/rad", 0.0, lo_open=False, doc="range of the fuzzy kp correction")
+    dki: float | None = param(None, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="range of the fuzzy ki correction")
+    dkd: float | None = param(None, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="range of the fuzzy kd correction")
     e_scale: float = param(0.05, "rad", 0.0, doc="error at which the fuzzy input saturates (PB)")
     de_scale: float = param(3.0, "rad/s", 0.0, doc="error rate at which the fuzzy input saturates (PB)")
     tf: float = param(5.0e-3, "s", 0.0, lo_open=False, doc="error-rate filter time constant")
-    kpf: float = param(
-        0.3, "(rad/s)/(rad/s^2)", 0.0, lo_open=False,
-        doc="dynamic pressure feedback gain on the high-passed x3 = (D_a/J)(P1 - P2) (0: pure FPID)",
+    kpf: float | None = param(
+        None, "(rad/s)/(rad/s^2)", 0.0, lo_open=False,
+        doc="dynamic pressure feedback gain on the high-passed x3 = (D_a/J)(P1 - P2) (0: pure FPID; None: rig rule)",
     )
-    pf_tau: float = param(0.05, "s", 0.0, doc="time constant of the pressure-feedback high-pass")
+    pf_tau: float | None = param(None, "s", 0.0, doc="time constant of the pressure-feedback high-pass (None: 6/w_h)")
     u_max: float = param(0.0, "rad/s", 0.0, lo_open=False, doc="output limit (0: the drive speed limit)")
     anti_windup: bool = static(True)
 
@@ -98,8 +99,20 @@ class FPIDState(NamedTuple):
     first: bool  # True before the first sample
 
 
+PF_TAU_PER_WH = 6.0
+"""Rule: pressure-feedback high-pass time constant ``pf_tau = 6 / w_h`` (corner a sixth of
+the hydraulic mode: the high-pass passes the mode and leaves the static load pressure)."""
+
+
 def make_params(rig, gains: FPIDGains, period=None) -> FPIDParams:
-    """Params for ``rig``: sample time, output limit and the compiled surfaces (81x81)."""
+    """Params for ``rig``: sample time, output limit and the compiled surfaces (81x81).
+    Gains left ``None`` follow :func:`ehra.controllers.design.fpid_defaults`."""
+    if any(getattr(gains, k) is None for k in ("kp", "ki", "kd", "dkp", "dki", "dkd", "kpf", "pf_tau")):
+        pf_tau = gains.pf_tau if gains.pf_tau is not None else PF_TAU_PER_WH / design.rig_numbers(rig)["w_h"]
+        vals = design.fpid_defaults(rig, float(pf_tau), float(gains.tf))
+        gains = design.fill(gains, {k: vals[k] for k in ("kp", "ki", "kd", "kpf", "pf_tau")})
+        sch = design.FPID_SCHEDULE
+        gains = design.fill(gains, {"dkp": sch * gains.kp, "dki": sch * gains.ki, "dkd": sch * gains.kd})
     u_max = gains.u_max if float(gains.u_max) > 0 else rig.drive.speed_limit
     return FPIDParams(
         gains=gains,

@@ -56,7 +56,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ..params import param, params_dataclass, static
-from . import fuzzy
+from . import design, fuzzy
 from .base import ControllerSpec, register
 
 SWITCHING = ("fuzzy", "sign", "sat")
@@ -66,16 +66,16 @@ SWITCHING = ("fuzzy", "sign", "sat")
 class FSMCGains:
     """Surface, reaching law, switching term and filters."""
 
-    lam: float = param(40.0, "1/s", 0.0, doc="surface pole: error dynamics (p + lam)^3 on s = 0")
-    eta: float = param(100.0, "1/s", 0.0, lo_open=False, doc="linear reaching gain: s' = -eta s - K sw")
-    k_sw: float = param(2000.0, "rad/s^3", 0.0, lo_open=False, doc="switching gain K")
-    phi: float = param(60.0, "rad/s^2", 0.0, doc="s at which the fuzzy / sat switching saturates")
-    phi_d: float = param(20000.0, "rad/s^3", 0.0, doc="s_dot at which the fuzzy input saturates")
-    sd_tf: float = param(1.0e-2, "s", 0.0, lo_open=False, doc="filter time constant of s_dot")
-    l_d: float = param(
-        150.0, "1/s", 0.0, lo_open=False, doc="bandwidth of the load-disturbance observer (0: d_hat = 0)"
+    lam: float | None = param(None, "1/s", 0.0, doc="surface pole: error dynamics (p + lam)^3 on s = 0")
+    eta: float | None = param(None, "1/s", 0.0, lo_open=False, doc="linear reaching gain: s' = -eta s - K sw")
+    k_sw: float | None = param(None, "rad/s^3", 0.0, lo_open=False, doc="switching gain K")
+    phi: float | None = param(None, "rad/s^2", 0.0, doc="s at which the fuzzy / sat switching saturates")
+    phi_d: float | None = param(None, "rad/s^3", 0.0, doc="s_dot at which the fuzzy input saturates")
+    sd_tf: float | None = param(None, "s", 0.0, lo_open=False, doc="filter time constant of s_dot")
+    l_d: float | None = param(
+        None, "1/s", 0.0, lo_open=False, doc="bandwidth of the load-disturbance observer (0: d_hat = 0)"
     )
-    x3_tf: float = param(2.0e-3, "s", 0.0, lo_open=False, doc="filter time constant of the measured x3")
+    x3_tf: float | None = param(None, "s", 0.0, lo_open=False, doc="filter time constant of the measured x3")
     u_max: float = param(0.0, "rad/s", 0.0, lo_open=False, doc="output limit (0: the drive speed limit)")
     switching: str = static("fuzzy", doc="switching function", choices=SWITCHING)
     integral: bool = static(True, doc="integral sliding surface (rejects a constant load)")
@@ -102,7 +102,11 @@ class FSMCState(NamedTuple):
 
 
 def make_params(rig, gains: FSMCGains, period=None) -> FSMCParams:
-    """Params for ``rig``: its design model, sample time, limit and the fuzzy surface."""
+    """Params for ``rig``: its design model, sample time, limit and the fuzzy surface; gains
+    left ``None`` follow :func:`ehra.controllers.design.fsmc_defaults`."""
+    names = ("lam", "eta", "l_d", "phi", "k_sw", "phi_d", "sd_tf", "x3_tf")
+    if any(getattr(gains, k) is None for k in names):
+        gains = design.fill(gains, design.fsmc_defaults(rig))
     u_max = gains.u_max if float(gains.u_max) > 0 else rig.drive.speed_limit
     return FSMCParams(
         gains=gains,

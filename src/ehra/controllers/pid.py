@@ -13,8 +13,8 @@ With ``tf = 0`` and ``anti_windup = False`` this is exactly the PID of benchmark
 (``integ`` is updated before it is used, as there).
 
 Gains are in pump-speed units: ``kp`` [(rad/s)/rad], ``ki`` [(rad/s)/(rad s)],
-``kd`` [(rad/s)/(rad/s)]. Tuning of the defaults for ``ehra-rig-v1``: see
-``docs/controllers.md``.
+``kd`` [(rad/s)/(rad/s)]. Their defaults (``None``) follow the rig by the rule of
+:func:`ehra.controllers.design.pid_defaults` (``docs/controllers.md``, "Design rules").
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ..params import param, params_dataclass, static
+from . import design
 from .base import ControllerSpec, register
 
 
@@ -31,9 +32,9 @@ from .base import ControllerSpec, register
 class PIDGains:
     """PID gains and options (pump-speed units, see module docstring)."""
 
-    kp: float = param(250.0, "(rad/s)/rad", 0.0, lo_open=False)
-    ki: float = param(2000.0, "(rad/s)/(rad s)", 0.0, lo_open=False)
-    kd: float = param(0.5, "(rad/s)/(rad/s)", 0.0, lo_open=False)
+    kp: float | None = param(None, "(rad/s)/rad", 0.0, lo_open=False, doc="None: the rig rule (design.pid_defaults)")
+    ki: float | None = param(None, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="None: the rig rule")
+    kd: float | None = param(None, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="None: the rig rule (0)")
     tf: float = param(2.0e-3, "s", 0.0, lo_open=False, doc="derivative filter time constant")
     u_max: float = param(0.0, "rad/s", 0.0, lo_open=False, doc="output limit (0: the drive speed limit)")
     anti_windup: bool = static(True)
@@ -53,6 +54,9 @@ class PIDState(NamedTuple):
 
 
 def make_params(rig, gains: PIDGains, period=None) -> PIDParams:
+    """Params for ``rig``; gains left ``None`` follow :func:`ehra.controllers.design.pid_defaults`."""
+    if gains.kp is None or gains.ki is None or gains.kd is None:
+        gains = design.fill(gains, design.pid_defaults(rig))
     u_max = gains.u_max if float(gains.u_max) > 0 else rig.drive.speed_limit
     return PIDParams(gains=gains, dt=rig.control.sample_time, u_max=u_max)
 

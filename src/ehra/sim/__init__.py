@@ -247,7 +247,8 @@ def simulate(
     res = Result(
         signals={k: np.asarray(v) for k, v in out["signals"].items()},
         metrics={k: float(v) for k, v in out["metrics"].items()},
-        meta=_meta(rig, spec, g, model, reference, dist, duration, dt, store_every, delay_steps, seed=int(seed)),
+        meta=_meta(rig, spec, getattr(cparams, "gains", g), model, reference, dist, duration, dt, store_every,
+                   delay_steps, seed=int(seed)),
         first_bad_step=int(out["first_bad_step"]),
         final_state=np.asarray(out["final_state"]),
         health={k: np.asarray(v) for k, v in out["health"].items()},
@@ -341,7 +342,12 @@ def simulate_batch(
     cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, stochastic, float(duration))
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     out = run_batch(cfg, rig_b, cparams, ref_b, dist_b, keys, jnp.asarray(th0, float), jnp.asarray(stats[0]), x0_b)
-    meta = _meta(rig_list[0], spec, gain_list[0], model, ref_list[0], dist_list[0], duration, dt, store_every, delay_steps)
+    g0 = jax.tree.map(lambda a: np.asarray(a)[0], cparams.gains) if hasattr(cparams, "gains") else gain_list[0]
+    meta = _meta(rig_list[0], spec, g0, model, ref_list[0], dist_list[0], duration, dt, store_every, delay_steps)
+    if design_rigs is not None and "design" in meta:
+        from ..controllers.design import rig_numbers
+
+        meta["design"] = rig_numbers(design_list[0])
     meta["seeds"] = seeds
     meta["batch_size"] = size
     return Result(
@@ -369,6 +375,12 @@ def _meta(rig, spec, gains, model, reference, dist, duration, dt, store_every, d
         "store_every": store_every,
         "delay_steps": delay_steps,
     }
+    try:  # the rig-derived figures of the design rules (docs/controllers.md)
+        from ..controllers.design import rig_numbers
+
+        meta["design"] = rig_numbers(rig)
+    except (TypeError, ValueError):  # pragma: no cover - a rig of tracers
+        pass
     if seed is not None:
         meta["seed"] = seed
     return meta

@@ -1,0 +1,58 @@
+"""``ehra margins``: gain, phase and delay margins of the linearised sampled loop.
+
+Prints one line per controller (``--controller``, default every registered one) for the
+rig of ``--preset`` / ``--config`` / ``--set`` (the same configuration layers as ``ehra
+run``), on the design model with the drive lag (``--plant design+drive``, default) or
+without it (``--plant design``), at ``--theta`` [rad]; ``--json FILE`` writes the figures.
+Library function: :func:`ehra.margins.margins`. Exit code 0, or 1 if a loop is unstable.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+
+def configure_parser(p):
+    p.add_argument("--controller", action="append", help="controller (repeatable; default: every registered one)")
+    p.add_argument("--preset", help="rig preset id (default ehra-rig-v1)")
+    p.add_argument("--config", help="TOML configuration file (as for ehra run)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (repeatable)")
+    p.add_argument("--plant", choices=["design+drive", "design"], default="design+drive",
+                   help="linearised plant (default: design model + drive lag)")
+    p.add_argument("--theta", type=float, default=0.0, help="operating angle [rad] (default 0)")
+    p.add_argument("--delay-steps", type=int, default=0, help="extra command delay [control steps]")
+    p.add_argument("--json", help="write the figures to this JSON file")
+
+
+def main(args) -> int:
+    from .config import apply_override, load_toml, parse_override, resolve
+    from .controllers import list_controllers, make_gains, get_controller
+    from .margins import margins
+
+    table = load_toml(args.config) if args.config else {}
+    if args.preset:
+        table["preset"] = args.preset
+    for item in args.set:
+        path, value = parse_override(item)
+        apply_override(table, path, value)
+    names = args.controller or list_controllers()
+    rows = []
+    print(f"{'controller':<10} {'GM [dB]':>9} {'PM [deg]':>9} {'DM [ms]':>9} {'w_gc':>8} {'w_pc':>8} {'max|z|':>10}")
+    for name in names:
+        t = dict(table)
+        t["controller"] = name
+        rc = resolve(t)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = margins(rc.rig, name, make_gains(get_controller(name), t.get("gains")), plant=args.plant,
+                        theta0=args.theta, delay_steps=args.delay_steps)
+        rows.append(m)
+        print(f"{name:<10} {m['gm_db']:9.2f} {m['pm_deg']:9.1f} {1e3 * m['dm_s']:9.2f} {m['w_gc']:8.1f} "
+              f"{m['w_pc']:8.1f} {m['max_pole']:10.6f}{'' if m['stable'] else '  UNSTABLE'}")
+    print(f"(linearised sampled loop broken at the command, plant {args.plant}, theta0 = {args.theta:g} rad; "
+          "rad/s; ehra.margins)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=2)
+    return 0 if all(m["stable"] for m in rows) else 1

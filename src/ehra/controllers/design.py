@@ -1,0 +1,314 @@
+"""Rig-aware design rules: the default gains follow the rig they run on.
+
+Every gain field whose default is ``None`` is computed here from the rig when the
+controller's ``make_params`` runs (an explicit value always wins). The rules use the
+figures of :func:`rig_numbers` -- the design model's hydraulic natural frequency and
+damping at mid stroke, the drive time constant, the sample time and the loop delay --
+and are documented with their measured margins in ``docs/controllers.md`` ("Design
+rules"). :func:`ehra.margins.margins` checks the result on the linearised sampled loop
+(``tests/test_margins.py``, ``tests/test_rig_family.py``).
+
+The rules need concrete rig values (floats or NumPy scalars): a rig of JAX tracers
+(differentiating through ``make_params``) must give every gain explicitly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+
+__all__ = [
+    "rig_numbers",
+    "pi_loop_gain",
+    "GM_TARGET_DB",
+    "PM_TARGET_DEG",
+    "INTEGRAL_RATIO",
+    "DELAY_SAMPLES",
+    "ZETA_TARGET",
+    "fill",
+    "pid_defaults",
+    "time_scale",
+    "backstepping_defaults",
+    "fsmc_defaults",
+    "fpid_defaults",
+    "FPID_SCHEDULE",
+    "FPID_KD_TIME",
+]
+
+GM_TARGET_DB = 10.0
+"""Gain margin [dB] the PID-type rules aim at on the continuous design model with drive lag
+and delay (4 dB above the 6 dB the sampled loop is required to keep)."""
+
+PM_TARGET_DEG = 45.0
+"""Phase margin [deg] the PID-type rules aim at."""
+
+INTEGRAL_RATIO = 5.0
+"""Integral corner ``ki/kp = K / INTEGRAL_RATIO`` (``K = kp D_p/D_a`` the loop gain)."""
+
+DELAY_SAMPLES = 1.5
+"""Loop delay the rules allow for, in samples: half a sample of zero-order hold plus one
+sample of computation or transport delay."""
+
+ZETA_TARGET = 0.5
+"""Damping ratio of the hydraulic mode that FPID's dynamic pressure feedback aims at."""
+
+
+def _f(x) -> float:
+    return float(np.asarray(x))
+
+
+def rig_numbers(rig) -> dict:
+    """The rig-derived figures the design rules use (plain floats, SI).
+
+    Returns
+    -------
+    dict
+        ``beta_design`` [Pa] (:meth:`ehra.params.Rig.design_bulk_modulus`), ``w_h`` [rad/s]
+        and ``zeta_h`` [-] of the design model's hydraulic mode at mid stroke
+        (``w_h^2 = b c + f D_a``, ``2 zeta_h w_h = b + c``, ``b = B/J``, ``c = f k_l``,
+        ``f = f(0)``), ``g0 = f(0) D_p`` [1/s^2 per rad/s], ``pump_ratio = D_p/D_a`` [-],
+        ``tau_drive`` [s], ``sample_time`` [s], ``t_delay = DELAY_SAMPLES * dt`` [s],
+        ``pump_full_flow`` [m^3/s], ``relief_rated_flow`` [m^3/s], ``check_area`` [m^2].
+    """
+    d = rig.design()
+    f0 = _f(d.f(0.0))
+    b = _f(d.viscous) / _f(d.inertia)
+    c = f0 * _f(d.k_l)
+    wh2 = b * c + f0 * _f(d.displacement)
+    w_h = math.sqrt(wh2)
+    dt = _f(rig.control.sample_time)
+    return {
+        "beta_design": _f(rig.design_bulk_modulus()),
+        "w_h": w_h,
+        "zeta_h": (b + c) / (2.0 * w_h),
+        "g0": f0 * _f(d.pump_displacement),
+        "pump_ratio": _f(d.pump_displacement) / _f(d.displacement),
+        "visc_rate": b,
+        "leak_rate": c,
+        "tau_drive": _f(rig.drive.time_constant),
+        "sample_time": dt,
+        "t_delay": DELAY_SAMPLES * dt,
+        "pump_full_flow": _f(rig.pump_full_flow()),
+        "relief_rated_flow": _f(rig.relief_flow_rating()),
+        "check_area": _f(rig.check_valve_area()),
+    }
+
+
+def _plant_ss(n: dict, drive: bool):
+    """Sampled design model (ZOH at ``dt``) with or without the drive lag, plus one sample
+    of command delay: states ``[theta, omega, x3, (w_motor), u_delayed]``, input the
+    command, measured ``theta`` and ``x3``. Returns ``(A, B, c_theta, c_x3)`` (numpy)."""
+    from scipy.linalg import expm
+
+    b, c, g0, dt = n["visc_rate"], n["leak_rate"], n["g0"], n["sample_time"]
+    fda = n["w_h"] ** 2 - b * c  # f(0) D_a
+    if drive:
+        tau = n["tau_drive"]
+        a = np.array([[0, 1, 0, 0], [0, -b, 1, 0], [0, -fda, -c, g0], [0, 0, 0, -1 / tau]], float)
+        bu = np.array([0, 0, 0, 1 / tau], float)
+    else:
+        a = np.array([[0, 1, 0], [0, -b, 1], [0, -fda, -c]], float)
+        bu = np.array([0, 0, g0], float)
+    m = a.shape[0]
+    aug = np.zeros((m + 1, m + 1))
+    aug[:m, :m] = a * dt
+    aug[:m, m] = bu * dt
+    e = expm(aug)
+    ad, bd = e[:m, :m], e[:m, m]
+    # one sample of delay: the plant integrates the command of the previous sample
+    A = np.zeros((m + 1, m + 1))
+    A[:m, :m] = ad
+    A[:m, m] = bd
+    B = np.zeros(m + 1)
+    B[m] = 1.0
+    ct = np.zeros(m + 1)
+    ct[0] = 1.0
+    cx = np.zeros(m + 1)
+    cx[2] = 1.0
+    return A, B, ct, cx
+
+
+def _loop_ss(n: dict, drive: bool, kp: float, ki: float, kd: float = 0.0, tf: float = 0.0,
+             kpf: float = 0.0, tau_pf: float = 1.0):
+    """Open loop broken at the command, ``(A, B, C)``: sampled plant + the PID / FPID law of
+    ``pid.py`` / ``fpid.py`` at its linear point (``r = 0``, ``e = -theta``; PID integral
+    updated before use, filtered derivative, high-passed pressure feedback)."""
+    Ap, Bp, ct, cx = _plant_ss(n, drive)
+    dt = n["sample_time"]
+    npl = Ap.shape[0]
+    # controller states: integ, e_prev, de, x3_lp
+    N = npl + 4
+    A = np.zeros((N, N))
+    A[:npl, :npl] = Ap
+    B = np.zeros(N)
+    B[:npl] = Bp
+    e_row = np.zeros(N)
+    e_row[:npl] = -ct  # e_k = -theta_k
+    x3_row = np.zeros(N)
+    x3_row[:npl] = cx
+    i_int, i_ep, i_de, i_lp = npl, npl + 1, npl + 2, npl + 3
+    integ_new = e_row * dt
+    integ_new[i_int] += 1.0
+    de_new = (e_row.copy())
+    de_new[i_ep] -= 1.0
+    de_new = de_new / (tf + dt)
+    de_new[i_de] += tf / (tf + dt)
+    a_lp = dt / (tau_pf + dt)
+    lp_new = a_lp * x3_row
+    lp_new[i_lp] += 1.0 - a_lp
+    C = kp * e_row + ki * integ_new + kd * de_new - kpf * (x3_row - lp_new)
+    A[i_int] = integ_new
+    A[i_ep] = e_row
+    A[i_de] = de_new
+    A[i_lp] = lp_new
+    return A, B, C
+
+
+def _rho(A, B, C, a):
+    return float(np.max(np.abs(np.linalg.eigvals(A + a * np.outer(B, C)))))
+
+
+def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0) -> bool:
+    """The sampled loop (with and without the drive lag) is stable at the gain, at every
+    gain factor up to :data:`GM_TARGET_DB`, and keeps :data:`PM_TARGET_DEG`."""
+    gm_t = 10 ** (GM_TARGET_DB / 20.0)
+    dt = n["sample_time"]
+    w = np.logspace(math.log10(1e-3 * n["w_h"]), math.log10(0.999 * math.pi / dt), 2000)
+    z = np.exp(1j * w * dt)
+    for drive in (True, False):
+        A, B, C = _loop_ss(n, drive, kp, ki, kd, tf, kpf, tau_pf)
+        for a in (1.0, 0.5 * (1.0 + gm_t), gm_t):
+            if _rho(A, B, C, a) >= 1.0:
+                return False
+        # phase margin on the frequency response of L = -C (zI - A)^-1 B
+        M = z[:, None, None] * np.eye(A.shape[0])[None] - A[None]
+        L = -(np.linalg.solve(M, np.broadcast_to(B[:, None], (len(z), A.shape[0], 1)))[..., 0] @ C)
+        k = np.nonzero(np.diff(np.sign(np.abs(L) - 1.0)) != 0)[0]
+        for i in k:
+            if abs(math.degrees(np.angle(-L[i]))) < PM_TARGET_DEG:
+                return False
+    return True
+
+
+def pi_loop_gain(n: dict, kpf: float = 0.0, tau_pf: float = 1.0, kd_time: float = 0.0, tf: float = 0.0) -> float:
+    """Largest loop gain ``K = kp D_p/D_a`` [1/s] of the PI law ``kp e + (kp K/5) int e``
+    (with an optional derivative ``kd = kp kd_time`` and high-passed pressure feedback
+    ``kpf``) for which :func:`_ok` holds: a descending scan over 80 log-spaced values from
+    ``3 w_h`` down to ``1e-4 w_h``; the first that passes."""
+    for K in n["w_h"] * np.logspace(math.log10(3.0), -4.0, 80):
+        kp = K / n["pump_ratio"]
+        if _ok(n, kp, kp * K / INTEGRAL_RATIO, kp * kd_time, tf, kpf, tau_pf):
+            return float(K)
+    return float(1e-4 * n["w_h"])
+
+
+def pressure_feedback_gain(n: dict, tau_pf: float) -> float:
+    """FPID's pressure-feedback gain ``kpf`` [(rad/s)/(rad/s^2)]: the value that lifts the
+    design model's damping to :data:`ZETA_TARGET` (``g0 kpf = 2 (zeta_t - zeta_h) w_h``),
+    multiplied by 0.8 until the loop with a negligible PI part passes :func:`_ok`."""
+    kpf = max(2.0 * (ZETA_TARGET - n["zeta_h"]) * n["w_h"], 0.0) / n["g0"]
+    K = 1e-3 * n["w_h"]
+    kp = K / n["pump_ratio"]
+    for _ in range(40):
+        if _ok(n, kp, kp * K / INTEGRAL_RATIO, 0.0, 0.0, kpf, tau_pf):
+            return kpf
+        kpf *= 0.8
+    return 0.0
+
+
+@functools.lru_cache(maxsize=4096)
+def _pid_rule(key: tuple) -> tuple:
+    n = dict(key)
+    K = pi_loop_gain(n)
+    kp = K / n["pump_ratio"]
+    return kp, kp * K / INTEGRAL_RATIO
+
+
+def _key(n: dict) -> tuple:
+    return tuple(sorted(n.items()))
+
+
+def pid_defaults(rig) -> dict:
+    """PID / PIDFF rule: ``K = kp D_p/D_a`` from :func:`pi_loop_gain`, ``kp = K D_a/D_p``,
+    ``ki = kp K / INTEGRAL_RATIO``, ``kd = 0`` (a derivative of the angle error adds gain at
+    the hydraulic mode, where the margin is smallest, and no damping: only pressure
+    feedback damps a pump-controlled actuator)."""
+    kp, ki = _pid_rule(_key(rig_numbers(rig)))
+    return {"kp": kp, "ki": ki, "kd": 0.0}
+
+
+@functools.lru_cache(maxsize=4096)
+def _fpid_rule(key: tuple, tau_pf: float, tf: float) -> tuple:
+    n = dict(key)
+    kpf = pressure_feedback_gain(n, tau_pf)
+    # the largest scheduled gains kp (1 + FPID_SCHEDULE) must pass
+    K = pi_loop_gain(n, kpf, tau_pf, FPID_KD_TIME, tf)
+    return kpf, K
+
+
+FPID_SCHEDULE = 0.5
+"""FPID: the fuzzy correction ranges are this fraction of the base gains (``dkp = 0.5 kp``)."""
+
+FPID_KD_TIME = 3.0e-4
+"""FPID: base derivative gain per proportional gain, ``kd = kp * 0.3 ms`` [s]."""
+
+
+def fpid_defaults(rig, pf_tau: float, tf: float = 5e-3) -> dict:
+    """FPID rule: ``kpf`` from :func:`pressure_feedback_gain`; the largest scheduled gain
+    ``kp (1 + FPID_SCHEDULE)`` at the loop gain of :func:`pi_loop_gain` with that pressure
+    feedback; ``ki = kp K0 / INTEGRAL_RATIO`` (``K0 = kp D_p/D_a``); ``kd = kp FPID_KD_TIME``;
+    correction ranges ``FPID_SCHEDULE`` x the base gains."""
+    n = rig_numbers(rig)
+    kpf, K = _fpid_rule(_key(n), float(pf_tau), float(tf))
+    kp = K / n["pump_ratio"] / (1.0 + FPID_SCHEDULE)
+    k0 = kp * n["pump_ratio"]
+    ki = kp * k0 / INTEGRAL_RATIO
+    kd = kp * FPID_KD_TIME
+    return {"kp": kp, "ki": ki, "kd": kd, "dkp": FPID_SCHEDULE * kp, "dki": FPID_SCHEDULE * ki,
+            "dkd": FPID_SCHEDULE * kd, "kpf": kpf, "pf_tau": pf_tau}
+
+
+REF_W_H = 123.27
+"""Hydraulic natural frequency of ``ehra-rig-v1``'s design model [rad/s] (0.911 GPa)."""
+
+REF_TAU = 4.5e-3
+"""Drive time constant plus loop delay of ``ehra-rig-v1`` (3 ms + 1.5 samples of 1 ms) [s]."""
+
+
+def time_scale(rig) -> float:
+    """Time-scaling factor ``s = min(1, w_h / REF_W_H, REF_TAU / (tau_drive + t_delay))`` of
+    the model-based controllers' rates (FSMC, IBSC, IBSOC).
+
+    Their gains were tuned and justified on ``ehra-rig-v1`` (``docs/controllers-*.md``);
+    on another rig every rate is multiplied by ``s`` (every gain of dimension ``1/s^n`` by
+    ``s^n``): the closed loop is slowed down by the ratio of the rig's slowest relevant time
+    scale (its hydraulic period or its drive lag and delay) to that rig's, and never sped up.
+    """
+    n = rig_numbers(rig)
+    return min(1.0, n["w_h"] / REF_W_H, REF_TAU / (n["tau_drive"] + n["t_delay"]))
+
+
+def backstepping_defaults(rig) -> dict:
+    """IBSC / IBSOC rule: ``k1 = k2 = k3 = l = 100 s``, ``omega_o = 700 s``, ``h_p = 200 s``
+    [1/s] with ``s`` of :func:`time_scale` (the ``ehra-rig-v1`` values at ``s = 1``)."""
+    sc = time_scale(rig)
+    return {"k1": 100.0 * sc, "k2": 100.0 * sc, "k3": 100.0 * sc, "l": 100.0 * sc, "omega_o": 700.0 * sc,
+            "h_p": 200.0 * sc}
+
+
+def fsmc_defaults(rig) -> dict:
+    """FSMC rule: the ``ehra-rig-v1`` values scaled by ``s`` of :func:`time_scale`: ``lam = 40 s``,
+    ``eta = 100 s``, ``l_d = 150 s`` [1/s], ``phi = 60 s^2`` [rad/s^2], ``k_sw = 2000 s^3``,
+    ``phi_d = 20000 s^3`` [rad/s^3], ``sd_tf = 10 ms / s``, ``x3_tf = 2 ms / s``."""
+    sc = time_scale(rig)
+    return {"lam": 40.0 * sc, "eta": 100.0 * sc, "l_d": 150.0 * sc, "phi": 60.0 * sc**2, "k_sw": 2000.0 * sc**3,
+            "phi_d": 20000.0 * sc**3, "sd_tf": 1.0e-2 / sc, "x3_tf": 2.0e-3 / sc}
+
+
+def fill(gains, values: dict):
+    """``gains`` with every field that is ``None`` set from ``values`` (explicit values win)."""
+    upd = {k: float(v) for k, v in values.items() if getattr(gains, k) is None}
+    return dataclasses.replace(gains, **upd) if upd else gains
