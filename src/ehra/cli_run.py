@@ -129,7 +129,8 @@ def main(args) -> int:
             allow_infeasible=rc.allow_infeasible, allow_large=args.allow_large,
         )
     wall = time.perf_counter() - t0
-    metrics = {"status": res.message, "success": bool(res.success), **res.metrics}
+    metrics = {"status": res.status, "message": res.message, "success": bool(res.success),
+               "verdict": res.verdict.to_dict(), **res.metrics}
     resolved = dict(rc.table)
     resolved["rig"] = to_dict(rc.rig)
     resolved["gains"] = to_dict(rc.gains)
@@ -153,4 +154,6 @@ def main(args) -> int:
         f"{rc.controller} on {rc.plant} ({rc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "
         f"max |e| {res.metrics['max_abs_err_rad']:.6g} rad, status {res.message}; wrote {out}"
     )
-    return 0 if res.success else 1
+    from .verdict import EXIT_CODES
+
+    return EXIT_CODES[res.status]  # 0 ok; documented per status in ehra.verdict.EXIT_CODES

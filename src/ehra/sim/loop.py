@@ -124,7 +124,7 @@ def _init(cfg: LoopConfig, a: _Args):
     # the plant state is carried as a tuple of its components (contiguous (batch,)
     # vectors in a vmapped batch, no (batch, n_x) columns)
     xs0 = tuple(x0[i] for i in range(x0.shape[0]))
-    return (xs0, c0, s0, noise0, ubuf0, z, z, met.init(), jnp.asarray(-1))
+    return (xs0, c0, s0, noise0, ubuf0, z, z, met.init(), jnp.asarray(-1), met.health_init())
 
 
 def _wanted(cfg: LoopConfig, name: str) -> bool:
@@ -140,7 +140,7 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
     _, key_steps = jax.random.split(a.key)
     disturbance = a.disturbance
 
-    xs, c, s, noise, ubuf, u_prev, u_held, ms, bad_k = carry
+    xs, c, s, noise, ubuf, u_prev, u_held, ms, bad_k, hs = carry
     x = jnp.stack(xs)
     t = k * dt
     ref = evaluate(a.reference, t)
@@ -167,6 +167,7 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
         ms, e, ref.r, u, u - u_prev, jnp.abs(u) >= u_limit * (1 - 1e-12), pump_power, t >= w_start - 1e-9,
         r_thresh, dt,
     )
+    hs = met.health_update(hs, t, e, ref.r, ref.r1, true["theta"], u, true["p1"], true["p2"], rig, cfg.duration)
     record = {}
     if cfg.signals is None or cfg.signals:
         full = {
@@ -199,7 +200,7 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
     for xi in x_new:
         finite = finite & jnp.isfinite(xi)
     bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
-    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k), record
+    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k, hs), record
 
 
 def _segment(cfg: LoopConfig, n: int, fresh: bool, a: _Args, carry, k0):
@@ -208,7 +209,7 @@ def _segment(cfg: LoopConfig, n: int, fresh: bool, a: _Args, carry, k0):
     if fresh:
         carry = _init(cfg, a)
     carry, rec = _advance(cfg, n, a, carry, k0)
-    return carry, rec, _finish(carry)
+    return carry, rec, _finish(carry, a.rig)
 
 
 def _advance(cfg: LoopConfig, n: int, a: _Args, carry, k0):
@@ -239,9 +240,12 @@ def _advance(cfg: LoopConfig, n: int, a: _Args, carry, k0):
     return jax.lax.scan(block, carry, k0 + cfg.store_every * jnp.arange(n_blocks))
 
 
-def _finish(carry):
-    xs_f, c_f, *_rest, ms, bad_k = carry
-    return {"metrics": met.finalize(ms), "final_state": jnp.stack(xs_f), "first_bad_step": bad_k}
+def _finish(carry, rig):
+    xs_f, c_f, *_rest, ms, bad_k, hs = carry
+    return {
+        "metrics": met.finalize(ms), "final_state": jnp.stack(xs_f), "first_bad_step": bad_k,
+        "health": met.health_finalize(hs, rig),
+    }
 
 
 # ---------------------------------------------------------------------------
@@ -381,8 +385,9 @@ def run(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_
     Returns
     -------
     dict
-        ``signals`` (dict of NumPy arrays (n_store,)), ``metrics`` (dict of scalars),
-        ``final_state`` (n_x,), ``first_bad_step`` (-1 if every state stayed finite).
+        ``signals`` (dict of arrays (n_store,)), ``metrics`` (dict of scalars),
+        ``final_state`` (n_x,), ``first_bad_step`` (-1 if every state stayed finite),
+        ``health`` (the verdict's streaming figures, :func:`ehra.metrics.health_finalize`).
     """
     a = _Args(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
     seg = _check_segment(cfg, segment_steps) or segment_steps_for(cfg.n_steps, cfg.store_every, 1)

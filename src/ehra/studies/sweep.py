@@ -45,7 +45,9 @@ finished chunks. ``DIR/study.json`` holds the study and its hash; a rerun with a
 different study in the same directory is an error.
 
 Status: a run is ``failed`` (with its reason, never dropped) when its state became
-non-finite (``Result.first_bad_step >= 0``), a score is not finite, or its max |e|
+non-finite (``Result.first_bad_step >= 0``), its verdict is not ``ok`` (unstable,
+overpressure, saturated, ...: :mod:`ehra.verdict`, the reason is the verdict's
+message), a score is not finite, or its max |e|
 exceeds ``fail_error_rad`` (default: half the stroke, i.e. the actuator ran away);
 a scenario whose drawn parameters are invalid is ``failed`` for every controller.
 """
@@ -718,7 +720,10 @@ def _apply(op, base, v):
     if isinstance(base, (bool, str, int)) or dataclasses.is_dataclass(base) or isinstance(base, tuple):
         raise ConfigError(f"not a float parameter (value {base!r}): switches, sizes and names are compile-time "
                           "constants and cannot vary within a study")
-    base = float(base)
+    if base is None and op != "set":
+        raise ConfigError(f"op = {op!r} needs a nominal value, but the parameter is derived from the rig (None): "
+                          "use op = 'set', or give the nominal value in the study's [rig] table")
+    base = float(base) if base is not None else None
     if op == "set":
         return float(v)
     if op == "scale":
@@ -1012,7 +1017,7 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
             dt = float(res.meta["sample_time"])
             for j, (i, _) in enumerate(built):
                 metrics[i] = {k: float(np.asarray(res.metrics[k])[j]) for k in METRIC_NAMES}
-                fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt)
+                fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt, res.verdict[j])
         except (MemoryError, RecursionError):
             raise
         except Exception as exc:  # deterministic for these inputs: every member is a failed row
@@ -1025,10 +1030,12 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
         if reason is None:
             try:
                 m = metrics[i]
-                k_bad, dt = fbs[i]
+                k_bad, dt, verdict = fbs[i]
                 reason = ""
                 if k_bad >= 0:
                     reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
+                elif not verdict.ok:
+                    reason = verdict.message
                 elif not all(math.isfinite(v) for v in m.values()):
                     reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
                 elif m["max_abs_err_rad"] > study.fail_error_rad:
