@@ -15,6 +15,7 @@ import sys
 COMMANDS = {
     "run": ("ehra.cli_run", "simulate one closed-loop run and write CSV, metrics, config and plots"),
     "reproduce": ("ehra.studies.reproduce", "redo the paper's study: Table 1, figures, claims, HTML report"),
+    "tune": ("ehra.cli_tune", "tune a controller's gains: equal-budget CMA-ES, held-out check, gains.toml"),
     "sweep": ("ehra.studies.sweep_cli", "run a grid sweep study (resumable, parallel or on Dask)"),
     "montecarlo": ("ehra.studies.montecarlo_cli", "run a Monte Carlo study over perturbed plants"),
     "export-fmu": ("ehra.interop.fmu_export", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),

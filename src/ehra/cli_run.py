@@ -22,6 +22,7 @@ def configure_parser(p):
     p.add_argument("--preset", help="rig preset id (default ehra-rig-v1)")
     p.add_argument("--plant", choices=["hifi", "design"], help="plant model (default hifi)")
     p.add_argument("--config", help="TOML configuration file (see docs/cli.md)")
+    p.add_argument("--gains", help="gains file written by ehra tune (sets the controller and its [gains])")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (repeatable)")
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float, help="simulated time [s]")
@@ -48,6 +49,15 @@ def build_table(args) -> dict:
     from .config import apply_override, load_toml, parse_override
 
     table = load_toml(args.config) if args.config else {}
+    if getattr(args, "gains", None):
+        from .tune.gainsfile import read_gains
+
+        controller, gains = read_gains(args.gains)
+        given = getattr(args, "controller", None) or table.get("controller")
+        if given is not None and given != controller:
+            raise ConfigError(f"--gains {args.gains} holds gains of {controller!r}, not of controller {given!r}")
+        table["controller"] = controller
+        table["gains"] = {**table.get("gains", {}), **gains}
     for opt in ("controller", "case", "preset", "plant", "seed", "duration"):
         val = getattr(args, opt, None)
         if val is not None:

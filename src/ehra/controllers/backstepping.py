@@ -58,6 +58,14 @@ class IBSOCGains:
     0.3-0.8 (see ``docs/controllers-backstepping.md`` for the values chosen).
     """
 
+    # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space (ilc_cutoff_hz is
+    # not tuned: it sets the length of the Q-filter kernel, a static size)
+    TUNABLE = {
+        "k1": (5.0, 500.0, "log"), "k2": (5.0, 500.0, "log"), "k3": (5.0, 500.0, "log"),
+        "l": (10.0, 1000.0, "log"), "omega_o": (100.0, 3000.0, "log"), "h_p": (20.0, 2000.0, "log"),
+        "gamma_a": (1.0e-6, 1.0e-2, "log"), "ilc_rate": (0.02, 1.0, "linear"),
+    }
+
     k1: float = param(100.0, "1/s", 0.0, doc="position-error gain (paper 5..100)")
     k2: float = param(100.0, "1/s", 0.0, doc="speed-error gain (paper 5..100, > 1/2)")
     k3: float = param(100.0, "1/s", 0.0, doc="pressure-error gain (paper 5..100)")
@@ -83,6 +91,12 @@ class IBSOCGains:
 @params_dataclass
 class IBSCGains(IBSOCGains):
     """IBSC: the same law with measured states, no observer, no adaptation."""
+
+    # tunable gains for ``ehra tune`` (no observer, no adaptation: omega_o, h_p, gamma_a unused)
+    TUNABLE = {
+        "k1": (5.0, 500.0, "log"), "k2": (5.0, 500.0, "log"), "k3": (5.0, 500.0, "log"),
+        "l": (10.0, 1000.0, "log"), "ilc_rate": (0.02, 1.0, "linear"),
+    }
 
     state_source: str = static("measured", doc="'observer' (ESO) or 'measured'", choices=("observer", "measured"))
     dob: bool = static(True, doc="step-2 disturbance observer (eq. 19-29) on the measured states")

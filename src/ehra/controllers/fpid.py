@@ -44,6 +44,13 @@ from .base import ControllerSpec, register
 class FPIDGains:
     """Base gains, fuzzy correction ranges, normalisation scales and options."""
 
+    # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space
+    TUNABLE = {
+        "kp": (50.0, 1.0e4, "log"), "ki": (50.0, 5.0e4, "log"), "kd": (1.0e-3, 3.0, "log"),
+        "dkp": (5.0, 5.0e3, "log"), "dki": (5.0, 2.5e4, "log"), "dkd": (1.0e-4, 1.0, "log"),
+        "e_scale": (5.0e-3, 0.5, "log"), "de_scale": (0.3, 30.0, "log"), "kpf": (0.01, 3.0, "log"),
+    }
+
     kp: float = param(1000.0, "(rad/s)/rad", 0.0, lo_open=False, doc="base proportional gain kp0")
     ki: float = param(5000.0, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="base integral gain ki0")
     kd: float = param(0.3, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="base derivative gain kd0")

@@ -66,6 +66,13 @@ SWITCHING = ("fuzzy", "sign", "sat")
 class FSMCGains:
     """Surface, reaching law, switching term and filters."""
 
+    # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space
+    TUNABLE = {
+        "lam": (5.0, 200.0, "log"), "eta": (1.0, 1000.0, "log"), "k_sw": (10.0, 2.0e4, "log"),
+        "phi": (5.0, 600.0, "log"), "sd_tf": (1.0e-3, 0.1, "log"), "l_d": (10.0, 1000.0, "log"),
+        "x3_tf": (2.0e-4, 2.0e-2, "log"),
+    }
+
     lam: float = param(40.0, "1/s", 0.0, doc="surface pole: error dynamics (p + lam)^3 on s = 0")
     eta: float = param(100.0, "1/s", 0.0, lo_open=False, doc="linear reaching gain: s' = -eta s - K sw")
     k_sw: float = param(2000.0, "rad/s^3", 0.0, lo_open=False, doc="switching gain K")

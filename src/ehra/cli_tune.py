@@ -1,0 +1,118 @@
+"""``ehra tune``: equal-budget tuning of a controller's gains (see docs/tuning.md).
+
+Writes into ``--out DIR``: ``gains.toml`` (accepted by ``ehra run --gains``),
+``history.parquet`` (every evaluated gain set), ``tune.json`` (the settings, used to
+resume), ``convergence.png``, ``heldout.csv`` (default vs tuned on the held-out
+scenarios) and ``summary.json``. Running the same command again on an unfinished
+``DIR`` resumes it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+
+def configure_parser(p):
+    p.add_argument("--controller", required=True, help="controller to tune (pid, fpid, fsmc, ibsc, ibsoc or a registered one)")
+    p.add_argument("--config", help="run configuration TOML: the rig (preset + [rig.*]), plant and start [gains]")
+    p.add_argument("--budget", type=int, default=160, help="closed-loop evaluations (candidate gain sets; default 160)")
+    p.add_argument("--out", required=True, help="output folder (an unfinished tuning there is resumed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the optimiser and of the scenarios (default 0)")
+    p.add_argument("--popsize", type=int, default=8, help="CMA-ES population per generation (default 8)")
+    p.add_argument("--train-scenarios", type=int, default=6, help="training scenarios (default 6)")
+    p.add_argument("--train-duration", type=float, default=5.0, help="length of a training run [s] (default 5)")
+    p.add_argument("--eval-seeds", type=int, default=3, help="held-out seeds per study case (default 3; 0: skip)")
+    p.add_argument("--eval-cases", default="sinusoidal,chirp,multistep,sawtooth", help="held-out study cases (comma-separated; default all four)")
+    p.add_argument("--eval-duration", type=float, default=10.0, help="length of a held-out run [s] (default 10)")
+    p.add_argument("--fields", help="comma-separated gains to tune (default: the declared tunable gains)")
+    p.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI[:log|linear]", help="bounds of a gain (repeatable)")
+    p.add_argument("--refine-steps", type=int, default=0, help="gradient refinement steps after CMA-ES (jax.grad + optax Adam; default 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args) -> int:
+    from . import __version__
+    from .config import load_toml, resolve
+    from .errors import ConfigError
+    from .references import CASES
+    from .tune import TuneSettings, evaluate_heldout, evaluation_set, training_set, check_disjoint, tune, write_gains
+    from .tune.figure import plot_convergence
+    from .tune.space import parse_bound
+
+    table = load_toml(args.config) if args.config else {}
+    if table.get("controller", args.controller) != args.controller:
+        table.pop("gains", None)  # start gains of another controller do not apply
+    table["controller"] = args.controller
+    rc = resolve(table)
+    settings = TuneSettings(
+        budget=args.budget,
+        popsize=args.popsize,
+        seed=args.seed,
+        train_scenarios=args.train_scenarios,
+        train_duration=args.train_duration,
+        plant=rc.plant,
+        fields=tuple(s.strip() for s in args.fields.split(",") if s.strip()) if args.fields else None,
+        bounds=tuple(parse_bound(b) for b in args.bound),
+    )
+    if args.eval_seeds < 0:
+        raise ConfigError(f"--eval-seeds {args.eval_seeds}: expected a non-negative integer")
+    out = Path(args.out)
+    res = tune(rc.controller, rc.rig, settings, base_gains=rc.gains, out=out, progress=not args.no_progress)
+    gains, refine_info = res.gains, None
+    if args.refine_steps > 0:
+        from .tune.gradient import refine
+
+        ref = refine(rc.controller, rc.rig, settings, res.fields, res.gains, steps=args.refine_steps)
+        refine_info = ref.summary()
+        ref.history.to_parquet(out / "refine.parquet", index=False)
+        if ref.accepted:
+            gains = ref.gains
+    plot_convergence(res.history, out / "convergence.png", title=f"{rc.controller}: CMA-ES, budget {settings.budget}")
+    summary = {
+        "ehra_version": __version__,
+        "controller": rc.controller,
+        "budget": settings.budget,
+        "evaluations": res.evaluations,
+        "seed": settings.seed,
+        "train_objective_default_rad": res.default_objective,
+        "train_objective_tuned_rad": res.objective,
+        "train_improvement": res.improvement,
+        "tune_wall_s": res.wall_s,
+        "tuned": {f.name: float(getattr(gains, f.name)) for f in res.fields},
+        "default": {f.name: float(getattr(res.default_gains, f.name)) for f in res.fields},
+    }
+    if refine_info is not None:
+        summary["refine"] = refine_info
+    if args.eval_seeds > 0:
+        t0 = time.perf_counter()
+        cases = tuple(c.strip() for c in args.eval_cases.split(",") if c.strip())
+        unknown = [c for c in cases if c not in CASES]
+        if unknown or not cases:
+            raise ConfigError(f"--eval-cases {args.eval_cases!r}: expected names from {list(CASES)}")
+        ev = evaluation_set(rc.rig, args.eval_seeds, args.eval_duration, settings.seed, cases)
+        check_disjoint(training_set(rc.rig, settings.train_scenarios, settings.train_duration, settings.seed,
+                                    settings.train_frequency), ev)
+        df = evaluate_heldout(rc.controller, {"default": res.default_gains, "tuned": gains}, ev, rc.rig,
+                              plant=rc.plant, duration=args.eval_duration, constraints=settings.constraints)
+        df.to_csv(out / "heldout.csv", index=False)
+        table_ = df.groupby(["case", "gains"]).rmse_rad.mean().unstack("gains")
+        summary["heldout_rmse_rad"] = {c: {k: float(v) for k, v in row.items()} for c, row in table_.iterrows()}
+        summary["heldout_all_pass"] = {k: bool(v) for k, v in df.groupby("gains").passes.all().items()}
+        summary["heldout_wall_s"] = time.perf_counter() - t0
+        print(f"held-out RMSE [rad], mean over {args.eval_seeds} seed(s) of {args.eval_duration:g} s:")
+        print(table_.to_string(float_format=lambda v: f"{v:.4g}"))
+    write_gains(
+        out / "gains.toml", rc.controller, gains, preset=rc.rig.preset,
+        tuning={k: v for k, v in summary.items() if not isinstance(v, dict)},
+        header=(f"ehra {__version__} tuned gains; use: ehra run --gains THIS ...\n"
+                f"reproduce: ehra tune --controller {rc.controller} --budget {settings.budget} --seed {settings.seed}"
+                + (f" --config {args.config}" if args.config else "")),
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(
+        f"{rc.controller}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad "
+        f"({100 * res.improvement:.1f} % lower) in {res.evaluations} evaluations, {res.wall_s:.1f} s; wrote {out}/gains.toml"
+    )
+    return 0

@@ -1,0 +1,334 @@
+"""``tune``: equal-budget CMA-ES over a controller's tunable gains, resumable.
+
+One tuning spends ``budget`` closed-loop evaluations (one evaluation = one candidate gain
+set run on every training scenario, plus its delayed check runs), the same for every
+controller: ``budget / popsize`` generations of CMA-ES (the ``cmaes`` package) in the
+normalised box ``[0, 1]^d`` of :mod:`ehra.tune.space`, started at the controller's
+default gains. Each generation is scored as one batch by
+:func:`ehra.tune.objective.evaluate_population`. The default gains are scored too (not
+counted in the budget), and the result is the best feasible gain set seen, the defaults
+included: a tuning never returns gains that score worse on the training set than the
+defaults.
+
+Resume: after every generation the whole history is written to ``OUT/history.parquet``.
+CMA-ES is deterministic given its seed and the fitness values it was told, so a resumed
+tuning rebuilds the optimiser by replaying the recorded generations (asking the same
+candidates, checked, and telling the recorded fitness) and goes on: an interrupted and
+resumed tuning ends with the same gains as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import __version__
+from ..controllers import get_controller, make_gains
+from ..errors import ConfigError
+from ..params import to_dict
+from .objective import Constraints, evaluate_population
+from .scenarios import training_set
+from .space import TunableField, decode, encode, tunable_fields
+
+__all__ = ["TuneSettings", "TuneResult", "tune"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSettings:
+    """Everything that defines a tuning (two tunings with equal settings agree exactly).
+
+    Attributes
+    ----------
+    budget : int
+        Closed-loop evaluations (candidate gain sets), a multiple of ``popsize``.
+    popsize : int
+        CMA-ES population (candidates per generation, evaluated as one batch).
+    sigma0 : float
+        Initial CMA-ES step size in normalised coordinates (the box is [0, 1]).
+    seed : int
+        Seed of the optimiser and of the training scenarios.
+    train_scenarios : int
+        Number of training scenarios.
+    train_duration : float
+        Length of each training run [s].
+    train_frequency : float
+        Frequency of the training sines [Hz].
+    plant : {'hifi', 'design'}
+    constraints : Constraints
+    fields : tuple of str, optional
+        Tune only these gains (default: every declared tunable gain).
+    bounds : tuple of (str, (lo, hi, scale)), optional
+        Bounds replacing the declared ones.
+    """
+
+    budget: int = 160
+    popsize: int = 8
+    sigma0: float = 0.2
+    seed: int = 0
+    train_scenarios: int = 6
+    train_duration: float = 5.0
+    train_frequency: float = 0.5
+    plant: str = "hifi"
+    constraints: Constraints = Constraints()
+    fields: tuple | None = None
+    bounds: tuple = ()
+
+    def __post_init__(self):
+        if not isinstance(self.popsize, int) or self.popsize < 4:
+            raise ConfigError(f"popsize = {self.popsize!r}: expected an integer >= 4")
+        if not isinstance(self.budget, int) or self.budget < self.popsize or self.budget % self.popsize:
+            raise ConfigError(
+                f"budget = {self.budget!r}: expected a positive multiple of the population size {self.popsize}"
+            )
+        if not (isinstance(self.sigma0, (int, float)) and 0 < self.sigma0 <= 1):
+            raise ConfigError(f"sigma0 = {self.sigma0!r}: expected a number in (0, 1]")
+        if not (isinstance(self.train_duration, (int, float)) and self.train_duration > 0):
+            raise ConfigError(f"train_duration = {self.train_duration!r} s: expected a positive number")
+
+    @property
+    def generations(self) -> int:
+        return self.budget // self.popsize
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """Outcome of :func:`tune`.
+
+    Attributes
+    ----------
+    controller : str
+    fields : list of TunableField
+    gains : gains dataclass
+        Best feasible gains found (the defaults if nothing feasible beat them).
+    default_gains : gains dataclass
+    objective, default_objective : float
+        Mean training RMSE [rad] of ``gains`` and of the defaults.
+    history : pandas.DataFrame
+        One row per evaluated gain set (generation -1: the defaults).
+    evaluations : int
+        Candidates evaluated (the budget when complete).
+    wall_s : float
+        Wall time of this call [s] (a resumed tuning counts only its own part).
+    out : Path or None
+    """
+
+    controller: str
+    fields: list
+    gains: object
+    default_gains: object
+    objective: float
+    default_objective: float
+    history: object
+    evaluations: int
+    wall_s: float
+    out: Path | None = None
+
+    @property
+    def improvement(self) -> float:
+        """Relative reduction of the training objective, ``1 - objective / default``."""
+        return 1.0 - self.objective / self.default_objective
+
+
+def _fingerprint(spec, fields, settings, rig, base) -> dict:
+    body = {
+        "ehra_version": __version__,
+        "controller": spec.name,
+        "fields": [list(f) for f in fields],
+        "settings": json.loads(json.dumps(dataclasses.asdict(settings), default=str)),
+        "base_gains": to_dict(base),
+    }
+    rig_json = json.dumps(to_dict(rig), sort_keys=True, default=str)
+    body["rig_sha256"] = hashlib.sha256(rig_json.encode()).hexdigest()
+    return body
+
+
+def _rows(gen, start_eval, fields, zs, ev, wall):
+    values = [decode(fields, z) for z in zs]
+    rows = []
+    for i, z in enumerate(zs):
+        row = {"generation": gen, "index": i, "evaluation": start_eval + i}
+        row.update({f"z_{f.name}": float(z[j]) for j, f in enumerate(fields)})
+        row.update(values[i])
+        row.update(
+            {
+                "objective": float(ev.objective[i]),
+                "fitness": float(ev.fitness[i]),
+                "feasible": bool(ev.feasible[i]),
+                "reason": ev.reason[i],
+                "max_pressure_Pa": float(ev.max_pressure[i]),
+                "chatter_p99_rad_s": float(ev.chatter_p99[i]),
+                "saturated_frac": float(ev.saturated_frac[i]),
+                "generation_wall_s": float(wall),
+            }
+        )
+        rows.append(row)
+    return rows
+
+
+def _write_parquet(rows, path: Path):
+    import pandas as pd
+
+    tmp = path.with_suffix(".parquet.tmp")
+    pd.DataFrame(rows).to_parquet(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def _load_history(out: Path, fp: dict):
+    import pandas as pd
+
+    fp_path, hist_path = out / "tune.json", out / "history.parquet"
+    if not fp_path.is_file():
+        return []
+    old = json.loads(fp_path.read_text())
+    if old != json.loads(json.dumps(fp)):
+        diff = sorted(k for k in set(old) | set(fp) if old.get(k) != json.loads(json.dumps(fp)).get(k))
+        raise ConfigError(
+            f"{out} holds a tuning with other settings (differs in {diff}): use another --out, or remove it"
+        )
+    if not hist_path.is_file():
+        return []
+    return pd.read_parquet(hist_path).to_dict("records")
+
+
+def _cma(z0, settings, d):
+    from cmaes import CMA
+
+    bounds = np.tile([0.0, 1.0], (d, 1))
+    return CMA(mean=np.clip(z0, 1e-9, 1 - 1e-9), sigma=settings.sigma0, bounds=bounds, seed=settings.seed,
+               population_size=settings.popsize)
+
+
+def tune(
+    controller,
+    rig=None,
+    settings: TuneSettings = TuneSettings(),
+    *,
+    base_gains=None,
+    out=None,
+    progress: bool = True,
+    callback: Callable[[int, object], None] | None = None,
+) -> TuneResult:
+    """Tune the tunable gains of ``controller`` on ``rig`` (see module docstring).
+
+    Parameters
+    ----------
+    controller : str or ControllerSpec
+        A registered controller (custom ones too).
+    rig : Rig or str, optional
+        Rig or preset (default ``ehra-rig-v1``).
+    settings : TuneSettings
+    base_gains : dict or gains dataclass, optional
+        Start point and values of the untuned gains (default: the controller's defaults).
+    out : path-like, optional
+        Folder for ``history.parquet`` and ``tune.json``; a folder holding an unfinished
+        tuning with the same settings is resumed.
+    progress : bool
+        Show a tqdm progress bar (one tick per evaluated candidate).
+    callback : callable, optional
+        ``callback(generation, evaluation)`` after each generation (history written).
+
+    Returns
+    -------
+    TuneResult
+    """
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    from ..sim import _resolve_rig
+
+    t_start = time.perf_counter()
+    spec = get_controller(controller)
+    rig = _resolve_rig(rig)
+    base = make_gains(spec, base_gains) if not dataclasses.is_dataclass(base_gains) else base_gains
+    fields: list[TunableField] = tunable_fields(spec.gains_cls, settings.fields, dict(settings.bounds) or None)
+    for f in fields:
+        v = float(getattr(base, f.name))
+        if not f.lo <= v <= f.hi:
+            warnings.warn(f"start value {spec.name}.{f.name} = {v!r} lies outside [{f.lo!r}, {f.hi!r}]: clipped", stacklevel=2)
+    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency)
+    common = dict(base_gains=base, plant=settings.plant, duration=settings.train_duration, constraints=settings.constraints)
+    fp = _fingerprint(spec, fields, settings, rig, base)
+
+    rows: list[dict] = []
+    hist_path = None
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        rows = _load_history(out, fp)
+        (out / "tune.json").write_text(json.dumps(fp, indent=2))
+        hist_path = out / "history.parquet"
+
+    d, P = len(fields), settings.popsize
+    z0 = encode(fields, base)
+    opt = _cma(z0, settings, d)
+    done = sorted({int(r["generation"]) for r in rows if int(r["generation"]) >= 0})
+    if done != list(range(len(done))):
+        raise ConfigError(f"{hist_path}: generations {done} are not consecutive")
+    zcols = [f"z_{f.name}" for f in fields]
+    for g in done:  # replay: same asks, recorded tells
+        recorded = [r for r in rows if int(r["generation"]) == g]
+        recorded.sort(key=lambda r: int(r["index"]))
+        asked = [opt.ask() for _ in range(P)]
+        zr = np.array([[r[c] for c in zcols] for r in recorded])
+        if zr.shape != (P, d) or not np.allclose(np.array(asked), zr, rtol=0, atol=1e-12):
+            raise ConfigError(f"{hist_path}: generation {g} does not replay (the optimiser asked other candidates)")
+        opt.tell([(asked[i], float(recorded[i]["fitness"])) for i in range(P)])
+
+    bar = tqdm(total=settings.budget, desc=f"tune {spec.name}", unit="eval", disable=not progress,
+               initial=len(done) * P)
+    if not any(int(r["generation"]) < 0 for r in rows):
+        t0 = time.perf_counter()
+        # the defaults in a batch of the population's size: the generations' compiled program
+        ev = evaluate_population(spec, [decode(fields, z0)] * P, scen, rig, **common)
+        ev = type(ev)(*(x[:1] for x in ev))
+        rows += _rows(-1, 0, fields, [z0], ev, time.perf_counter() - t0)
+        if hist_path is not None:
+            _write_parquet(rows, hist_path)
+    for g in range(len(done), settings.generations):
+        t0 = time.perf_counter()
+        zs = [opt.ask() for _ in range(P)]
+        ev = evaluate_population(spec, [decode(fields, z) for z in zs], scen, rig, **common)
+        opt.tell([(zs[i], float(ev.fitness[i])) for i in range(P)])
+        rows += _rows(g, 1 + g * P, fields, zs, ev, time.perf_counter() - t0)
+        if hist_path is not None:
+            _write_parquet(rows, hist_path)
+        best = min((r["objective"] for r in rows if r["feasible"]), default=math.nan)
+        bar.set_postfix(best_rmse=f"{best:.4g}")
+        bar.update(P)
+        if callback is not None:
+            callback(g, ev)
+    bar.close()
+
+    hist = pd.DataFrame(rows)
+    default_row = hist[hist.generation < 0].iloc[0]
+    feas = hist[hist.feasible]
+    if len(feas):
+        best_row = feas.loc[feas.objective.idxmin()]
+    else:
+        warnings.warn(f"no feasible gain set for {spec.name} (the defaults included): returning the defaults", stacklevel=2)
+        best_row = default_row
+    if int(best_row.generation) < 0:
+        best_gains = base
+    else:
+        best_gains = make_gains(spec, {f.name: float(best_row[f.name]) for f in fields}, base=base)
+    return TuneResult(
+        controller=spec.name,
+        fields=fields,
+        gains=best_gains,
+        default_gains=base,
+        objective=float(best_row.objective),
+        default_objective=float(default_row.objective),
+        history=hist,
+        evaluations=int((hist.generation >= 0).sum()),
+        wall_s=time.perf_counter() - t_start,
+        out=out,
+    )

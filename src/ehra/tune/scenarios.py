@@ -1,0 +1,148 @@
+"""Training and evaluation scenarios of a tuning, disjoint by construction.
+
+* The **training set** (what the optimiser sees) is a family of sine references of one
+  period (``frequency``) with random phases and amplitudes stratified over ``amplitude``
+  (one per stratum, largest first, so the delayed check of
+  :mod:`ehra.tune.objective` runs on the fastest reference), each with its own load
+  disturbance: a load step of random size and timing and back, a sinusoidal torque of
+  random amplitude, frequency and phase, band-limited noise and a random leakage drift.
+  All members share their static structure, so a whole generation runs as one batch.
+* The **evaluation set** (held out) is the study's cases (``ehra.references.CASES``,
+  the paper's references) under the paper's disturbance compressed to the run's
+  duration (load steps at 30 % and 70 % of it, leakage 1x -> 2x over it).
+
+The scenario parameters and seeds of the two sets come from two independent streams
+of one master seed (``numpy.random.SeedSequence(seed, spawn_key=(1,))`` for training,
+``(2,)`` for evaluation); a seed that would occur in both is redrawn, and
+:func:`check_disjoint` verifies it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from ..disturbances import Disturbance, paper_disturbance
+from ..errors import ConfigError
+from ..references import CASES, Sine, paper_case
+
+__all__ = ["Scenario", "training_set", "evaluation_set", "check_disjoint"]
+
+
+class Scenario(NamedTuple):
+    """One closed-loop scenario: a reference, a disturbance and a seed."""
+
+    reference: object
+    disturbance: Disturbance
+    seed: int
+
+
+def _stream(seed: int, which: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(which,)))
+
+
+def _seeds(rng: np.random.Generator, n: int, avoid=frozenset()) -> list[int]:
+    out: list[int] = []
+    while len(out) < n:
+        s = int(rng.integers(0, 2**31 - 1))
+        if s not in avoid and s not in out:
+            out.append(s)
+    return out
+
+
+def training_set(
+    rig,
+    n: int = 6,
+    duration: float = 5.0,
+    seed: int = 0,
+    frequency: float = 0.5,
+    amplitude=(0.2, 1.0),
+) -> list[Scenario]:
+    """The training scenarios (see module docstring).
+
+    Parameters
+    ----------
+    rig : Rig
+        Rig whose nominal load sets the size of the load steps.
+    n : int
+        Number of scenarios.
+    duration : float
+        Length of each run [s] (the load step falls inside it).
+    seed : int
+        Master seed of the tuning.
+    frequency : float
+        Frequency of every training sine [Hz] (one period: learning controllers batch).
+    amplitude : (float, float)
+        Range of the sine amplitudes [rad]; the default reaches 3.1 rad/s, the speed of
+        the study's chirp (a tuning on slower references alone let a PID pass its
+        training runs and go into a limit cycle on the 1.6 rad/s study sine).
+
+    Returns
+    -------
+    list of Scenario
+    """
+    if not isinstance(n, int) or n < 1:
+        raise ConfigError(f"number of training scenarios = {n!r}: expected a positive integer")
+    if not (isinstance(frequency, (int, float)) and frequency > 0 and math.isfinite(frequency)):
+        raise ConfigError(f"training frequency = {frequency!r} Hz: expected a positive number")
+    rng = _stream(seed, 1)
+    load = float(rig.load.torque)
+    seeds = _seeds(rng, n, avoid=frozenset(_eval_seed_pool(seed)))
+    out = []
+    lo, hi = float(amplitude[0]), float(amplitude[1])
+    for i, s in enumerate(seeds):
+        stratum = n - 1 - i  # largest amplitude first
+        ref = Sine(
+            amplitude=lo + (hi - lo) * (stratum + float(rng.uniform())) / n,
+            frequency=float(frequency),
+            phase=float(rng.uniform(0.0, 2.0 * np.pi)),
+        )
+        t_on = float(rng.uniform(0.2, 0.45)) * duration
+        t_off = float(rng.uniform(0.6, 0.85)) * duration
+        step = float(rng.uniform(0.25, 0.75)) * (load if load != 0 else 40.0)
+        dist = Disturbance(
+            step_times=(t_on, t_off),
+            step_values=(step, -step),
+            sine_amplitude=float(rng.uniform(2.5, 7.5)),
+            sine_frequency=float(rng.uniform(1.0, 6.0)),
+            sine_phase=float(rng.uniform(0.0, 2.0 * np.pi)),
+            noise_std=1.0,
+            noise_bandwidth=100.0,
+            leakage_start=1.0,
+            leakage_end=float(rng.uniform(1.5, 2.5)),
+            leakage_ramp_time=float(duration),
+        )
+        out.append(Scenario(ref, dist, s))
+    return out
+
+
+_EVAL_POOL = 64  # the evaluation stream's first seeds, kept out of the training set
+
+
+def _eval_seed_pool(seed: int) -> list[int]:
+    return _seeds(_stream(seed, 2), _EVAL_POOL)
+
+
+def evaluation_set(rig, n_seeds: int = 3, duration: float = 10.0, seed: int = 0, cases=CASES) -> dict[str, list[Scenario]]:
+    """The held-out scenarios: ``{case: [Scenario] * n_seeds}`` (see module docstring)."""
+    if not isinstance(n_seeds, int) or not 1 <= n_seeds <= _EVAL_POOL:
+        raise ConfigError(f"number of evaluation seeds = {n_seeds!r}: expected an integer in [1, {_EVAL_POOL}]")
+    seeds = _eval_seed_pool(seed)[:n_seeds]
+    dist = dataclasses.replace(
+        paper_disturbance(float(rig.load.torque), float(duration)),
+        step_times=(0.3 * duration, 0.7 * duration),
+    )
+    return {case: [Scenario(paper_case(case), dist, s) for s in seeds] for case in cases}
+
+
+def check_disjoint(train: list[Scenario], evaluation: dict[str, list[Scenario]]) -> None:
+    """Raise :class:`ConfigError` if a seed or a (reference, disturbance) pair is shared."""
+    train_seeds = {s.seed for s in train}
+    train_keys = {(repr(s.reference), repr(s.disturbance)) for s in train}
+    for case, scen in evaluation.items():
+        for s in scen:
+            if s.seed in train_seeds or (repr(s.reference), repr(s.disturbance)) in train_keys:
+                raise ConfigError(f"evaluation scenario of case {case!r} (seed {s.seed}) is also in the training set")

@@ -1,0 +1,164 @@
+"""The search space of a tuning: which gains are tuned, their bounds and their scale.
+
+A gains dataclass declares its tunable fields in one of two ways (the first found wins):
+
+1. a class-level table ``TUNABLE = {"kp": (10.0, 3000.0, "log"), ...}`` (the built-in
+   controllers do this, so that default values and bounds are read in one place);
+2. field metadata: ``kp: float = field(default=250.0, metadata={"tune": (10.0, 3000.0, "log")})``.
+
+A gains class that declares nothing still gets tuning: every non-static float field
+with a positive default is tuned on a log scale over ``[default / 10, 10 default]``
+(:data:`FALLBACK_FACTOR`).
+
+The optimiser works in normalised coordinates ``z`` in ``[0, 1]^d``: a ``linear`` field
+maps ``z`` to ``lo + z (hi - lo)``, a ``log`` field to ``lo (hi / lo)^z``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError
+
+__all__ = ["TunableField", "tunable_fields", "encode", "decode", "parse_bound", "FALLBACK_FACTOR", "SCALES"]
+
+SCALES = ("log", "linear")
+FALLBACK_FACTOR = 10.0
+
+
+class TunableField(NamedTuple):
+    """One tuned gain.
+
+    Attributes
+    ----------
+    name : str
+        Field name in the gains dataclass.
+    lo, hi : float
+        Bounds, in the field's own unit (``0 < lo < hi`` for ``log``).
+    scale : {'log', 'linear'}
+    """
+
+    name: str
+    lo: float
+    hi: float
+    scale: str
+
+    def to_unit(self, value) -> np.ndarray:
+        """Value(s) -> normalised coordinate(s) in [0, 1] (clipped)."""
+        v = np.asarray(value, float)
+        if self.scale == "log":
+            z = np.log(v / self.lo) / math.log(self.hi / self.lo)
+        else:
+            z = (v - self.lo) / (self.hi - self.lo)
+        return np.clip(z, 0.0, 1.0)
+
+    def from_unit(self, z) -> np.ndarray:
+        """Normalised coordinate(s) in [0, 1] -> value(s)."""
+        z = np.clip(np.asarray(z, float), 0.0, 1.0)
+        if self.scale == "log":
+            return self.lo * (self.hi / self.lo) ** z
+        return self.lo + z * (self.hi - self.lo)
+
+
+def _check(cls_name: str, name: str, decl) -> TunableField:
+    where = f"{cls_name}.{name}"
+    if not (isinstance(decl, (tuple, list)) and len(decl) == 3):
+        raise ConfigError(f"tunable declaration of {where} = {decl!r}: expected (lo, hi, 'log' or 'linear')")
+    lo, hi, scale = decl
+    try:
+        lo, hi = float(lo), float(hi)
+    except (TypeError, ValueError):
+        raise ConfigError(f"tunable bounds of {where} = {decl!r}: expected two numbers") from None
+    if scale not in SCALES:
+        raise ConfigError(f"tunable scale of {where} = {scale!r}: expected one of {list(SCALES)}")
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ConfigError(f"tunable bounds of {where} = ({lo!r}, {hi!r}): expected finite lo < hi")
+    if scale == "log" and lo <= 0:
+        raise ConfigError(f"tunable bounds of {where} = ({lo!r}, {hi!r}) on a log scale: expected lo > 0")
+    return TunableField(name, lo, hi, scale)
+
+
+def _float_fields(gains_cls) -> dict[str, dataclasses.Field]:
+    out = {}
+    for f in dataclasses.fields(gains_cls):
+        if f.metadata.get("static"):
+            continue
+        if isinstance(f.default, bool) or not isinstance(f.default, (int, float)):
+            continue
+        out[f.name] = f
+    return out
+
+
+def tunable_fields(gains_cls, names: Sequence[str] | None = None, bounds: dict | None = None) -> list[TunableField]:
+    """The tunable fields of a gains dataclass (see module docstring).
+
+    Parameters
+    ----------
+    gains_cls : type
+        A gains dataclass (``spec.gains_cls``).
+    names : sequence of str, optional
+        Tune only these fields (each must be a float field of ``gains_cls``).
+    bounds : dict of str -> (lo, hi, scale), optional
+        Bounds that replace (or add to) the declared ones.
+
+    Returns
+    -------
+    list of TunableField
+        In declaration order.
+    """
+    cls_name = gains_cls.__name__
+    floats = _float_fields(gains_cls)
+    table = getattr(gains_cls, "TUNABLE", None)
+    if table is not None:
+        decls = dict(table)
+    else:
+        decls = {n: f.metadata["tune"] for n, f in floats.items() if "tune" in f.metadata}
+    if not decls:
+        decls = {
+            n: (float(f.default) / FALLBACK_FACTOR, float(f.default) * FALLBACK_FACTOR, "log")
+            for n, f in floats.items()
+            if float(f.default) > 0
+        }
+    for n, decl in (bounds or {}).items():
+        decls[n] = decl
+    for n in list(decls) + list(names or []):
+        if n not in floats:
+            raise ConfigError(f"tunable field {cls_name}.{n}: expected one of the float gains {sorted(floats)}")
+    if names is not None:
+        missing = [n for n in names if n not in decls]
+        if missing:
+            raise ConfigError(f"fields {missing} of {cls_name} have no bounds: give them with a bound NAME=LO:HI[:log|linear]")
+        decls = {n: decls[n] for n in names}
+    fields = [_check(cls_name, n, d) for n, d in decls.items()]
+    if not fields:
+        raise ConfigError(f"{cls_name} has no tunable field: declare TUNABLE or give fields with bounds")
+    return fields
+
+
+def encode(fields: Sequence[TunableField], gains) -> np.ndarray:
+    """Gains dataclass -> normalised vector ``z``, shape (d,)."""
+    return np.array([float(f.to_unit(getattr(gains, f.name))) for f in fields])
+
+
+def decode(fields: Sequence[TunableField], z) -> dict[str, float]:
+    """Normalised vector ``z`` (d,) -> ``{name: value}`` in the fields' units."""
+    z = np.asarray(z, float)
+    return {f.name: float(f.from_unit(z[i])) for i, f in enumerate(fields)}
+
+
+def parse_bound(text: str) -> tuple[str, tuple]:
+    """``NAME=LO:HI[:log|linear]`` -> ``(name, (lo, hi, scale))`` (default scale log)."""
+    name, sep, rest = text.partition("=")
+    parts = rest.split(":")
+    if not sep or not name.strip() or len(parts) not in (2, 3):
+        raise ConfigError(f"--bound {text!r}: expected NAME=LO:HI[:log|linear]")
+    try:
+        lo, hi = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ConfigError(f"--bound {text!r}: expected numbers for LO and HI") from None
+    scale = parts[2] if len(parts) == 3 else "log"
+    return name.strip(), (lo, hi, scale)

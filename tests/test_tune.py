@@ -1,0 +1,243 @@
+"""ehra.tune: search space, scenarios, constraints, gains files, and one real tuning.
+
+The tuning test is the issue's "Done when": a small controller (PID) tuned on short
+scenarios with a small budget beats its default on held-out seeds while meeting the
+constraints, and an interrupted tuning resumed ends with the same gains.
+"""
+
+import dataclasses
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import ehra
+from ehra.cli import main as cli_main
+from ehra.controllers import ControllerSpec, get_controller, list_controllers, make_gains
+from ehra.errors import ConfigError
+from ehra.params import param, params_dataclass
+from ehra.sim.result import Result
+from ehra.tune import (
+    Constraints,
+    TuneSettings,
+    check_disjoint,
+    decode,
+    encode,
+    evaluate_heldout,
+    evaluation_set,
+    read_gains,
+    training_set,
+    tunable_fields,
+    tune,
+    violations,
+    write_gains,
+)
+from ehra.tune.space import TunableField, parse_bound
+
+# --- search space ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["pid", "fpid", "fsmc", "ibsc", "ibsoc"])
+def test_builtin_declarations_contain_the_defaults(name):
+    spec = get_controller(name)
+    fields = tunable_fields(spec.gains_cls)
+    g = make_gains(spec)
+    assert fields
+    for f in fields:
+        assert f.lo <= float(getattr(g, f.name)) <= f.hi, f
+    z = encode(fields, g)
+    back = decode(fields, z)
+    for f in fields:  # the defaults survive the round trip through normalised coordinates
+        assert back[f.name] == pytest.approx(float(getattr(g, f.name)), rel=1e-12)
+
+
+def test_scales_map_the_box_onto_the_bounds():
+    lg = TunableField("k", 10.0, 1000.0, "log")
+    lin = TunableField("r", 0.2, 1.0, "linear")
+    assert lg.from_unit(0.5) == pytest.approx(100.0, rel=1e-14)  # geometric midpoint
+    assert lin.from_unit(0.5) == pytest.approx(0.6, rel=1e-14)
+    assert lg.to_unit(5.0) == 0.0 and lg.to_unit(1e4) == 1.0  # clipped into the box
+
+
+@params_dataclass
+class _PlainGains:
+    a: float = param(2.0, "-", 0.0)
+    b: float = param(0.0, "-", 0.0, lo_open=False)  # zero default: not tuned by the fallback
+
+
+@params_dataclass
+class _MetaGains:
+    a: float = dataclasses.field(default=2.0, metadata={"tune": (1.0, 4.0, "linear")})
+    b: float = 3.0
+
+
+def test_custom_gains_get_tuning_for_free():
+    assert tunable_fields(_PlainGains) == [TunableField("a", 0.2, 20.0, "log")]
+    assert tunable_fields(_MetaGains) == [TunableField("a", 1.0, 4.0, "linear")]
+    assert tunable_fields(_MetaGains, bounds={"b": (1.0, 9.0, "log")})[-1] == TunableField("b", 1.0, 9.0, "log")
+    assert [f.name for f in tunable_fields(get_controller("pid").gains_cls, names=["kp"])] == ["kp"]
+
+
+@pytest.mark.parametrize(
+    "bounds, match",
+    [
+        ({"a": (3.0, 1.0, "log")}, "lo < hi"),
+        ({"a": (0.0, 1.0, "log")}, "lo > 0"),
+        ({"a": (1.0, 2.0, "cubic")}, "scale"),
+        ({"nope": (1.0, 2.0, "log")}, "nope"),
+    ],
+)
+def test_bad_declarations_name_the_field(bounds, match):
+    with pytest.raises(ConfigError, match=match):
+        tunable_fields(_MetaGains, bounds=bounds)
+
+
+def test_parse_bound():
+    assert parse_bound("kp=10:3000") == ("kp", (10.0, 3000.0, "log"))
+    assert parse_bound("r=0:1:linear") == ("r", (0.0, 1.0, "linear"))
+    with pytest.raises(ConfigError, match="NAME=LO:HI"):
+        parse_bound("kp=10")
+
+
+def test_settings_are_checked():
+    with pytest.raises(ConfigError, match="multiple of the population"):
+        TuneSettings(budget=10, popsize=8)
+    with pytest.raises(ConfigError, match="popsize"):
+        TuneSettings(budget=8, popsize=2)
+
+
+# --- scenarios ---------------------------------------------------------------
+
+
+def test_training_and_evaluation_sets_are_disjoint(rig):
+    train = training_set(rig, 6, 5.0, seed=3)
+    ev = evaluation_set(rig, 5, 10.0, seed=3)
+    check_disjoint(train, ev)
+    assert len({s.seed for s in train}) == 6
+    assert {s.seed for s in train}.isdisjoint({s.seed for v in ev.values() for s in v})
+    assert training_set(rig, 6, 5.0, seed=3) == train  # deterministic
+    assert training_set(rig, 6, 5.0, seed=4) != train
+    for s in train:  # the load steps fall inside the run
+        assert 0 < s.disturbance.step_times[0] < s.disturbance.step_times[1] < 5.0
+    leak = ev["sinusoidal"][0]._replace(seed=train[0].seed)
+    with pytest.raises(ConfigError, match="also in the training set"):
+        check_disjoint(train, {"sinusoidal": [leak]})
+
+
+# --- constraints -------------------------------------------------------------
+
+
+def _fake(rig, *, sat=0.0, chat=1.0, p=5e6, bad=-1):
+    n = 10
+    sig = {"p1": np.full((2, n), p), "p2": np.full((2, n), 1e6)}
+    m = {"saturated_frac": np.array([0.0, sat]), "chatter_p99_rad_s": np.array([1.0, chat]), "rmse_rad": np.zeros(2)}
+    return Result(signals=sig, metrics=m, first_bad_step=np.array([-1, bad]))
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"sat": 0.5}, "saturated"),
+        ({"chat": 100.0}, "chatter"),
+        ({"p": 25e6}, "pressure"),
+        ({"bad": 3}, "status nonfinite"),
+    ],
+)
+def test_each_constraint_rejects(rig, kw, match):
+    reasons, excess = violations(_fake(rig, **kw), rig, Constraints())
+    if "p" in kw:  # the pressure is in both runs of the fake batch
+        assert match in reasons[0]
+    else:
+        assert reasons[0] == "" and excess[0] == 0.0
+    assert match in reasons[1] and excess[1] > 0
+
+
+def test_constraints_read_a_verdict_when_the_result_has_one(rig):
+    res = _fake(rig)
+    res.verdict = np.array(["ok", "unstable"])  # as a simulator with verdicts would set
+    reasons, _ = violations(res, rig, Constraints())
+    assert reasons == ["", "status unstable"]
+
+
+# --- gains files -------------------------------------------------------------
+
+
+def test_gains_file_round_trip_and_errors(tmp_path):
+    g = make_gains(get_controller("pid"), {"kp": 321.5})
+    path = write_gains(tmp_path / "g.toml", "pid", g, preset="ehra-rig-v1", tuning={"budget": 8})
+    controller, gains = read_gains(path)
+    assert controller == "pid" and make_gains(get_controller("pid"), gains) == g
+    (tmp_path / "bad.toml").write_text("extra = 1\n" + path.read_text())
+    with pytest.raises(ConfigError, match="extra"):
+        read_gains(tmp_path / "bad.toml")
+    (tmp_path / "fmt.toml").write_text(path.read_text().replace("ehra-gains-v1", "v0"))
+    with pytest.raises(ConfigError, match="format"):
+        read_gains(tmp_path / "fmt.toml")
+
+
+# --- one real tuning (Done when) ---------------------------------------------
+
+_SETTINGS = dict(budget=16, popsize=8, train_scenarios=3, train_duration=2.0, seed=0)
+_CLI = [
+    "tune", "--controller", "pid", "--budget", "16", "--popsize", "8", "--train-scenarios", "3",
+    "--train-duration", "2", "--eval-seeds", "2", "--eval-duration", "2", "--eval-cases", "sinusoidal",
+    "--no-progress",
+]
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune_pid")
+    assert cli_main(_CLI + ["--out", str(out)]) == 0
+    return out
+
+
+def test_tuning_beats_the_default_on_held_out_seeds(tuned, rig):
+    summary = json.loads((tuned / "summary.json").read_text())
+    hist = pd.read_parquet(tuned / "history.parquet")
+    assert len(hist) == 16 + 1 and (hist.generation >= 0).sum() == 16  # the budget, plus the defaults
+    assert summary["train_objective_tuned_rad"] <= summary["train_objective_default_rad"]
+    held = pd.read_csv(tuned / "heldout.csv")
+    mean = held.groupby("gains").rmse_rad.mean()
+    assert mean["tuned"] < mean["default"]
+    assert held[held.gains == "tuned"].passes.all()  # constraints hold on the held-out runs too
+    # the chosen gains are a feasible row of the history, and the best one
+    controller, gains = read_gains(tuned / "gains.toml")
+    row = hist[hist.kp == gains["kp"]]
+    assert controller == "pid" and len(row) == 1 and bool(row.feasible.iloc[0])
+    assert float(row.objective.iloc[0]) == hist[hist.feasible].objective.min()
+    assert (tuned / "convergence.png").stat().st_size > 1000
+
+
+def test_run_accepts_the_gains_file(tuned, tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["run", "--gains", str(tuned / "gains.toml"), "--duration", "0.2", "--no-plots", "--out", str(out)]
+    assert cli_main(argv) == 0
+    _, gains = read_gains(tuned / "gains.toml")
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["controller"] == "pid" and meta["gains"]["kp"] == gains["kp"]
+    assert cli_main(argv[:3] + ["--controller", "ibsoc"] + argv[3:]) == 2
+    assert "holds gains of 'pid'" in capsys.readouterr().err
+
+
+def test_interrupted_tuning_resumes_to_the_same_result(tuned, tmp_path):
+    out = tmp_path / "resume"
+    settings = TuneSettings(**_SETTINGS)
+
+    def stop(gen, ev):
+        if gen == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune("pid", settings=settings, out=out, progress=False, callback=stop)
+    assert sorted(pd.read_parquet(out / "history.parquet").generation.unique()) == [-1, 0]
+    res = tune("pid", settings=settings, out=out, progress=False)
+    _, gains = read_gains(tuned / "gains.toml")
+    assert dataclasses.asdict(res.gains) == gains  # same final gains as the uninterrupted CLI run
+    pd.testing.assert_frame_equal(
+        res.history.drop(columns="generation_wall_s"),
+        pd.read_parquet(tuned / "history.parquet").drop(columns="generation_wall_s"),
+    )
+    with pytest.raises(ConfigError, match="other settings"):
+        tune("pid", settings=dataclasses.replace(settings, seed=1), out=out, progress=False)
