@@ -20,6 +20,7 @@ def configure_parser(p):
     p.add_argument("--budget", type=int, default=160, help="closed-loop evaluations (candidate gain sets; default 160)")
     p.add_argument("--out", required=True, help="output folder (an unfinished tuning there is resumed)")
     p.add_argument("--seed", type=int, default=0, help="seed of the optimiser and of the scenarios (default 0)")
+    p.add_argument("--optimiser", choices=["cmaes", "random"], default="cmaes", help="CMA-ES (default) or uniform random search")
     p.add_argument("--popsize", type=int, default=8, help="CMA-ES population per generation (default 8)")
     p.add_argument("--train-scenarios", type=int, default=6, help="training scenarios (default 6)")
     p.add_argument("--train-duration", type=float, default=5.0, help="length of a training run [s] (default 5)")
@@ -49,6 +50,7 @@ def main(args) -> int:
     settings = TuneSettings(
         budget=args.budget,
         popsize=args.popsize,
+        optimiser=args.optimiser,
         seed=args.seed,
         train_scenarios=args.train_scenarios,
         train_duration=args.train_duration,
@@ -69,11 +71,12 @@ def main(args) -> int:
         ref.history.to_parquet(out / "refine.parquet", index=False)
         if ref.accepted:
             gains = ref.gains
-    plot_convergence(res.history, out / "convergence.png", title=f"{rc.controller}: CMA-ES, budget {settings.budget}")
+    plot_convergence(res.history, out / "convergence.png", title=f"{rc.controller}: {settings.optimiser}, budget {settings.budget}")
     summary = {
         "ehra_version": __version__,
         "controller": rc.controller,
         "budget": settings.budget,
+        "optimiser": settings.optimiser,
         "evaluations": res.evaluations,
         "seed": settings.seed,
         "train_objective_default_rad": res.default_objective,
@@ -108,6 +111,7 @@ def main(args) -> int:
         tuning={k: v for k, v in summary.items() if not isinstance(v, dict)},
         header=(f"ehra {__version__} tuned gains; use: ehra run --gains THIS ...\n"
                 f"reproduce: ehra tune --controller {rc.controller} --budget {settings.budget} --seed {settings.seed}"
+                + (f" --optimiser {settings.optimiser}" if settings.optimiser != "cmaes" else "")
                 + (f" --config {args.config}" if args.config else "")),
     )
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -39,7 +39,9 @@ from .objective import Constraints, evaluate_population
 from .scenarios import training_set
 from .space import TunableField, decode, encode, tunable_fields
 
-__all__ = ["TuneSettings", "TuneResult", "tune"]
+__all__ = ["TuneSettings", "TuneResult", "tune", "OPTIMISERS"]
+
+OPTIMISERS = ("cmaes", "random")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +66,9 @@ class TuneSettings:
         Frequency of the training sines [Hz].
     plant : {'hifi', 'design'}
     constraints : Constraints
+    optimiser : {'cmaes', 'random'}
+        CMA-ES (default), or uniform random search in the normalised box (the baseline
+        of docs/tuning.md; generation ``g`` draws from ``SeedSequence(seed, spawn_key=(3, g))``).
     fields : tuple of str, optional
         Tune only these gains (default: every declared tunable gain).
     bounds : tuple of (str, (lo, hi, scale)), optional
@@ -79,6 +84,7 @@ class TuneSettings:
     train_frequency: float = 0.5
     plant: str = "hifi"
     constraints: Constraints = Constraints()
+    optimiser: str = "cmaes"
     fields: tuple | None = None
     bounds: tuple = ()
 
@@ -89,6 +95,8 @@ class TuneSettings:
             raise ConfigError(
                 f"budget = {self.budget!r}: expected a positive multiple of the population size {self.popsize}"
             )
+        if self.optimiser not in OPTIMISERS:
+            raise ConfigError(f"optimiser = {self.optimiser!r}: expected one of {list(OPTIMISERS)}")
         if not (isinstance(self.sigma0, (int, float)) and 0 < self.sigma0 <= 1):
             raise ConfigError(f"sigma0 = {self.sigma0!r}: expected a number in (0, 1]")
         if not (isinstance(self.train_duration, (int, float)) and self.train_duration > 0):
@@ -199,12 +207,28 @@ def _load_history(out: Path, fp: dict):
     return pd.read_parquet(hist_path).to_dict("records")
 
 
-def _cma(z0, settings, d):
-    from cmaes import CMA
+class _Optimiser:
+    """Ask a generation, tell its fitness: CMA-ES (``cmaes``) or uniform random search."""
 
-    bounds = np.tile([0.0, 1.0], (d, 1))
-    return CMA(mean=np.clip(z0, 1e-9, 1 - 1e-9), sigma=settings.sigma0, bounds=bounds, seed=settings.seed,
-               population_size=settings.popsize)
+    def __init__(self, z0, settings: TuneSettings):
+        self.settings, self.d, self.gen = settings, len(z0), 0
+        if settings.optimiser == "cmaes":
+            from cmaes import CMA
+
+            self.cma = CMA(mean=np.clip(z0, 1e-9, 1 - 1e-9), sigma=settings.sigma0, bounds=np.tile([0.0, 1.0], (self.d, 1)),
+                           seed=settings.seed, population_size=settings.popsize)
+
+    def ask(self) -> list[np.ndarray]:
+        P = self.settings.popsize
+        if self.settings.optimiser == "cmaes":
+            return [self.cma.ask() for _ in range(P)]
+        rng = np.random.default_rng(np.random.SeedSequence(self.settings.seed, spawn_key=(3, self.gen)))
+        return list(rng.uniform(size=(P, self.d)))
+
+    def tell(self, zs, fitness):
+        if self.settings.optimiser == "cmaes":
+            self.cma.tell([(z, float(f)) for z, f in zip(zs, fitness)])
+        self.gen += 1
 
 
 def tune(
@@ -269,7 +293,7 @@ def tune(
 
     d, P = len(fields), settings.popsize
     z0 = encode(fields, base)
-    opt = _cma(z0, settings, d)
+    opt = _Optimiser(z0, settings)
     done = sorted({int(r["generation"]) for r in rows if int(r["generation"]) >= 0})
     if done != list(range(len(done))):
         raise ConfigError(f"{hist_path}: generations {done} are not consecutive")
@@ -277,11 +301,11 @@ def tune(
     for g in done:  # replay: same asks, recorded tells
         recorded = [r for r in rows if int(r["generation"]) == g]
         recorded.sort(key=lambda r: int(r["index"]))
-        asked = [opt.ask() for _ in range(P)]
+        asked = opt.ask()
         zr = np.array([[r[c] for c in zcols] for r in recorded])
         if zr.shape != (P, d) or not np.allclose(np.array(asked), zr, rtol=0, atol=1e-12):
             raise ConfigError(f"{hist_path}: generation {g} does not replay (the optimiser asked other candidates)")
-        opt.tell([(asked[i], float(recorded[i]["fitness"])) for i in range(P)])
+        opt.tell(asked, [float(r["fitness"]) for r in recorded])
 
     bar = tqdm(total=settings.budget, desc=f"tune {spec.name}", unit="eval", disable=not progress,
                initial=len(done) * P)
@@ -295,9 +319,9 @@ def tune(
             _write_parquet(rows, hist_path)
     for g in range(len(done), settings.generations):
         t0 = time.perf_counter()
-        zs = [opt.ask() for _ in range(P)]
+        zs = opt.ask()
         ev = evaluate_population(spec, [decode(fields, z) for z in zs], scen, rig, **common)
-        opt.tell([(zs[i], float(ev.fitness[i])) for i in range(P)])
+        opt.tell(zs, ev.fitness)
         rows += _rows(g, 1 + g * P, fields, zs, ev, time.perf_counter() - t0)
         if hist_path is not None:
             _write_parquet(rows, hist_path)
