@@ -7,6 +7,8 @@ constraints, and an interrupted tuning resumed ends with the same gains.
 
 import dataclasses
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -105,6 +107,16 @@ def test_settings_are_checked():
         TuneSettings(budget=10, popsize=8)
     with pytest.raises(ConfigError, match="popsize"):
         TuneSettings(budget=8, popsize=2)
+
+
+def test_the_documented_custom_controller_tunes_for_free(rig):
+    text = (Path(__file__).resolve().parents[1] / "docs" / "controllers.md").read_text()
+    exec(compile(re.findall(r"```python\n(.*?)```", text, flags=re.S)[0], "docs/controllers.md", "exec"), {})
+    spec = get_controller("pff")
+    assert tunable_fields(spec.gains_cls) == [TunableField("kp", 20.0, 2000.0, "log"), TunableField("kff", 0.1, 10.0, "log")]
+    res = tune("pff", rig, TuneSettings(budget=4, popsize=4, train_scenarios=1, train_duration=0.5), progress=False)
+    assert res.evaluations == 4 and len(res.history) == 5
+    assert res.objective <= res.default_objective
 
 
 # --- scenarios ---------------------------------------------------------------

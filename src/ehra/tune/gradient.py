@@ -6,6 +6,14 @@ reverse-mode automatic differentiation through the whole closed loop (plant, sen
 controller, scores). The refined gains are kept only if they pass the same constraints
 and score lower than the start point (:func:`ehra.tune.objective.evaluate_population`).
 
+The encoder quantises the measured angle (``round``), whose derivative is zero: through
+it, reverse-mode differentiation cuts the feedback path and returns the gradient of a
+different (open-loop) function; on ``ehra-rig-v1`` PID's gradient then has the wrong
+sign in ``ki`` (measured against central differences, docs/tuning.md). The gradient is
+therefore taken on a **surrogate**: the same rig with ``sensors.quantise = False`` (a
+straight-through quantiser; there automatic and finite-difference gradients agree to
+four digits), and every refined candidate is re-scored on the true rig.
+
 Not every controller is differentiable in its gains: a ``make_params`` that turns a gain
 into a Python number (a static size, a sample count) cannot be traced; :func:`refine`
 then returns ``supported = False`` and the reason. Refinement steps are not counted in
@@ -28,7 +36,7 @@ from .objective import evaluate_population
 from .scenarios import training_set
 from .space import decode, encode
 
-__all__ = ["refine", "RefineResult", "loss_and_grad"]
+__all__ = ["refine", "RefineResult", "loss_and_grad", "surrogate_rig"]
 
 
 class RefineResult(NamedTuple):
@@ -45,7 +53,7 @@ class RefineResult(NamedTuple):
     start_objective, final_objective : float
         Mean training RMSE [rad] before and after (the latter re-scored with constraints).
     history : pandas.DataFrame
-        Per step: loss, gradient norm, z.
+        Per step: surrogate loss, gradient norm, z.
     wall_s : float
     """
 
@@ -81,10 +89,16 @@ def _tree_stack(items):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
 
 
+def surrogate_rig(rig):
+    """``rig`` with the encoder quantisation off (the differentiable surrogate)."""
+    return dataclasses.replace(rig, sensors=dataclasses.replace(rig.sensors, quantise=False))
+
+
 def loss_and_grad(controller, rig, fields, base_gains, scenarios, *, plant="hifi", duration=5.0):
     """``f(z) -> (loss, grad)``: mean training RMSE [rad] and its gradient w.r.t. ``z`` (d,).
 
-    Built on the same single run as :func:`ehra.sim.simulate` (``ehra.sim.loop.run_batch``).
+    Built on the same single run as :func:`ehra.sim.simulate` (``ehra.sim.loop.run_batch``)
+    on ``rig`` as given (pass :func:`surrogate_rig` for a gradient through the feedback).
     Raises a JAX tracer error where ``make_params`` needs concrete gains.
     """
     from .. import sim as sim_mod
@@ -141,7 +155,8 @@ def refine(controller, rig, settings, fields, start_gains, *, steps: int = 20, l
     start_ev = evaluate_population(spec, [decode(fields, np.asarray(z))] * settings.popsize, scen, rig, **common)
     start_obj = float(start_ev.objective[0])
     try:
-        f = loss_and_grad(spec, rig, fields, start_gains, scen, plant=settings.plant, duration=settings.train_duration)
+        f = loss_and_grad(spec, surrogate_rig(rig), fields, start_gains, scen, plant=settings.plant,
+                          duration=settings.train_duration)
         f(z)
     except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError,
             jax.errors.TracerIntegerConversionError, jax.errors.TracerBoolConversionError) as exc:
