@@ -253,3 +253,26 @@ def test_interrupted_tuning_resumes_to_the_same_result(tuned, tmp_path):
     )
     with pytest.raises(ConfigError, match="other settings"):
         tune("pid", settings=dataclasses.replace(settings, seed=1), out=out, progress=False)
+
+
+# --- gradient refinement -----------------------------------------------------
+
+
+def test_gradient_through_the_loop_matches_central_differences(rig):
+    import jax.numpy as jnp
+
+    from ehra.tune.gradient import loss_and_grad, surrogate_rig
+
+    srig = surrogate_rig(rig)
+    spec = get_controller("pid")
+    fields = tunable_fields(spec.gains_cls, names=["kp", "ki"])
+    g0 = make_gains(spec)
+    f = loss_and_grad(spec, srig, fields, g0, training_set(srig, 1, 0.3, 0), plant="design", duration=0.3)
+    z0 = jnp.asarray(encode(fields, g0))
+    _, grad = f(z0)
+    h = 1e-4
+    for i in range(len(fields)):
+        e = np.zeros(len(fields))
+        e[i] = h
+        fd = (float(f(z0 + e)[0]) - float(f(z0 - e)[0])) / (2 * h)
+        assert float(grad[i]) == pytest.approx(fd, rel=1e-4)

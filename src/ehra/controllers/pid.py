@@ -32,7 +32,7 @@ class PIDGains:
     """PID gains and options (pump-speed units, see module docstring)."""
 
     # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space
-    TUNABLE = {"kp": (10.0, 3000.0, "log"), "ki": (1.0, 3.0e4, "log"), "kd": (1.0e-3, 5.0, "log"), "tf": (2.0e-4, 2.0e-2, "log")}
+    TUNABLE = {"kp": (10.0, 3000.0, "log"), "ki": (1.0, 1.0e5, "log"), "kd": (1.0e-3, 5.0, "log"), "tf": (2.0e-4, 2.0e-2, "log")}
 
     kp: float = param(250.0, "(rad/s)/rad", 0.0, lo_open=False)
     ki: float = param(2000.0, "(rad/s)/(rad s)", 0.0, lo_open=False)
