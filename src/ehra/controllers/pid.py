@@ -32,6 +32,9 @@ from .base import ControllerSpec, register
 class PIDGains:
     """PID gains and options (pump-speed units, see module docstring)."""
 
+    # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space
+    TUNABLE = {"kp": (10.0, 3000.0, "log"), "ki": (1.0, 1.0e5, "log"), "kd": (1.0e-3, 5.0, "log"), "tf": (2.0e-4, 2.0e-2, "log")}
+
     kp: float | None = param(None, "(rad/s)/rad", 0.0, lo_open=False, doc="None: the rig rule (design.pid_defaults)")
     ki: float | None = param(None, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="None: the rig rule")
     kd: float | None = param(None, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="None: the rig rule (0)")
