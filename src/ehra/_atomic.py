@@ -167,6 +167,8 @@ def atomic_dir(out, what: str = "--out", owned=None):
     Write errors inside the block (``OSError``) are re-raised as :class:`OutputError`.
     """
     out = Path(out)
+    if out.is_symlink():  # swap the folder the link points to, keep the link
+        out = out.resolve()
     recover(out)
     out = check_out_dir(out, what, owned)
     tmp = _tmp_name(out, "tmp")

@@ -1,9 +1,13 @@
 """``ehra run``: one closed-loop run from the command line, and ``ehra presets``.
 
 Writes into ``--out DIR``: ``timeseries.csv`` (every stored signal), ``metrics.json``
-(scores + status), ``config.toml`` (the fully resolved configuration, replayable with
-``--config``), ``meta.json`` and the PNG plots ``tracking``, ``error``, ``command``,
-``pressures``.
+(scores + status, strict JSON: a non-finite score is ``null``), ``config.toml`` (the fully
+resolved configuration, replayable with ``--config``; an FMU run records the FMU, its
+SHA-256 and the map), ``meta.json``, the PNG plots ``tracking``, ``error``, ``command``,
+``pressures`` and, last, ``manifest.json`` (size and SHA-256 of every file). The folder is
+written as a temporary sibling and swapped into place when complete (:mod:`ehra._atomic`):
+an interrupted or failed run leaves the previous output, never a mix. ``--out`` is checked
+before anything runs.
 """
 
 from __future__ import annotations
@@ -124,7 +128,11 @@ def main(args) -> int:
     meta = dict(res.meta)
     meta["wall_time_s"] = wall
     with atomic_dir(out, "--out", owned=RUN_FILES) as tmp:
-        res.to_pandas().to_csv(tmp / "timeseries.csv", index=False)
+        try:
+            res.to_pandas().to_csv(tmp / "timeseries.csv", index=False)
+        except OSError as exc:
+            exc.filename = exc.filename or "timeseries.csv"
+            raise
         # strict JSON: a non-finite score is null, the status says why
         write_text(tmp / "metrics.json", dumps(metrics, sort_keys=True))
         write_text(
