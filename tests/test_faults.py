@@ -171,8 +171,11 @@ def test_out_is_checked_before_simulating(tmp_path, capsys):
     t0 = time.perf_counter()
     assert _cli("run", "--duration", "1", "--out", f) == 2
     assert "is a file" in capsys.readouterr().err
-    assert _cli("run", "--duration", "1", "--out", f / "sub") == 2
-    assert "cannot create" in capsys.readouterr().err
+    assert _cli("run", "--duration", "1", "--out", f / "sub" / "x") == 2
+    assert "file' is a file: expected a folder" in capsys.readouterr().err
+    if sys.platform.startswith("linux"):  # a folder nobody may write in (even root)
+        assert _cli("run", "--duration", "1", "--out", "/proc/ehra-test-out") == 2
+        assert "cannot write in '/proc'" in capsys.readouterr().err
     assert time.perf_counter() - t0 < 30  # (no simulation ran: a sanity bound, not a timing)
     user = tmp_path / "mine"
     user.mkdir()

@@ -129,6 +129,11 @@ def check_out_dir(out, what: str = "--out", owned=None) -> Path:
                 "whole folder: expected a new or empty folder or a previous output of this command"
             )
     parent = out.absolute().parent
+    for above in (parent, *parent.parents):
+        if above.exists():
+            if not above.is_dir():
+                raise OutputError(f"{what} {str(out)!r}: {str(above)!r} is a file: expected a folder")
+            break
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
