@@ -129,6 +129,11 @@ def check_out_dir(out, what: str = "--out", owned=None) -> Path:
                 "whole folder: expected a new or empty folder or a previous output of this command"
             )
     parent = out.absolute().parent
+    for above in (parent, *parent.parents):
+        if above.exists():
+            if not above.is_dir():
+                raise OutputError(f"{what} {str(out)!r}: {str(above)!r} is a file: expected a folder")
+            break
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -167,6 +172,8 @@ def atomic_dir(out, what: str = "--out", owned=None):
     Write errors inside the block (``OSError``) are re-raised as :class:`OutputError`.
     """
     out = Path(out)
+    if out.is_symlink():  # swap the folder the link points to, keep the link
+        out = out.resolve()
     recover(out)
     out = check_out_dir(out, what, owned)
     tmp = _tmp_name(out, "tmp")
