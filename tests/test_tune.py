@@ -276,3 +276,12 @@ def test_gradient_through_the_loop_matches_central_differences(rig):
         e[i] = h
         fd = (float(f(z0 + e)[0]) - float(f(z0 - e)[0])) / (2 * h)
         assert float(grad[i]) == pytest.approx(fd, rel=1e-4)
+
+
+def test_defaults_outside_the_bounds_are_scored_as_given(tmp_path):
+    settings = TuneSettings(**_SETTINGS)
+    with pytest.warns(UserWarning, match="outside"):
+        res = tune("pid", settings=settings, base_gains={"tf": 0.05}, progress=False)  # bound: 0.2-20 ms
+    default = res.history[res.history.generation < 0].iloc[0]
+    assert default.tf == 0.05 and res.default_gains.tf == 0.05
+    assert (res.history[res.history.generation >= 0].tf <= 0.02).all()

@@ -159,8 +159,8 @@ def _fingerprint(spec, fields, settings, rig, base) -> dict:
     return body
 
 
-def _rows(gen, start_eval, fields, zs, ev, wall):
-    values = [decode(fields, z) for z in zs]
+def _rows(gen, start_eval, fields, zs, ev, wall, values=None):
+    values = [decode(fields, z) for z in zs] if values is None else values
     rows = []
     for i, z in enumerate(zs):
         row = {"generation": gen, "index": i, "evaluation": start_eval + i}
@@ -311,10 +311,12 @@ def tune(
                initial=len(done) * P)
     if not any(int(r["generation"]) < 0 for r in rows):
         t0 = time.perf_counter()
-        # the defaults in a batch of the population's size: the generations' compiled program
-        ev = evaluate_population(spec, [decode(fields, z0)] * P, scen, rig, **common)
+        # the defaults (as given, even outside the bounds) in a batch of the population's
+        # size: the generations' compiled program
+        ev = evaluate_population(spec, [{}] * P, scen, rig, **common)
         ev = type(ev)(*(x[:1] for x in ev))
-        rows += _rows(-1, 0, fields, [z0], ev, time.perf_counter() - t0)
+        rows += _rows(-1, 0, fields, [z0], ev, time.perf_counter() - t0,
+                      values=[{f.name: float(getattr(base, f.name)) for f in fields}])
         if hist_path is not None:
             _write_parquet(rows, hist_path)
     for g in range(len(done), settings.generations):
