@@ -116,6 +116,10 @@ def _max_pressure(result) -> np.ndarray:
     for key in ("p_max_Pa", "max_pressure_Pa"):
         if key in result.metrics:
             return np.atleast_1d(np.asarray(result.metrics[key], float))
+    if "p1" not in result.signals or "p2" not in result.signals:
+        from ..errors import ConfigError
+
+        raise ConfigError("the pressure constraint needs the p1, p2 signals or a max-pressure metric in the result")
     p1 = np.atleast_2d(np.asarray(result.signals["p1"], float))
     p2 = np.atleast_2d(np.asarray(result.signals["p2"], float))
     return np.max(np.maximum(p1, p2), axis=-1)
