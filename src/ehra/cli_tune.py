@@ -88,6 +88,8 @@ def main(args) -> int:
     }
     if refine_info is not None:
         summary["refine"] = refine_info
+        if refine_info["accepted"]:
+            summary["train_objective_refined_rad"] = refine_info["final_objective_rad"]
     if args.eval_seeds > 0:
         t0 = time.perf_counter()
         cases = tuple(c.strip() for c in args.eval_cases.split(",") if c.strip())
