@@ -67,7 +67,7 @@ def test_load_steps_outside_the_run_warn():
     from ehra.sim import simulate
 
     late = Disturbance(step_times=(0.02, 0.07), step_values=(5.0, -5.0))
-    with pytest.warns(UserWarning, match=r"load step\(s\) at t = 0.07 s lie outside the 0.05 s run"):
+    with pytest.warns(UserWarning, match=r"load step\(s\) of the disturbance at t = 0.07 s lie outside the 0.05 s run"):
         simulate("ehra-rig-v1-design", "pid", "sinusoidal", late, plant="design", duration=0.05)
     inside = Disturbance(step_times=(0.02, 0.04), step_values=(5.0, -5.0))
     with warnings.catch_warnings():

@@ -100,7 +100,7 @@ def _warn_events_outside(dist: Disturbance, duration: float) -> Disturbance:
     if times.ndim == 1 and times.size and np.any(times >= duration):
         late = ", ".join(f"{t:g}" for t in times[times >= duration])
         warnings.warn(
-            f"disturbance: load step(s) at t = {late} s lie outside the {duration:g} s run and never act "
+            f"load step(s) of the disturbance at t = {late} s lie outside the {duration:g} s run and never act "
             f"(the paper's protocol runs 100 s; lengthen the run or give step_times inside it)",
             stacklevel=4,
         )
