@@ -32,3 +32,12 @@ def test_dump_toml_round_trips_awkward_strings_and_keys():
 def test_dump_toml_rejects_what_toml_cannot_hold(bad):
     with pytest.raises(ConfigError, match=r"rig\.x = "):
         dump_toml({"rig": {"x": bad}})
+
+
+def test_pyproject_license_is_a_pep639_expression():
+    from pathlib import Path
+
+    meta = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())
+    assert meta["project"]["license"] == "MIT"  # SPDX expression, not the deprecated table
+    assert "setuptools>=77" in meta["build-system"]["requires"]  # the first setuptools that reads it
+    assert any(d.startswith("tomli-w") for d in meta["project"]["dependencies"])
