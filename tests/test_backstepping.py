@@ -171,6 +171,7 @@ def test_step_is_differentiable_and_vmappable(controller):
     spec = get_controller(controller)
     gains = make_gains(spec, {})
     params = spec.make_params(RIG, gains, 2.0)
+    gains = params.gains  # the rig-resolved gains (defaults None -> rule values)
     state = spec.init(params)
     obs = Obs(t=0.0, theta=0.01, omega=0.2, p1=4.6e6, p2=0.5e6)
     ref = Ref(r=0.0, r1=1.0, r2=0.0, r3=-5.0)

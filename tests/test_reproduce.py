@@ -53,7 +53,7 @@ def _raw():
 def test_packaged_study_is_the_reference_page_study():
     s = load_study("ehra-paper-v1")
     assert s.id == "ehra-paper-v1" and s.version == 1
-    assert s.controllers == FIVE and s.featured == "ibsoc"
+    assert s.controllers[:5] == FIVE and s.controllers[5:] == ("pidff",) and s.featured == "ibsoc"
     assert tuple(s.case_names) == CASES
     assert s.duration == 100.0 and s.plant == "hifi" and s.rig().preset == "ehra-rig-v1"
     for c in s.cases:
@@ -219,7 +219,7 @@ def _short_study(tmp: Path) -> Path:
     ctrls = _available()
     text = study_path("ehra-paper-v1").read_text()
     text = text.replace(
-        'controllers = ["pid", "fpid", "fsmc", "ibsc", "ibsoc"]', "controllers = " + json.dumps(ctrls)
+        'controllers = ["pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff"]', "controllers = " + json.dumps(ctrls)
     )
     feat = "ibsoc" if "ibsoc" in ctrls else ctrls[-1]
     text = text.replace('featured = "ibsoc"', f'featured = "{feat}"')

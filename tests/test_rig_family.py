@@ -15,7 +15,7 @@ from rig_family import FAMILY, family_rig
 DUR = 3.0
 #: an ok run's RMSE may be at most this many times the rig's best ok RMSE. The PID (no
 #: pressure feedback, no feed-forward) is bandwidth-limited by the hydraulic damping
-#: (loop gain ~ 2 zeta_h w_h / 3.2, docs/controllers.md): measured 29-190x; the others 1-14x.
+#: (loop gain ~ 2 zeta_h w_h / 3.2, docs/controllers.md): measured 26-168x; the others 1-12x.
 FACTOR = {"pid": 300.0}
 FACTOR_OTHERS = 20.0
 

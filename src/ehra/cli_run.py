@@ -3,7 +3,9 @@
 Writes into ``--out DIR``: ``timeseries.csv`` (every stored signal), ``metrics.json``
 (scores + status), ``config.toml`` (the fully resolved configuration, replayable with
 ``--config``), ``meta.json`` and the PNG plots ``tracking``, ``error``, ``command``,
-``pressures``.
+``pressures``. Exit code: the verdict's (:data:`ehra.verdict.EXIT_CODES`: 0 ok,
+1 nonfinite, 3 diverged, 4 frozen, 5 unstable, 6 overpressure, 7 saturated; 2 a
+configuration error).
 """
 
 from __future__ import annotations

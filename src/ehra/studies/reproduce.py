@@ -595,8 +595,8 @@ def honesty_notes(study: Study, rows: list[dict], cells: list | None = None) -> 
         win = min(group.values(), key=lambda r: r["rank_rmse"])
         f = group[feat]
         paper = study.paper_table1.get(case, {})
-        if paper and all(k in paper for k in group):
-            ks = list(group)
+        ks = [k for k in group if k in paper]  # the paper's controllers (pidff is ours)
+        if paper and len(ks) >= 2:
             pr = dict(zip(ks, _ranks([paper[k][0] for k in ks])))
             notes.append(
                 f"{case} ranks by RMSE, ours (paper): "
