@@ -44,7 +44,8 @@ def test_lyapunov_v3_non_increasing_on_design_model():
     rig = _design_rig()
     ref = Sine(amplitude=0.5, frequency=0.5)
     res = simulate_batch(rig, "ibsoc", ref, None, plant="design", gains=V3_GAINS, duration=0.3, theta0s=THETA0)
-    g = make_gains(get_controller("ibsoc"), V3_GAINS)
+    spec = get_controller("ibsoc")
+    g = spec.make_params(rig, make_gains(spec, V3_GAINS), None).gains  # rig-resolved gains
     p = rig.design()
     s = res.signals
     t = s["t"][0]

@@ -19,6 +19,7 @@ import pytest
 pytest.importorskip("fmpy", reason="FMPy is not installed (extra ehra[fmi])")
 
 import ehra  # noqa: E402
+from ehra.params import replace_path  # noqa: E402
 from ehra.interop import FmuError, FmuMapError, inspect_fmu, load_map, simulate_fmu  # noqa: E402
 from ehra.sim import simulate  # noqa: E402
 
@@ -28,7 +29,8 @@ build = importlib.util.module_from_spec(_spec)
 sys.modules["fmu_fixture_build"] = build
 _spec.loader.exec_module(build)
 
-RIG = "ehra-rig-v1-design"
+# the fixture FMU's design model has beta = 0.8 GPa built in (fixtures/fmu/ehra_design.c)
+RIG = replace_path(ehra.get_preset("ehra-rig-v1-design"), "fluid.bulk_modulus_design", 0.8e9)
 
 MAP = {
     "fmu": {"interface": "co-simulation"},
@@ -115,7 +117,7 @@ def test_cosimulation_matches_native_design_run(design_fmu, map_file, controller
     assert set(res.signals) == set(ref.signals)
     assert res.signals["theta"].shape == ref.signals["theta"].shape == (10000,)
     # the loop really tracks (not a trivially equal pair of flat lines)
-    assert np.ptp(ref.signals["theta"]) > 0.9
+    assert np.ptp(ref.signals["theta"]) > 0.5  # (the rig-rule PID of 0.2 tracks slowly: 0.69 rad)
     np.testing.assert_allclose(res.signals["theta"], ref.signals["theta"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(res.signals["u"], ref.signals["u"], rtol=0, atol=1e-6 * np.max(np.abs(ref.signals["u"])) + 1e-9)
     np.testing.assert_allclose(res.signals["p1"], ref.signals["p1"], rtol=1e-9, atol=1e-3)

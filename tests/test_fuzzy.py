@@ -166,6 +166,7 @@ def test_fsmc_enforces_the_reaching_law_on_the_design_model(switching, integral)
     m = rig.design()
     g = fsmc.FSMCGains(switching=switching, integral=integral, x3_tf=0.0, u_max=1e6, lam=30.0, eta=40.0)
     p = fsmc.make_params(rig, g)
+    g = p.gains  # the rig-resolved gains (the other defaults follow the rig)
     b = m.viscous / m.inertia
     lam = g.lam
     rng = np.random.default_rng(3)

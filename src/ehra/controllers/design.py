@@ -131,12 +131,17 @@ def _plant_ss(n: dict, drive: bool):
     return A, B, ct, cx
 
 
+@functools.lru_cache(maxsize=256)
+def _plant_cached(key: tuple, drive: bool):
+    return _plant_ss(dict(key), drive)
+
+
 def _loop_ss(n: dict, drive: bool, kp: float, ki: float, kd: float = 0.0, tf: float = 0.0,
              kpf: float = 0.0, tau_pf: float = 1.0):
     """Open loop broken at the command, ``(A, B, C)``: sampled plant + the PID / FPID law of
     ``pid.py`` / ``fpid.py`` at its linear point (``r = 0``, ``e = -theta``; PID integral
     updated before use, filtered derivative, high-passed pressure feedback)."""
-    Ap, Bp, ct, cx = _plant_ss(n, drive)
+    Ap, Bp, ct, cx = _plant_cached(_key(n), drive)
     dt = n["sample_time"]
     npl = Ap.shape[0]
     # controller states: integ, e_prev, de, x3_lp

@@ -193,7 +193,7 @@ def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
         script = src / f"{class_name}.py"
         script.write_text(SLAVE_TEMPLATE.format(class_name=class_name, preset=rig.preset, ehra_version=__version__))
         rig_json = src / "rig.json"
-        rig_json.write_text(json.dumps(to_dict(rig), indent=1))
+        rig_json.write_text(json.dumps(_drop_none(to_dict(rig)), indent=1))
         try:
             FmuBuilder.build_FMU(script, dest=out, project_files=[rig_json], needsExecutionTool="false")
         except Exception as exc:
@@ -214,3 +214,8 @@ def main(args) -> int:
     path = export_fmu(args.preset, args.out)
     print(f"wrote {path} (FMI 2.0 co-simulation, high-fidelity plant of {args.preset})")
     return 0
+
+
+def _drop_none(d: dict) -> dict:
+    """The rig dict without ``None`` values (fields derived from the rig, rebuilt by from_dict)."""
+    return {k: _drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
