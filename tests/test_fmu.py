@@ -152,7 +152,7 @@ def test_model_exchange_with_cvode(design_fmu):
     # a different integrator (variable-step BDF) against RK4: close, not bit-equal
     err = np.max(np.abs(res.signals["theta"] - ref.signals["theta"]))
     assert err < 1e-5, err
-    assert np.ptp(ref.signals["theta"]) > 0.4
+    assert np.ptp(ref.signals["theta"]) > 0.2  # moves (the rig-rule PID: 0.26 rad in 0.5 s)
 
 
 def test_start_values_are_applied(design_fmu):
@@ -347,7 +347,7 @@ def test_export_fmu_round_trip_against_native_hifi(tmp_path, capsys):
     res = simulate_fmu(out, HIFI_MAP, "pid", "sinusoidal", "paper", rig="ehra-rig-v1", duration=0.3, seed=3)
     ref = simulate("ehra-rig-v1", "pid", "sinusoidal", "paper", plant="hifi", duration=0.3, seed=3)
     assert res.meta["fmu"]["generation_tool"].startswith("PythonFMU")
-    assert np.ptp(ref.signals["theta"]) > 0.2
+    assert np.ptp(ref.signals["theta"]) > 0.05  # moves (the rig-rule PID: 0.073 rad in 0.3 s)
     np.testing.assert_allclose(res.signals["theta"], ref.signals["theta"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(res.signals["p1"], ref.signals["p1"], rtol=1e-9)
     np.testing.assert_allclose(res.signals["motor_speed"], ref.signals["motor_speed"], rtol=0, atol=1e-9)

@@ -129,10 +129,23 @@ def test_robust_ilc_rmse_falls_5x_in_10_iterations():
 PAPER_GAMMAS = [0.3, 0.8, 1.0]
 
 
+def _v01_rig():
+    """The quiet rig as ehra <= 0.1 had it: 0.8-GPa design model and the fixed valve ratings
+    (now derived from the oil and the pump), the rig these figures were measured on."""
+    rig = _quiet_rig()
+    return dataclasses.replace(
+        rig, fluid=dataclasses.replace(rig.fluid, bulk_modulus_design=0.8e9),
+        valves=dataclasses.replace(rig.valves, relief_rated_flow=1.2e-4, check_area=5e-6),
+    )
+
+
+V01_RATES = {"k1": 100.0, "k2": 100.0, "k3": 100.0, "l": 100.0, "omega_o": 700.0, "h_p": 200.0}
+
+
 def test_paper_ilc_behaviour():
     res = simulate_batch(
-        _quiet_rig(), "ibsoc", REF, None, plant="hifi", duration=float(N_IT),
-        gains=[{"ilc": "paper", "ilc_gamma": g} for g in PAPER_GAMMAS],
+        _v01_rig(), "ibsoc", REF, None, plant="hifi", duration=float(N_IT),
+        gains=[{"ilc": "paper", "ilc_gamma": g, **V01_RATES} for g in PAPER_GAMMAS],
     )
     rm = _per_iteration_rmse(res.signals)
     _, off = _robust_and_off()

@@ -92,7 +92,8 @@ def baseline(tmp_path_factory):
     """An uninterrupted in-process run of the resume study (4 grid points x 6 repeats)."""
     root = tmp_path_factory.mktemp("sweep")
     study_file = root / "study.toml"
-    study_file.write_text(_toml(_study(repeats=6)))
+    # a stiff PID (the pre-0.2 defaults), so that the load step shows in the final window
+    study_file.write_text(_toml(_study(repeats=6)) + "\n[gains.pid]\nkp = 250.0\nki = 2000.0\nkd = 0.5\n")
     df = run_study(load_study(study_file), root / "baseline", jobs=1, progress=False)
     return {"root": root, "file": study_file, "df": df, "out": root / "baseline"}
 
