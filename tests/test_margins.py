@@ -50,3 +50,19 @@ def test_rule_model_agrees_with_the_linearised_simulation():
         lo, hi = (mid, hi) if design._rho(A, B, C, mid) < 1.0 else (lo, mid)
     m = margins(rig, "pid", g, plant="design+drive", delay_steps=1)
     assert 20 * np.log10(lo) == pytest.approx(m["gm_db"], abs=0.05)
+
+
+def test_margins_command(tmp_path, capsys):
+    import json
+
+    from ehra.cli import main
+
+    out = tmp_path / "m.json"
+    assert main(["margins", "--controller", "pid", "--plant", "design", "--json", str(out)]) == 0
+    assert "pid" in capsys.readouterr().out
+    (m,) = json.loads(out.read_text())
+    assert m["controller"] == "pid" and m["gm_db"] >= 6.0
+    # the old PID on the 0.8-GPa design model: unstable, exit code 1
+    assert main(["margins", "--controller", "pid", "--plant", "design", "--set", "gains.kp=250.0",
+                 "--set", "gains.ki=2000.0", "--set", "gains.kd=0.5",
+                 "--set", "rig.fluid.bulk_modulus_design=800000000.0"]) == 1
