@@ -17,6 +17,9 @@ from ehra.references import Sine
 from ehra.sim import simulate, simulate_batch
 
 DUR = 2.0
+#: a stiff PID (the pre-0.2 defaults) that drives the failures hard; the rig-rule default is
+#: too gentle to pin a 60 rad/s drive or to load a locked vane in 2 s
+STIFF = {"kp": 250.0, "ki": 2000.0, "kd": 0.5}
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +33,7 @@ def batch():
         return simulate_batch(
             [base, base, slow], "pid",
             [Sine(amplitude=0.5, frequency=0.5), Sine(amplitude=0.5, frequency=0.5), Sine(amplitude=0.5, frequency=1.0)],
-            gains=[None, {"kp": 3000.0}, None], duration=DUR, store_every=100, allow_infeasible=True,
+            gains=[None, {"kp": 3000.0}, STIFF], duration=DUR, store_every=100, allow_infeasible=True,
         )
 
 
@@ -76,7 +79,7 @@ def test_locked_actuator_without_relief_is_overpressure():
     rig = replace_path(rig, "actuator.theta_max", 0.1)  # the end stop locks the vane at 0.1 rad
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = simulate(rig, "pid", Sine(amplitude=0.5, frequency=0.5), duration=DUR, store_every=100,
+        res = simulate(rig, "pid", Sine(amplitude=0.5, frequency=0.5), gains=STIFF, duration=DUR, store_every=100,
                        allow_infeasible=True)
     assert res.status == "overpressure"
     f = res.verdict.findings[0]
@@ -127,7 +130,8 @@ def test_cli_run_exits_with_the_verdict_code(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rc = main(["run", "--controller", "pid", "--duration", str(DUR), "--out", str(out), "--no-plots",
-                   "--set", "rig.drive.speed_limit=30.0", "--set", "allow_infeasible=true"])
+                   "--set", "rig.drive.speed_limit=30.0", "--set", "allow_infeasible=true",
+                   "--set", "gains.kp=250.0", "--set", "gains.ki=2000.0"])
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "saturated" and not m["success"]
     assert rc == vd.EXIT_CODES["saturated"] != 0
