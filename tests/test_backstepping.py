@@ -44,7 +44,8 @@ def test_lyapunov_v3_non_increasing_on_design_model():
     rig = _design_rig()
     ref = Sine(amplitude=0.5, frequency=0.5)
     res = simulate_batch(rig, "ibsoc", ref, None, plant="design", gains=V3_GAINS, duration=0.3, theta0s=THETA0)
-    g = make_gains(get_controller("ibsoc"), V3_GAINS)
+    spec = get_controller("ibsoc")
+    g = spec.make_params(rig, make_gains(spec, V3_GAINS), None).gains  # rig-resolved gains
     p = rig.design()
     s = res.signals
     t = s["t"][0]
@@ -171,6 +172,7 @@ def test_step_is_differentiable_and_vmappable(controller):
     spec = get_controller(controller)
     gains = make_gains(spec, {})
     params = spec.make_params(RIG, gains, 2.0)
+    gains = params.gains  # the rig-resolved gains (defaults None -> rule values)
     state = spec.init(params)
     obs = Obs(t=0.0, theta=0.01, omega=0.2, p1=4.6e6, p2=0.5e6)
     ref = Ref(r=0.0, r1=1.0, r2=0.0, r3=-5.0)

@@ -9,7 +9,9 @@ SHA-256 and the map), ``meta.json``, the PNG plots ``tracking``, ``error``, ``co
 ``pressures`` and, last, ``manifest.json`` (size and SHA-256 of every file). The folder is
 written as a temporary sibling and swapped into place when complete (:mod:`ehra._atomic`):
 an interrupted or failed run leaves the previous output, never a mix. ``--out`` is checked
-before anything runs.
+before anything runs. Exit code: the verdict's
+(:data:`ehra.verdict.EXIT_CODES`: 0 ok, 1 nonfinite, 3 diverged, 4 frozen, 5 unstable,
+6 overpressure, 7 saturated; 2 a configuration error).
 """
 
 from __future__ import annotations

@@ -294,7 +294,7 @@ def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
             stop_time=10.0, step_size=float(rig.control.sample_time),
         ))
         rig_json = src / "rig.json"
-        rig_json.write_text(json.dumps(to_dict(rig), indent=1))
+        rig_json.write_text(json.dumps(_drop_none(to_dict(rig)), indent=1))
         try:
             built = Path(FmuBuilder.build_FMU(script, dest=Path(tmp) / f"{class_name}.fmu", project_files=[rig_json],
                                               needsExecutionTool="true"))
@@ -318,3 +318,8 @@ def main(args) -> int:
     path = export_fmu(args.preset, args.out)
     print(f"wrote {path} (FMI 2.0 co-simulation, high-fidelity plant of {args.preset})")
     return 0
+
+
+def _drop_none(d: dict) -> dict:
+    """The rig dict without ``None`` values (fields derived from the rig, rebuilt by from_dict)."""
+    return {k: _drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
