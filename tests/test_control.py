@@ -144,7 +144,8 @@ def test_pid_as_python_control_system_has_the_analytic_transfer_function():
     pid = ec.controller_iosys("pid", rig)
     assert pid.dt == float(rig.control.sample_time) and pid.output_labels == ["pump_speed"]
     lin = control.linearize(pid, pid.x0, np.zeros(pid.ninputs))
-    g = ehra.controllers.pid.PIDGains()
+    spec = ehra.controllers.get_controller("pid")
+    g = spec.make_params(rig, ehra.controllers.make_gains(spec), None).gains  # the rig-resolved gains
     dt = float(rig.control.sample_time)
     for z in (np.exp(1j * 0.01), np.exp(1j * 0.7), 1.3):
         # u/e of u = kp e + ki dt z/(z-1) e + kd (z-1)/((tf+dt) z - tf) e, e = r - theta

@@ -16,6 +16,7 @@ import pytest
 
 import ehra
 from ehra.cli import main as cli_main
+from ehra.verdict import Finding, Verdict
 from ehra.controllers import ControllerSpec, get_controller, list_controllers, make_gains
 from ehra.errors import ConfigError
 from ehra.params import param, params_dataclass
@@ -35,16 +36,23 @@ from ehra.tune import (
     violations,
     write_gains,
 )
+from ehra.presets import get_preset
+from ehra.tune.optimise import resolved_gains
 from ehra.tune.space import TunableField, parse_bound
 
 # --- search space ------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["pid", "fpid", "fsmc", "ibsc", "ibsoc"])
-def test_builtin_declarations_contain_the_defaults(name):
+@pytest.mark.parametrize("name", ["pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff"])
+@pytest.mark.parametrize("rig_name", ["ehra-rig-v1", "heavy-soft"])
+def test_builtin_declarations_contain_the_defaults(name, rig_name):
+    # the start point is the default resolved on the rig given (its gains follow the rig)
+    from rig_family import family_rig
+
     spec = get_controller(name)
-    fields = tunable_fields(spec.gains_cls)
-    g = make_gains(spec)
+    rig = get_preset("ehra-rig-v1") if rig_name == "ehra-rig-v1" else family_rig(rig_name)
+    g = resolved_gains(spec, rig, make_gains(spec), 2.0)
+    fields = tunable_fields(spec.gains_cls, start=g)
     assert fields
     for f in fields:
         assert f.lo <= float(getattr(g, f.name)) <= f.hi, f
@@ -167,7 +175,7 @@ def test_each_constraint_rejects(rig, kw, match):
 
 def test_constraints_read_a_verdict_when_the_result_has_one(rig):
     res = _fake(rig)
-    res.verdict = np.array(["ok", "unstable"])  # as a simulator with verdicts would set
+    res.__dict__["_verdict"] = [Verdict("ok"), Verdict("unstable", (Finding("unstable", 0.5, "u", 9.0, 1.0, "x"),))]
     reasons, _ = violations(res, rig, Constraints())
     assert reasons == ["", "status unstable"]
 

@@ -65,8 +65,9 @@ class IBSOCGains:
     # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space (ilc_cutoff_hz is
     # not tuned: it sets the length of the Q-filter kernel, a static size)
     TUNABLE = {
-        "k1": (5.0, 500.0, "log"), "k2": (5.0, 500.0, "log"), "k3": (5.0, 500.0, "log"),
-        "l": (10.0, 1000.0, "log"), "omega_o": (100.0, 3000.0, "log"), "h_p": (20.0, 2000.0, "log"),
+        "k1": (0.05, 5.0, "log", "relative"), "k2": (0.05, 5.0, "log", "relative"),
+        "k3": (0.05, 5.0, "log", "relative"), "l": (0.1, 10.0, "log", "relative"),
+        "omega_o": (0.14, 4.3, "log", "relative"), "h_p": (0.1, 10.0, "log", "relative"),
         "gamma_a": (1.0e-6, 1.0e-2, "log"), "ilc_rate": (0.02, 1.0, "linear"),
     }
 
@@ -98,8 +99,9 @@ class IBSCGains(IBSOCGains):
 
     # tunable gains for ``ehra tune`` (no observer, no adaptation: omega_o, h_p, gamma_a unused)
     TUNABLE = {
-        "k1": (5.0, 500.0, "log"), "k2": (5.0, 500.0, "log"), "k3": (5.0, 500.0, "log"),
-        "l": (10.0, 1000.0, "log"), "ilc_rate": (0.02, 1.0, "linear"),
+        "k1": (0.05, 5.0, "log", "relative"), "k2": (0.05, 5.0, "log", "relative"),
+        "k3": (0.05, 5.0, "log", "relative"), "l": (0.1, 10.0, "log", "relative"),
+        "ilc_rate": (0.02, 1.0, "linear"),
     }
 
     state_source: str = static("measured", doc="'observer' (ESO) or 'measured'", choices=("observer", "measured"))

@@ -46,10 +46,12 @@ class FPIDGains:
     """Base gains, fuzzy correction ranges, normalisation scales and options."""
 
     # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space
+    # factors of the rig-resolved value ("relative") for the gains that follow the rig
     TUNABLE = {
-        "kp": (50.0, 1.0e4, "log"), "ki": (50.0, 5.0e4, "log"), "kd": (1.0e-3, 3.0, "log"),
-        "dkp": (5.0, 5.0e3, "log"), "dki": (5.0, 2.5e4, "log"), "dkd": (1.0e-4, 1.0, "log"),
-        "e_scale": (5.0e-3, 0.5, "log"), "de_scale": (0.3, 30.0, "log"), "kpf": (0.01, 3.0, "log"),
+        "kp": (0.05, 10.0, "log", "relative"), "ki": (0.01, 10.0, "log", "relative"),
+        "kd": (0.003, 10.0, "log", "relative"), "dkp": (0.01, 10.0, "log", "relative"),
+        "dki": (0.002, 10.0, "log", "relative"), "dkd": (7.0e-4, 7.0, "log", "relative"),
+        "e_scale": (5.0e-3, 0.5, "log"), "de_scale": (0.3, 30.0, "log"), "kpf": (0.04, 12.0, "log", "relative"),
     }
 
     kp: float | None = param(None, "(rad/s)/rad", 0.0, lo_open=False, doc="base proportional gain kp0")

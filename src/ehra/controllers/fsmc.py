@@ -67,10 +67,12 @@ class FSMCGains:
     """Surface, reaching law, switching term and filters."""
 
     # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space
+    # factors of the rig-resolved value ("relative"): these gains follow the rig
     TUNABLE = {
-        "lam": (5.0, 200.0, "log"), "eta": (1.0, 1000.0, "log"), "k_sw": (10.0, 2.0e4, "log"),
-        "phi": (5.0, 600.0, "log"), "sd_tf": (1.0e-3, 0.1, "log"), "l_d": (10.0, 1000.0, "log"),
-        "x3_tf": (2.0e-4, 2.0e-2, "log"),
+        "lam": (0.125, 5.0, "log", "relative"), "eta": (0.01, 10.0, "log", "relative"),
+        "k_sw": (0.005, 10.0, "log", "relative"), "phi": (0.08, 10.0, "log", "relative"),
+        "sd_tf": (0.1, 10.0, "log", "relative"), "l_d": (0.067, 6.7, "log", "relative"),
+        "x3_tf": (0.1, 10.0, "log", "relative"),
     }
 
     lam: float | None = param(None, "1/s", 0.0, doc="surface pole: error dynamics (p + lam)^3 on s = 0")

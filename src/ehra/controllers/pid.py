@@ -33,7 +33,11 @@ class PIDGains:
     """PID gains and options (pump-speed units, see module docstring)."""
 
     # tunable gains for ``ehra tune``: (lo, hi, scale), see ehra.tune.space
-    TUNABLE = {"kp": (10.0, 3000.0, "log"), "ki": (1.0, 1.0e5, "log"), "kd": (1.0e-3, 5.0, "log"), "tf": (2.0e-4, 2.0e-2, "log")}
+    # factors of the rig-resolved value ("relative") for the gains that follow the rig
+    TUNABLE = {
+        "kp": (0.1, 50.0, "log", "relative"), "ki": (0.03, 3000.0, "log", "relative"),
+        "kd": (0.0, 2.0, "linear"), "tf": (2.0e-4, 2.0e-2, "log"),  # the rule gives kd = 0
+    }
 
     kp: float | None = param(None, "(rad/s)/rad", 0.0, lo_open=False, doc="None: the rig rule (design.pid_defaults)")
     ki: float | None = param(None, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="None: the rig rule")

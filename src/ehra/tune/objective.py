@@ -102,17 +102,21 @@ class Evaluation(NamedTuple):
 def run_status(result) -> np.ndarray:
     """Status string of every run of a (batch) result: ``'ok'`` or what went wrong.
 
-    Reads the result's ``verdict`` where the simulator provides one; otherwise ``'ok'``
-    where every state stayed finite and ``'nonfinite'`` elsewhere.
+    Reads the result's ``status`` (the verdict of :mod:`ehra.verdict`: ``ok`` only for a
+    finite, stable run within pressure and not pinned at the speed limit); for an object
+    without one, ``'ok'`` where ``success`` and ``'nonfinite'`` elsewhere.
     """
-    verdict = getattr(result, "verdict", None)
-    if verdict is not None:
-        return np.atleast_1d(np.asarray(verdict, dtype=object)).astype(str)
+    status = getattr(result, "status", None)  # ehra.sim.Result: the verdict (ehra.verdict)
+    if status is not None:
+        return np.atleast_1d(np.asarray(status, dtype=object)).astype(str)
     ok = np.atleast_1d(np.asarray(result.success))
     return np.where(ok, "ok", "nonfinite").astype(object).astype(str)
 
 
 def _max_pressure(result) -> np.ndarray:
+    health = getattr(result, "health", None)
+    if health and "p_max" in health:  # the loop's streaming max of the true pressures
+        return np.atleast_1d(np.asarray(health["p_max"], float))
     for key in ("p_max_Pa", "max_pressure_Pa"):
         if key in result.metrics:
             return np.atleast_1d(np.asarray(result.metrics[key], float))

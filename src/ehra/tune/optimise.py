@@ -231,6 +231,35 @@ class _Optimiser:
         self.gen += 1
 
 
+def resolved_gains(spec, rig, gains, period=None):
+    """``gains`` with every field that follows the rig (``None``) resolved on ``rig``.
+
+    The controller's own design (``spec.make_params``) computes them; controllers whose
+    parameters do not carry their gains (``params.gains``) are returned unchanged.
+    """
+    params = spec.make_params(rig, gains, None if period is None else float(period))
+    resolved = getattr(params, "gains", None)
+    if resolved is None or type(resolved) is not type(gains):
+        return gains
+    return _as_floats(resolved)
+
+
+def _as_floats(gains):
+    """Gains with every array-valued float field (after ``make_params``) as a Python float."""
+    upd = {}
+    for f in dataclasses.fields(gains):
+        v = getattr(gains, f.name)
+        if isinstance(v, (bool, str)) or v is None or f.metadata.get("static"):
+            continue
+        try:
+            arr = np.asarray(v)
+        except Exception:  # noqa: BLE001 - leave non-numeric fields as they are
+            continue
+        if arr.shape == () and np.issubdtype(arr.dtype, np.floating):
+            upd[f.name] = float(arr)
+    return dataclasses.replace(gains, **upd) if upd else gains
+
+
 def tune(
     controller,
     rig=None,
@@ -273,12 +302,17 @@ def tune(
     spec = get_controller(controller)
     rig = _resolve_rig(rig)
     base = make_gains(spec, base_gains) if not dataclasses.is_dataclass(base_gains) else base_gains
-    fields: list[TunableField] = tunable_fields(spec.gains_cls, settings.fields, dict(settings.bounds) or None)
+    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency)
+    # the start point is the defaults resolved on *this* rig (gains left None follow the
+    # rig: ehra.controllers.design); relative bounds are factors of these values
+    base = resolved_gains(spec, rig, base, getattr(scen[0].reference, "period", None))
+    fields: list[TunableField] = tunable_fields(
+        spec.gains_cls, settings.fields, dict(settings.bounds) or None, start=base
+    )
     for f in fields:
         v = float(getattr(base, f.name))
         if not f.lo <= v <= f.hi:
             warnings.warn(f"start value {spec.name}.{f.name} = {v!r} lies outside [{f.lo!r}, {f.hi!r}]: clipped", stacklevel=2)
-    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency)
     common = dict(base_gains=base, plant=settings.plant, duration=settings.train_duration, constraints=settings.constraints)
     fp = _fingerprint(spec, fields, settings, rig, base)
 

@@ -6,9 +6,15 @@ A gains dataclass declares its tunable fields in one of two ways (the first foun
    controllers do this, so that default values and bounds are read in one place);
 2. field metadata: ``kp: float = field(default=250.0, metadata={"tune": (10.0, 3000.0, "log")})``.
 
+A declaration ``(lo, hi, scale, "relative")`` gives the bounds as factors of the start
+value (the rig-resolved default, :func:`ehra.tune.optimise.tune`), so that a gain whose
+default follows the rig (``None`` in the gains class, computed by
+:mod:`ehra.controllers.design`) is searched around the value for *this* rig, not ours.
+The built-in controllers declare their rig-rule gains this way.
+
 A gains class that declares nothing still gets tuning: every non-static float field
-with a positive default is tuned on a log scale over ``[default / 10, 10 default]``
-(:data:`FALLBACK_FACTOR`).
+with a positive default (or a positive rig-resolved start value, for a ``None`` default)
+is tuned on a log scale over ``[start / 10, 10 start]`` (:data:`FALLBACK_FACTOR`).
 
 The optimiser works in normalised coordinates ``z`` in ``[0, 1]^d``: a ``linear`` field
 maps ``z`` to ``lo + z (hi - lo)``, a ``log`` field to ``lo (hi / lo)^z``.
@@ -64,11 +70,24 @@ class TunableField(NamedTuple):
         return self.lo + z * (self.hi - self.lo)
 
 
-def _check(cls_name: str, name: str, decl) -> TunableField:
+def _check(cls_name: str, name: str, decl, start=None) -> TunableField:
     where = f"{cls_name}.{name}"
-    if not (isinstance(decl, (tuple, list)) and len(decl) == 3):
-        raise ConfigError(f"tunable declaration of {where} = {decl!r}: expected (lo, hi, 'log' or 'linear')")
-    lo, hi, scale = decl
+    if not (isinstance(decl, (tuple, list)) and (len(decl) == 3 or (len(decl) == 4 and decl[3] == "relative"))):
+        raise ConfigError(
+            f"tunable declaration of {where} = {decl!r}: expected (lo, hi, 'log' or 'linear'[, 'relative'])"
+        )
+    lo, hi, scale = decl[:3]
+    if len(decl) == 4:  # factors of the start value
+        v = None if start is None else getattr(start, name, None)
+        if v is None or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ConfigError(
+                f"tunable bounds of {where} = {decl!r} are relative to the start value, which is {v!r}: "
+                "expected a positive number (pass the rig-resolved gains as start, or give absolute bounds)"
+            )
+        try:
+            lo, hi = float(lo) * float(v), float(hi) * float(v)
+        except (TypeError, ValueError):
+            raise ConfigError(f"tunable bounds of {where} = {decl!r}: expected two numbers") from None
     try:
         lo, hi = float(lo), float(hi)
     except (TypeError, ValueError):
@@ -87,13 +106,18 @@ def _float_fields(gains_cls) -> dict[str, dataclasses.Field]:
     for f in dataclasses.fields(gains_cls):
         if f.metadata.get("static"):
             continue
+        if f.default is None and "float" in str(f.type):  # a gain that follows the rig
+            out[f.name] = f
+            continue
         if isinstance(f.default, bool) or not isinstance(f.default, (int, float)):
             continue
         out[f.name] = f
     return out
 
 
-def tunable_fields(gains_cls, names: Sequence[str] | None = None, bounds: dict | None = None) -> list[TunableField]:
+def tunable_fields(
+    gains_cls, names: Sequence[str] | None = None, bounds: dict | None = None, start=None
+) -> list[TunableField]:
     """The tunable fields of a gains dataclass (see module docstring).
 
     Parameters
@@ -104,6 +128,9 @@ def tunable_fields(gains_cls, names: Sequence[str] | None = None, bounds: dict |
         Tune only these fields (each must be a float field of ``gains_cls``).
     bounds : dict of str -> (lo, hi, scale), optional
         Bounds that replace (or add to) the declared ones.
+    start : gains dataclass, optional
+        The start values (the rig-resolved defaults): needed by relative declarations
+        and by the fallback for gains whose class default is ``None``.
 
     Returns
     -------
@@ -118,11 +145,11 @@ def tunable_fields(gains_cls, names: Sequence[str] | None = None, bounds: dict |
     else:
         decls = {n: f.metadata["tune"] for n, f in floats.items() if "tune" in f.metadata}
     if not decls:
-        decls = {
-            n: (float(f.default) / FALLBACK_FACTOR, float(f.default) * FALLBACK_FACTOR, "log")
-            for n, f in floats.items()
-            if float(f.default) > 0
-        }
+        decls = {}
+        for n, f in floats.items():
+            v = f.default if f.default is not None else (None if start is None else getattr(start, n, None))
+            if isinstance(v, (int, float)) and math.isfinite(v) and float(v) > 0:
+                decls[n] = (float(v) / FALLBACK_FACTOR, float(v) * FALLBACK_FACTOR, "log")
     for n, decl in (bounds or {}).items():
         decls[n] = decl
     for n in list(decls) + list(names or []):
@@ -133,7 +160,7 @@ def tunable_fields(gains_cls, names: Sequence[str] | None = None, bounds: dict |
         if missing:
             raise ConfigError(f"fields {missing} of {cls_name} have no bounds: give them with a bound NAME=LO:HI[:log|linear]")
         decls = {n: decls[n] for n in names}
-    fields = [_check(cls_name, n, d) for n, d in decls.items()]
+    fields = [_check(cls_name, n, d, start) for n, d in decls.items()]
     if not fields:
         raise ConfigError(f"{cls_name} has no tunable field: declare TUNABLE or give fields with bounds")
     return fields
