@@ -18,14 +18,21 @@ max_abs_err_rad    rad       max |e|
 mean_abs_err_rad   rad       mean |e|
 std_err_rad        rad       standard deviation of e
 effort_rms_rad_s   rad/s     RMS of the pump-speed command
-chatter_p99_rad_s  rad/s     99th percentile of |u_k - u_{k-1}| (per control step), streaming
-                             P-square estimate (Jain & Chlamtac 1985: five markers, no
-                             histogram, no storage; accuracy in docs/performance.md)
+chatter_p99_rad_s  rad/s     99th percentile of |u_k - u_{k-1}| (per control step), from a
+                             log-spaced histogram (bin ratio 1.023: within 2.3 %), filled
+                             once per block of steps (:func:`add_du`), not per step
 saturated_frac     -         fraction of samples with |u| at the drive speed limit
 pump_energy_J      J         sum of |D_p (P1 - P2) w_pump| dt (pump shaft energy, ideal pump)
 ================== ========= ==============================================================
 
 Final-window scores carry the suffix ``_last20`` (``rmse_last20_rad`` ...).
+
+The chatter histogram is not updated sample by sample: the simulation loop keeps the
+``|du|`` of the steps of a segment (one value per step, a buffer whose size is the
+segment's, not the run's) and adds them to the histogram at the end of the segment
+(:func:`add_du`), so that the per-step work of a vmapped batch has no scatter. The
+counts, hence the score, are the same as a per-sample update (counting is exact and
+does not depend on the order).
 """
 
 from __future__ import annotations
@@ -34,11 +41,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["MetricState", "init", "update", "finalize", "from_signals", "METRIC_NAMES", "final_window"]
+__all__ = ["MetricState", "init", "update", "add_du", "finalize", "from_signals", "METRIC_NAMES", "final_window"]
 
-#: quantile of |du| reported as ``chatter_p99_rad_s``
-CHATTER_Q = 0.99
+_HIST_LO, _HIST_HI, _HIST_BINS = 1e-6, 1e4, 1000
+_LOG_LO, _LOG_HI = np.log10(_HIST_LO), np.log10(_HIST_HI)
 
 
 class _Acc(NamedTuple):
@@ -55,27 +63,12 @@ class _Acc(NamedTuple):
     energy: jax.Array
 
 
-class P2State(NamedTuple):
-    """P-square quantile estimator (five markers) of one quantile ``p``.
-
-    ``q``: marker heights (the first five samples, sorted, until there are five);
-    ``pos``: their positions (0-based ranks); ``want``: the desired positions (each a
-    tuple of five scalars: separate contiguous vectors in a vmapped batch);
-    ``count``: samples seen.
-    """
-
-    q: tuple
-    pos: tuple
-    want: tuple
-    count: jax.Array
-
-
 class MetricState(NamedTuple):
-    """Accumulators of the whole run, of the final window, and the |du| quantile."""
+    """Accumulators of the whole run, of the final window, and the |du| histogram."""
 
     whole: _Acc
     window: _Acc
-    chatter: P2State
+    hist: jax.Array
 
 
 def final_window(duration: float) -> float:
@@ -88,79 +81,8 @@ def _acc0():
     return _Acc(z, z, z, z, z, z, z, z, z, z, z)
 
 
-def p2_init(p: float = CHATTER_Q) -> P2State:
-    """Empty P-square estimator of the ``p`` quantile."""
-    want = tuple(jnp.asarray(v) for v in (0.0, 2.0 * p, 4.0 * p, 2.0 + 2.0 * p, 4.0))
-    return P2State(
-        tuple(jnp.asarray(jnp.inf) for _ in range(5)), tuple(jnp.asarray(float(i)) for i in range(5)), want,
-        jnp.asarray(0.0),
-    )
-
-
-def p2_update(st: P2State, x, p: float = CHATTER_Q) -> P2State:
-    """Add one sample ``x`` to the P-square estimator (Jain & Chlamtac 1985).
-
-    Scalar arithmetic and selects only (no sort, no scatter), so that it stays cheap
-    inside the vmapped loop. The first five samples are kept sorted (insertion by
-    selects); from the sixth on the markers move by the piecewise-parabolic rule."""
-    q, pos, want = list(st.q), list(st.pos), list(st.want)
-    filling = st.count < 5
-    # --- the first five samples: insert x into the sorted prefix
-    rank = sum(jnp.where(q[j] <= x, 1.0, 0.0) for j in range(5))
-    ins = [jnp.where(j < rank, q[j], jnp.where(j == rank, x, q[j - 1] if j else x)) for j in range(5)]
-    # --- regular P-square step
-    lo = x < q[0]
-    hi = x > q[4]
-    q[0] = jnp.where(lo, x, q[0])
-    q[4] = jnp.where(hi, x, q[4])
-    # the cell k of x (0..3): markers i > k move up by one
-    for i in (1, 2, 3):
-        pos[i] = pos[i] + jnp.where(x < q[i], 1.0, 0.0)
-    pos[4] = pos[4] + 1.0
-    dn = (0.0, p / 2.0, p, (1.0 + p) / 2.0, 1.0)
-    want = [want[i] + dn[i] for i in range(5)]
-    # the three inner markers move (at most one position each) from the same
-    # neighbours, so the three updates are independent (no chain of divisions)
-    q_old, pos_old = list(q), list(pos)
-    for i in (1, 2, 3):
-        d = want[i] - pos_old[i]
-        gap_up = pos_old[i + 1] - pos_old[i]
-        gap_dn = pos_old[i] - pos_old[i - 1]
-        move = ((d >= 1.0) & (gap_up > 1.0)) | ((d <= -1.0) & (gap_dn > 1.0))
-        ds = jnp.where(d >= 0.0, 1.0, -1.0)
-        dq_up = q_old[i + 1] - q_old[i]
-        dq_dn = q_old[i] - q_old[i - 1]
-        # one division: inv = 1 / ((n+ - n-)(n+ - n)(n - n-))
-        inv = 1.0 / ((gap_up + gap_dn) * gap_up * gap_dn)
-        # parabolic prediction
-        # q + ds/(n+ - n-) [(n - n- + ds)(q+ - q)/(n+ - n) + (n+ - n - ds)(q - q-)/(n - n-)]
-        num = (gap_dn + ds) * dq_up * gap_dn + (gap_up - ds) * dq_dn * gap_up
-        qp = q_old[i] + ds * num * inv
-        # linear step towards the neighbour in the direction ds: +dq_up/gap_up or -dq_dn/gap_dn
-        up = ds > 0
-        lin = q_old[i] + jnp.where(up, dq_up * gap_dn, dq_dn * gap_up) * (gap_up + gap_dn) * inv * ds
-        new = jnp.where((q_old[i - 1] < qp) & (qp < q_old[i + 1]), qp, lin)
-        q[i] = jnp.where(move, new, q_old[i])
-        pos[i] = pos_old[i] + jnp.where(move, ds, 0.0)
-    return P2State(
-        tuple(jnp.where(filling, a, b) for a, b in zip(ins, q)),
-        tuple(jnp.where(filling, a, b) for a, b in zip(st.pos, pos)),
-        tuple(jnp.where(filling, a, b) for a, b in zip(st.want, want)),
-        st.count + 1.0,
-    )
-
-
-def p2_value(st: P2State, p: float = CHATTER_Q):
-    """The estimate: the middle marker; with fewer than five samples, the sample of
-    rank ``ceil(p n) - 1`` of the sorted ones (0 without samples)."""
-    n = st.count
-    i = jnp.clip(jnp.ceil(p * n) - 1.0, 0.0, 4.0)
-    few = sum(jnp.where(i == j, st.q[j], 0.0) for j in range(5))
-    return jnp.where(n >= 5, st.q[2], jnp.where(n > 0, few, 0.0))
-
-
 def init() -> MetricState:
-    return MetricState(_acc0(), _acc0(), p2_init())
+    return MetricState(_acc0(), _acc0(), jnp.zeros(_HIST_BINS + 1))
 
 
 def _acc_update(a: _Acc, w, e, r, u, sat, power, r_thresh, dt):
@@ -183,14 +105,15 @@ def _acc_update(a: _Acc, w, e, r, u, sat, power, r_thresh, dt):
 
 
 def update(state: MetricState, e, r, u, du, saturated, power, in_window, r_thresh, dt) -> MetricState:
-    """Add one sample.
+    """Add one sample (every score but the chatter histogram, see :func:`add_du`).
 
     Parameters
     ----------
     e, r : float
         Tracking error and reference [rad].
     u, du : float
-        Command and its change since the previous sample [rad/s].
+        Command and its change since the previous sample [rad/s] (``du`` goes to the
+        histogram through :func:`add_du`, by blocks; it is not used here).
     saturated : bool
         Whether the command is at the speed limit.
     power : float
@@ -205,7 +128,23 @@ def update(state: MetricState, e, r, u, du, saturated, power, in_window, r_thres
     sat = jnp.asarray(saturated, float)
     whole = _acc_update(state.whole, 1.0, e, r, u, sat, power, r_thresh, dt)
     window = _acc_update(state.window, jnp.asarray(in_window, float), e, r, u, sat, power, r_thresh, dt)
-    return MetricState(whole, window, p2_update(state.chatter, jnp.abs(du)))
+    return MetricState(whole, window, state.hist)
+
+
+def _hist_index(du):
+    logv = jnp.log10(jnp.maximum(jnp.abs(du), 1e-300))
+    return jnp.where(
+        jnp.abs(du) < _HIST_LO,
+        0,
+        1 + jnp.clip(((logv - _LOG_LO) / (_LOG_HI - _LOG_LO) * _HIST_BINS).astype(int), 0, _HIST_BINS - 1),
+    )
+
+
+def add_du(state: MetricState, du) -> MetricState:
+    """Add a block of command changes ``du`` (array, shape (n,), rad/s) to the chatter
+    histogram (one scatter-add for the block)."""
+    du = jnp.ravel(jnp.asarray(du, float))
+    return state._replace(hist=state.hist.at[_hist_index(du)].add(1.0))
 
 
 def _finalize_acc(a: _Acc, suffix: str) -> dict:
@@ -241,11 +180,19 @@ def _finalize_acc(a: _Acc, suffix: str) -> dict:
     return named
 
 
+def _hist_quantile(hist, q):
+    total = jnp.sum(hist)
+    cum = jnp.cumsum(hist)
+    i = jnp.argmax(cum >= q * total)
+    centre = 10.0 ** (_LOG_LO + (i - 0.5) / _HIST_BINS * (_LOG_HI - _LOG_LO))
+    return jnp.where(i == 0, 0.0, centre)
+
+
 def finalize(state: MetricState) -> dict:
     """Scores (a dict of scalars, names as in the module docstring)."""
     out = _finalize_acc(state.whole, "")
     out.update(_finalize_acc(state.window, "_last20"))
-    out["chatter_p99_rad_s"] = p2_value(state.chatter)
+    out["chatter_p99_rad_s"] = _hist_quantile(state.hist, 0.99)
     return out
 
 
@@ -268,4 +215,5 @@ def from_signals(t, r, theta, u, power, u_limit, dt, duration=None) -> dict:
         return s, None
 
     s, _ = jax.lax.scan(body, init(), (t, r, jnp.asarray(theta, float), u, du, jnp.asarray(power, float)))
+    s = add_du(s, du)
     return {k: float(v) for k, v in finalize(s).items()}

@@ -199,7 +199,16 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
     for xi in x_new:
         finite = finite & jnp.isfinite(xi)
     bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
-    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k), record
+    # |du| of every step goes out of the step (a buffer of the segment's length) and into
+    # the chatter histogram once per segment (metrics.add_du): no scatter per step
+    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k), (record, u - u_prev)
+
+
+def _with_du(carry, du):
+    """The carry with the segment's command changes ``du`` added to its histogram."""
+    carry = list(carry)
+    carry[7] = met.add_du(carry[7], du)
+    return tuple(carry)
 
 
 def _segment(cfg: LoopConfig, n: int, fresh: bool, a: _Args, carry, k0):
@@ -216,27 +225,29 @@ def _advance(cfg: LoopConfig, n: int, a: _Args, carry, k0):
     step = partial(_step, cfg, a)
     ks = k0 + jnp.arange(n)
     if cfg.store_every == 1:
-        return jax.lax.scan(step, carry, ks)
+        carry, (rec, du) = jax.lax.scan(step, carry, ks)
+        return _with_du(carry, du), rec
     n_blocks = n // cfg.store_every
-    rec_shape = jax.eval_shape(lambda c: step(c, k0)[1], carry)
+    rec_shape = jax.eval_shape(lambda c: step(c, k0)[1][0], carry)
     if not rec_shape:
-        carry, _ = jax.lax.scan(lambda c, k: (step(c, k)[0], None), carry, ks)
-        return carry, {}
+        carry, (_, du) = jax.lax.scan(step, carry, ks)
+        return _with_du(carry, du), {}
 
     def block(carry, kb):
         # the record of the block's first step is kept in the carry (one select per
-        # signal and step), so the steps of a block store nothing
+        # signal and step), so the steps of a block store nothing but |du|
         def inner(cr, j):
             c, rec = cr
-            c, r = step(c, kb + j)
+            c, (r, du) = step(c, kb + j)
             rec = jax.tree.map(lambda old, new: jnp.where(j == 0, new, old), rec, r)
-            return (c, rec), None
+            return (c, rec), du
 
         rec0 = jax.tree.map(lambda sd: jnp.zeros(sd.shape, sd.dtype), rec_shape)
-        (carry, rec), _ = jax.lax.scan(inner, (carry, rec0), jnp.arange(cfg.store_every))
-        return carry, rec
+        (carry, rec), du = jax.lax.scan(inner, (carry, rec0), jnp.arange(cfg.store_every))
+        return carry, (rec, du)
 
-    return jax.lax.scan(block, carry, k0 + cfg.store_every * jnp.arange(n_blocks))
+    carry, (rec, du) = jax.lax.scan(block, carry, k0 + cfg.store_every * jnp.arange(n_blocks))
+    return _with_du(carry, du), rec
 
 
 def _finish(carry):
