@@ -76,15 +76,29 @@ class _Tuple:
     __mul__ = __rmul__
 
 
-def integrate(rhs, t0, x, u, params, dt, substeps: int, method: str = "rk4"):
+def integrate(rhs, t0, x, u, params, dt, substeps: int, method: str = "rk4", componentwise: bool = False):
     """Integrate over ``[t0, t0 + dt]`` with ``substeps`` steps of ``method``, ``u`` held.
 
     The substeps are a rolled ``fori_loop``: unrolled, XLA:CPU compiles several times
-    longer and runs slower (docs/performance.md). The state is carried as a tuple of
-    its components (same operations, same values; faster when vmapped); ``x`` may be
-    that tuple already, and the result is then a tuple too."""
+    longer and runs slower (docs/performance.md). ``x`` is an array ``(n_x,)`` or a tuple
+    of its components; the result has the same form.
+
+    ``componentwise``: carry the state through the substeps as a tuple of components
+    (the same operations in the same order). In a vmapped batch this keeps every
+    component a contiguous ``(batch,)`` vector (P0, 1000 scenarios: 10-15 % faster);
+    in a single run the array form is faster (IBSOC on the high-fidelity plant: 2x),
+    so the loop asks for it only in batches (docs/performance.md)."""
     stepper = METHODS[method]
     h = dt / substeps
+    as_tuple = isinstance(x, tuple)
+    if not componentwise:
+        xa = jnp.stack(x) if as_tuple else x
+
+        def body_a(j, xj):
+            return stepper(rhs, t0 + j * h, xj, u, params, h)
+
+        xa = jax.lax.fori_loop(0, substeps, body_a, xa)
+        return tuple(xa[i] for i in range(xa.shape[0])) if as_tuple else xa
     frhs = _componentwise(rhs)
 
     def rhs_t(t, xt, u_, p_):
@@ -93,7 +107,5 @@ def integrate(rhs, t0, x, u, params, dt, substeps: int, method: str = "rk4"):
     def body(j, xs):
         return stepper(rhs_t, t0 + j * h, _Tuple(xs), u, params, h).v
 
-    if isinstance(x, tuple):
-        return jax.lax.fori_loop(0, substeps, body, x)
-    xs = jax.lax.fori_loop(0, substeps, body, tuple(x[i] for i in range(x.shape[0])))
-    return jnp.stack(xs)
+    xs = jax.lax.fori_loop(0, substeps, body, x if as_tuple else tuple(x[i] for i in range(x.shape[0])))
+    return xs if as_tuple else jnp.stack(xs)

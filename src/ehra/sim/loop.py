@@ -84,6 +84,8 @@ class LoopConfig(NamedTuple):
 
     ``signals``: names of the stored signals (``None``: all of :data:`SIGNALS` and the
     controller's diagnostics; ``()``: none, scores and final state only).
+    ``batch``: set by :func:`run_batch` (the integrator then carries the state as
+    separate components, faster when vmapped; the same values).
     """
 
     plant: object
@@ -94,6 +96,7 @@ class LoopConfig(NamedTuple):
     stochastic: bool = True
     duration: float = 0.0
     signals: tuple | None = None
+    batch: bool = False
 
 
 class _Args(NamedTuple):
@@ -192,7 +195,7 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
         for name, val in ctrl.diagnostics(c, a.cparams).items():
             if _wanted(cfg, f"ctrl_{name}"):
                 record[f"ctrl_{name}"] = jnp.asarray(val, float)
-    x_new = integrate(plant.rhs, t, xs, inp, rig, dt, rig.control.substeps, rig.control.method)
+    x_new = integrate(plant.rhs, t, xs, inp, rig, dt, rig.control.substeps, rig.control.method, cfg.batch)
     if cfg.stochastic:
         noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
     finite = jnp.isfinite(u)
@@ -431,6 +434,7 @@ def run_batch(
     dict
         As :func:`run`, every array with a leading batch axis.
     """
+    cfg = cfg._replace(batch=True)
     a = _Args(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
     mapped, shared, treedef = _split(a, None if batched is None else tuple(bool(b) for b in batched))
     batched = None if batched is None else tuple(bool(b) for b in batched)
