@@ -124,9 +124,9 @@ def _init(cfg: LoopConfig, a: _Args):
     s0 = sensor_init(jnp.asarray(a.theta0, float), rig)
     ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
     z = jnp.asarray(0.0)
-    # the plant state is carried as a tuple of its components (contiguous (batch,)
-    # vectors in a vmapped batch, no (batch, n_x) columns)
-    xs0 = tuple(x0[i] for i in range(x0.shape[0]))
+    # in a batch the plant state is carried as a tuple of its components (contiguous
+    # (batch,) vectors, no (batch, n_x) columns); a single run keeps the array
+    xs0 = tuple(x0[i] for i in range(x0.shape[0])) if cfg.batch else x0
     return (xs0, c0, s0, noise0, ubuf0, z, z, met.init(), jnp.asarray(-1))
 
 
@@ -144,7 +144,7 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
     disturbance = a.disturbance
 
     xs, c, s, noise, ubuf, u_prev, u_held, ms, bad_k = carry
-    x = jnp.stack(xs)
+    x = jnp.stack(xs) if isinstance(xs, tuple) else xs
     t = k * dt
     ref = evaluate(a.reference, t)
     if cfg.stochastic:
@@ -198,9 +198,12 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
     x_new = integrate(plant.rhs, t, xs, inp, rig, dt, rig.control.substeps, rig.control.method, cfg.batch)
     if cfg.stochastic:
         noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
-    finite = jnp.isfinite(u)
-    for xi in x_new:
-        finite = finite & jnp.isfinite(xi)
+    if isinstance(x_new, tuple):
+        finite = jnp.isfinite(u)
+        for xi in x_new:
+            finite = finite & jnp.isfinite(xi)
+    else:
+        finite = jnp.all(jnp.isfinite(x_new)) & jnp.isfinite(u)
     bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
     # |du| of every step goes out of the step (a buffer of the segment's length) and into
     # the chatter histogram once per segment (metrics.add_du): no scatter per step
@@ -255,7 +258,8 @@ def _advance(cfg: LoopConfig, n: int, a: _Args, carry, k0):
 
 def _finish(carry):
     xs_f, c_f, *_rest, ms, bad_k = carry
-    return {"metrics": met.finalize(ms), "final_state": jnp.stack(xs_f), "first_bad_step": bad_k}
+    x_f = jnp.stack(xs_f) if isinstance(xs_f, tuple) else xs_f
+    return {"metrics": met.finalize(ms), "final_state": x_f, "first_bad_step": bad_k}
 
 
 # ---------------------------------------------------------------------------
