@@ -74,7 +74,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, default=TARGET, help="scenarios to measure (default 10000)")
     p.add_argument("--jobs", type=int, default=os.cpu_count(), help="worker processes")
-    p.add_argument("--chunk-size", type=int, default=250)
+    # 32: see the chunk_size default of ehra.studies.sweep (measured CPU s per scenario
+    # rises with the chunk from ~16 on: 0.0098 at 16, 0.0106 at 50, 0.0166 at 256)
+    p.add_argument("--chunk-size", type=int, default=32)
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     args = p.parse_args(argv)

@@ -572,7 +572,10 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
         raise ConfigError("n: applies to Monte Carlo studies; a sweep takes 'repeats' (draws per grid point)")
     if kind == "montecarlo" and "repeats" in data:
         raise ConfigError("repeats: applies to sweeps; a Monte Carlo study takes 'n' (number of draws)")
-    chunk_size = _number(data.get("chunk_size", 64), "chunk_size", 1, None, lo_open=False, integer=True)
+    # default from measured throughput (IBSOC, hifi plant, rig-tolerance draws, 2 s, CPU s
+    # per scenario): 16 -> 0.0098, 50 -> 0.0106, 128 -> 0.0135, 256 -> 0.0166 (a batch's
+    # working set leaves the cache); below ~16 the per-chunk set-up dominates
+    chunk_size = _number(data.get("chunk_size", 32), "chunk_size", 1, None, lo_open=False, integer=True)
     repeats = _number(data.get("repeats", 1), "repeats", 1, None, lo_open=False, integer=True)
     n = _number(data.get("n", 100), "n", 1, None, lo_open=False, integer=True)
     delay = _number(data.get("delay_steps", 0), "delay_steps", 0, None, lo_open=False, integer=True)
