@@ -310,7 +310,9 @@ def _init_batch(cfg, treedef, batched, mapped, shared):
     return jax.vmap(_mapped(partial(_init, cfg), batched, treedef), in_axes=(0, None))(mapped, shared)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+# the carry of the previous segment is donated: its buffers are reused for the next one
+# (no new allocation per segment; peak memory stays flat over the run)
+@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(7,))
 def _segment_batch(cfg, n, fresh, treedef, batched, mapped, shared, carry, k0):
     fn = _mapped(lambda a, c: _segment(cfg, n, fresh, a, c, k0), batched, treedef)
     return jax.vmap(fn, in_axes=(0, None, None if fresh else 0))(mapped, shared, carry)
@@ -321,7 +323,7 @@ def _init_single(cfg, a):
     return _init(cfg, a)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2))
+@partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=(4,))
 def _segment_single(cfg, n, fresh, a, carry, k0):
     return _segment(cfg, n, fresh, a, carry, k0)
 
