@@ -266,7 +266,9 @@ def step(state: BSState, obs, ref, params: BSParams):
     u = jnp.clip(u_fb + u_ff, -params.u_max, params.u_max)
     mode = g.ilc if params.learn else "off"
     rec = (ref.r - obs.theta) if mode == "robust" else u
-    ilc_state = ilc_mod.ilc_step(state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_taps, params.ilc_delay, k_ilc)
+    ilc_state = ilc_mod.ilc_step(
+        state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_taps, params.ilc_delay, k_ilc
+    )
 
     # --- observers and adaptation for the next sample
     if g.state_source == "observer":
