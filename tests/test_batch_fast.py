@@ -82,10 +82,10 @@ def test_segments_do_not_change_the_run():
 
 def test_segment_length_choice():
     assert segment_steps_for(100_000, 1, 1) == 100_000
-    n = segment_steps_for(20_000, 1, 1000)
+    n = segment_steps_for(20_000, 1, 1000, work=400_000)
     assert 20_000 % n == 0 and 200 <= n <= 400
     assert segment_steps_for(20_000, 40, 1000) % 40 == 0
-    assert segment_steps_for(997, 1, 10_000) == 40  # prime: fixed segments, a shorter last one
+    assert segment_steps_for(997, 1, 10_000, work=400_000) == 40  # prime: a shorter last segment
     assert list(_segments(997, 40))[-1] == (960, 37)
     assert sum(n for _, n in _segments(997, 40)) == 997
 

@@ -221,7 +221,7 @@ def simulate(
     raise_on_nonfinite : bool
         Raise :class:`SimulationError` instead of returning a failed Result.
     segment_steps : int, optional
-        Control steps per compiled segment (default: about half a second of work each,
+        Control steps per compiled segment (default: at most about a second of work each,
         :func:`ehra.sim.loop.segment_steps_for`; 0: one segment). Ctrl-C stops a run
         between two segments; the result does not depend on the segmentation.
 

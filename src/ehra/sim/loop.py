@@ -22,8 +22,8 @@ carry out, the step index ``k0`` of its first step as data) and ``_finish`` turn
 carry into scores and the final state (each segment returns them; a run of one
 segment is one compiled program, init included). The Python
 driver (:func:`run`, :func:`run_batch`) waits for each segment before it starts the
-next, so ``KeyboardInterrupt`` (Ctrl-C) stops a long run within one segment (about
-half a second of wall time by default, :func:`segment_steps_for`). Every step does the
+next, so ``KeyboardInterrupt`` (Ctrl-C) stops a long run within one segment (at most
+about a second of wall time by default, :func:`segment_steps_for`). Every step does the
 same operations whatever the segmentation, so the result does not depend on it
 (tested: bitwise identical).
 
@@ -74,9 +74,10 @@ SIGNALS = (
     "leakage_factor", "meas_theta", "meas_omega", "meas_p1", "meas_p2",
 )
 
-#: Scenario-steps per segment aimed at by :func:`segment_steps_for` (about 0.2-1 s of
-#: wall time on one core of the reference machine for the high-fidelity plant).
-SEGMENT_WORK = 400_000
+#: Scenario-steps per segment aimed at by :func:`segment_steps_for`: about 0.9 s on one
+#: core of the reference machine for IBSOC on the full-effect plant (~4.5 us per
+#: scenario-step), 0.04 s for P0 (~0.2 us); a single 100-s run is one segment.
+SEGMENT_WORK = 200_000
 
 
 class LoopConfig(NamedTuple):
