@@ -22,8 +22,8 @@ carry out, the step index ``k0`` of its first step as data) and ``_finish`` turn
 carry into scores and the final state (each segment returns them; a run of one
 segment is one compiled program, init included). The Python
 driver (:func:`run`, :func:`run_batch`) waits for each segment before it starts the
-next, so ``KeyboardInterrupt`` (Ctrl-C) stops a long run within one segment (about
-half a second of wall time by default, :func:`segment_steps_for`). Every step does the
+next, so ``KeyboardInterrupt`` (Ctrl-C) stops a long run within one segment (at most
+about a second of wall time by default, :func:`segment_steps_for`). Every step does the
 same operations whatever the segmentation, so the result does not depend on it
 (tested: bitwise identical).
 
@@ -74,9 +74,10 @@ SIGNALS = (
     "leakage_factor", "meas_theta", "meas_omega", "meas_p1", "meas_p2",
 )
 
-#: Scenario-steps per segment aimed at by :func:`segment_steps_for` (about 0.2-1 s of
-#: wall time on one core of the reference machine for the high-fidelity plant).
-SEGMENT_WORK = 400_000
+#: Scenario-steps per segment aimed at by :func:`segment_steps_for`: about 0.9 s on one
+#: core of the reference machine for IBSOC on the full-effect plant (~4.5 us per
+#: scenario-step), 0.04 s for P0 (~0.2 us); a single 100-s run is one segment.
+SEGMENT_WORK = 200_000
 
 
 class LoopConfig(NamedTuple):
@@ -84,6 +85,8 @@ class LoopConfig(NamedTuple):
 
     ``signals``: names of the stored signals (``None``: all of :data:`SIGNALS` and the
     controller's diagnostics; ``()``: none, scores and final state only).
+    ``batch``: set by :func:`run_batch` (the integrator then carries the state as
+    separate components, faster when vmapped; the same values).
     """
 
     plant: object
@@ -94,6 +97,7 @@ class LoopConfig(NamedTuple):
     stochastic: bool = True
     duration: float = 0.0
     signals: tuple | None = None
+    batch: bool = False
 
 
 class _Args(NamedTuple):
@@ -121,9 +125,9 @@ def _init(cfg: LoopConfig, a: _Args):
     s0 = sensor_init(jnp.asarray(a.theta0, float), rig)
     ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
     z = jnp.asarray(0.0)
-    # the plant state is carried as a tuple of its components (contiguous (batch,)
-    # vectors in a vmapped batch, no (batch, n_x) columns)
-    xs0 = tuple(x0[i] for i in range(x0.shape[0]))
+    # in a batch the plant state is carried as a tuple of its components (contiguous
+    # (batch,) vectors, no (batch, n_x) columns); a single run keeps the array
+    xs0 = tuple(x0[i] for i in range(x0.shape[0])) if cfg.batch else x0
     return (xs0, c0, s0, noise0, ubuf0, z, z, met.init(), jnp.asarray(-1), met.health_init())
 
 
@@ -141,7 +145,7 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
     disturbance = a.disturbance
 
     xs, c, s, noise, ubuf, u_prev, u_held, ms, bad_k, hs = carry
-    x = jnp.stack(xs)
+    x = jnp.stack(xs) if isinstance(xs, tuple) else xs
     t = k * dt
     ref = evaluate(a.reference, t)
     if cfg.stochastic:
@@ -193,14 +197,26 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
         for name, val in ctrl.diagnostics(c, a.cparams).items():
             if _wanted(cfg, f"ctrl_{name}"):
                 record[f"ctrl_{name}"] = jnp.asarray(val, float)
-    x_new = integrate(plant.rhs, t, xs, inp, rig, dt, rig.control.substeps, rig.control.method)
+    x_new = integrate(plant.rhs, t, xs, inp, rig, dt, rig.control.substeps, rig.control.method, cfg.batch)
     if cfg.stochastic:
         noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
-    finite = jnp.isfinite(u)
-    for xi in x_new:
-        finite = finite & jnp.isfinite(xi)
+    if isinstance(x_new, tuple):
+        finite = jnp.isfinite(u)
+        for xi in x_new:
+            finite = finite & jnp.isfinite(xi)
+    else:
+        finite = jnp.all(jnp.isfinite(x_new)) & jnp.isfinite(u)
     bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
-    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k, hs), record
+    # |du| of every step goes out of the step (a buffer of the segment's length) and into
+    # the chatter histogram once per segment (metrics.add_du): no scatter per step
+    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k, hs), (record, u - u_prev)
+
+
+def _with_du(carry, du):
+    """The carry with the segment's command changes ``du`` added to its histogram."""
+    carry = list(carry)
+    carry[7] = met.add_du(carry[7], du)
+    return tuple(carry)
 
 
 def _segment(cfg: LoopConfig, n: int, fresh: bool, a: _Args, carry, k0):
@@ -217,33 +233,36 @@ def _advance(cfg: LoopConfig, n: int, a: _Args, carry, k0):
     step = partial(_step, cfg, a)
     ks = k0 + jnp.arange(n)
     if cfg.store_every == 1:
-        return jax.lax.scan(step, carry, ks)
+        carry, (rec, du) = jax.lax.scan(step, carry, ks)
+        return _with_du(carry, du), rec
     n_blocks = n // cfg.store_every
-    rec_shape = jax.eval_shape(lambda c: step(c, k0)[1], carry)
+    rec_shape = jax.eval_shape(lambda c: step(c, k0)[1][0], carry)
     if not rec_shape:
-        carry, _ = jax.lax.scan(lambda c, k: (step(c, k)[0], None), carry, ks)
-        return carry, {}
+        carry, (_, du) = jax.lax.scan(step, carry, ks)
+        return _with_du(carry, du), {}
 
     def block(carry, kb):
         # the record of the block's first step is kept in the carry (one select per
-        # signal and step), so the steps of a block store nothing
+        # signal and step), so the steps of a block store nothing but |du|
         def inner(cr, j):
             c, rec = cr
-            c, r = step(c, kb + j)
+            c, (r, du) = step(c, kb + j)
             rec = jax.tree.map(lambda old, new: jnp.where(j == 0, new, old), rec, r)
-            return (c, rec), None
+            return (c, rec), du
 
         rec0 = jax.tree.map(lambda sd: jnp.zeros(sd.shape, sd.dtype), rec_shape)
-        (carry, rec), _ = jax.lax.scan(inner, (carry, rec0), jnp.arange(cfg.store_every))
-        return carry, rec
+        (carry, rec), du = jax.lax.scan(inner, (carry, rec0), jnp.arange(cfg.store_every))
+        return carry, (rec, du)
 
-    return jax.lax.scan(block, carry, k0 + cfg.store_every * jnp.arange(n_blocks))
+    carry, (rec, du) = jax.lax.scan(block, carry, k0 + cfg.store_every * jnp.arange(n_blocks))
+    return _with_du(carry, du), rec
 
 
 def _finish(carry, rig):
     xs_f, c_f, *_rest, ms, bad_k, hs = carry
+    x_f = jnp.stack(xs_f) if isinstance(xs_f, tuple) else xs_f
     return {
-        "metrics": met.finalize(ms), "final_state": jnp.stack(xs_f), "first_bad_step": bad_k,
+        "metrics": met.finalize(ms), "final_state": x_f, "first_bad_step": bad_k,
         "health": met.health_finalize(hs, rig),
     }
 
@@ -296,7 +315,9 @@ def _init_batch(cfg, treedef, batched, mapped, shared):
     return jax.vmap(_mapped(partial(_init, cfg), batched, treedef), in_axes=(0, None))(mapped, shared)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+# the carry of the previous segment is donated: its buffers are reused for the next one
+# (no new allocation per segment; peak memory stays flat over the run)
+@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(7,))
 def _segment_batch(cfg, n, fresh, treedef, batched, mapped, shared, carry, k0):
     fn = _mapped(lambda a, c: _segment(cfg, n, fresh, a, c, k0), batched, treedef)
     return jax.vmap(fn, in_axes=(0, None, None if fresh else 0))(mapped, shared, carry)
@@ -307,7 +328,7 @@ def _init_single(cfg, a):
     return _init(cfg, a)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2))
+@partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=(4,))
 def _segment_single(cfg, n, fresh, a, carry, k0):
     return _segment(cfg, n, fresh, a, carry, k0)
 
@@ -425,6 +446,7 @@ def run_batch(
     dict
         As :func:`run`, every array with a leading batch axis.
     """
+    cfg = cfg._replace(batch=True)
     a = _Args(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
     mapped, shared, treedef = _split(a, None if batched is None else tuple(bool(b) for b in batched))
     batched = None if batched is None else tuple(bool(b) for b in batched)
