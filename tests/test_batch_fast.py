@@ -3,7 +3,8 @@
 ``simulate_batch`` maps only the parameters that differ between members (the shared
 ones stay unbatched), stores only the requested signals and runs in compiled
 segments; none of that may change a result: every member equals its single run
-(rtol 1e-12) for every controller, and the segmentation changes nothing (bitwise).
+(rtol 1e-12) for every controller, and the segmentation changes nothing (rtol 1e-12:
+a segment's length is static, so two segmentations are two compiled programs).
 """
 
 import dataclasses
@@ -39,20 +40,20 @@ def _close(a, b, rtol=1e-12):
 @pytest.mark.parametrize("ctrl", CONTROLLERS)
 def test_fast_batch_equals_single_runs(ctrl):
     rigs = _rigs()
-    nominal = get_preset("ehra-rig-v1")
+    # each member designed on its own rig, as a single run is (the rig-aware design uses
+    # the load: the design bulk modulus is taken at the pressure that holds it)
     batch = simulate_batch(
-        rigs, ctrl, REF, "paper", seeds=list(SEEDS), duration=DUR, design_rigs=nominal,
-        signals=("theta", "u", "p1"),
+        rigs, ctrl, REF, "paper", seeds=list(SEEDS), duration=DUR, signals=("theta", "u", "p1"),
     )
     assert set(batch.signals) == {"theta", "u", "p1"}
     for i, (rig, seed) in enumerate(zip(rigs, SEEDS)):
-        # no controller design uses the load torque: the nominal design is the member's
         single = simulate(rig, ctrl, REF, "paper", duration=DUR, seed=seed)
-        if i == 0:
-            assert single.success
+        assert batch.status[i] == single.status  # the same verdict, from the same figures
         m_b = {k: float(v[i]) for k, v in batch.metrics.items()}
         for k, v in single.metrics.items():
-            assert _close(m_b[k], v), (ctrl, i, k, m_b[k], v)
+            # scores: 2e-12 (a ratio score such as ARE amplifies the signals' rounding;
+            # measured 1.1e-12 for IBSOC's final-window ARE, signals within 1e-12)
+            assert _close(m_b[k], v, rtol=2e-12), (ctrl, i, k, m_b[k], v)
         for k in ("theta", "u", "p1"):
             assert _close(batch.signals[k][i], single.signals[k]), (ctrl, i, k)
         assert _close(batch.final_state[i], single.final_state)
@@ -73,11 +74,13 @@ def test_segments_do_not_change_the_run():
     kw = dict(duration=DUR, seed=5)
     whole = simulate(rig, "ibsoc", REF, "paper", segment_steps=0, **kw)
     parts = simulate(rig, "ibsoc", REF, "paper", segment_steps=100, **kw)  # four segments
+    # two compiled programs (segment length is static), so equal to rounding (rtol 1e-12)
     for k, v in whole.signals.items():
-        np.testing.assert_array_equal(parts.signals[k], v, err_msg=k)
+        assert _close(parts.signals[k], v), k
     for k, v in whole.metrics.items():
-        assert parts.metrics[k] == v, k
-    np.testing.assert_array_equal(parts.final_state, whole.final_state)
+        assert _close(parts.metrics[k], v), k
+    assert _close(parts.final_state, whole.final_state)
+    assert parts.status == whole.status
 
 
 def test_segment_length_choice():

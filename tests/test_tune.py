@@ -86,7 +86,11 @@ def test_custom_gains_get_tuning_for_free():
     assert tunable_fields(_PlainGains) == [TunableField("a", 0.2, 20.0, "log")]
     assert tunable_fields(_MetaGains) == [TunableField("a", 1.0, 4.0, "linear")]
     assert tunable_fields(_MetaGains, bounds={"b": (1.0, 9.0, "log")})[-1] == TunableField("b", 1.0, 9.0, "log")
-    assert [f.name for f in tunable_fields(get_controller("pid").gains_cls, names=["kp"])] == ["kp"]
+    pid = get_controller("pid")
+    start = resolved_gains(pid, get_preset("ehra-rig-v1"), make_gains(pid), None)
+    assert [f.name for f in tunable_fields(pid.gains_cls, names=["kp"], start=start)] == ["kp"]
+    with pytest.raises(ConfigError, match="relative to the start value"):  # a rig-rule gain needs the rig
+        tunable_fields(pid.gains_cls, names=["kp"])
 
 
 @pytest.mark.parametrize(
@@ -273,8 +277,8 @@ def test_gradient_through_the_loop_matches_central_differences(rig):
 
     srig = surrogate_rig(rig)
     spec = get_controller("pid")
-    fields = tunable_fields(spec.gains_cls, names=["kp", "ki"])
-    g0 = make_gains(spec)
+    g0 = resolved_gains(spec, srig, make_gains(spec), 0.3)
+    fields = tunable_fields(spec.gains_cls, names=["kp", "ki"], start=g0)
     f = loss_and_grad(spec, srig, fields, g0, training_set(srig, 1, 0.3, 0), plant="design", duration=0.3)
     z0 = jnp.asarray(encode(fields, g0))
     _, grad = f(z0)

@@ -62,6 +62,7 @@ from .integrators import integrate
 __all__ = [
     "run",
     "run_batch",
+    "outcome",
     "LoopConfig",
     "SIGNALS",
     "segment_steps_for",
@@ -336,6 +337,17 @@ def _segment_single(cfg, n, fresh, a, carry, k0):
 # ---------------------------------------------------------------------------
 # segments and the drivers
 # ---------------------------------------------------------------------------
+
+
+def outcome(cfg: LoopConfig, rig, cparams, reference, disturbance, key, theta0, ref_peak, x0=None) -> dict:
+    """Scores, final state, ``first_bad_step`` and health figures of one whole run, as a
+    pure JAX function (no segments, no host transfer): for ``jax.jit``, ``jax.vmap`` and
+    ``jax.grad`` through the simulation (gradient tuning). Same arithmetic as :func:`run`
+    with one segment; stores nothing (``cfg.signals`` is ignored).
+    """
+    cfg = cfg._replace(signals=())
+    a = _Args(rig, cparams, reference, disturbance, key, theta0, ref_peak, x0)
+    return _segment(cfg, cfg.n_steps, True, a, None, jnp.asarray(0))[2]
 
 
 def segment_steps_for(n_steps: int, store_every: int = 1, batch: int = 1, work: int = SEGMENT_WORK) -> int:

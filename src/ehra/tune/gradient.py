@@ -97,13 +97,13 @@ def surrogate_rig(rig):
 def loss_and_grad(controller, rig, fields, base_gains, scenarios, *, plant="hifi", duration=5.0):
     """``f(z) -> (loss, grad)``: mean training RMSE [rad] and its gradient w.r.t. ``z`` (d,).
 
-    Built on the same single run as :func:`ehra.sim.simulate` (``ehra.sim.loop.run_batch``)
+    Built on the same single run as :func:`ehra.sim.simulate` (``ehra.sim.loop.outcome``, vmapped)
     on ``rig`` as given (pass :func:`surrogate_rig` for a gradient through the feedback).
     Raises a JAX tracer error where ``make_params`` needs concrete gains.
     """
     from .. import sim as sim_mod
     from ..plant import get_plant
-    from ..sim.loop import LoopConfig, run_batch
+    from ..sim.loop import LoopConfig, outcome
 
     spec = get_controller(controller)
     model = get_plant(plant)
@@ -113,7 +113,7 @@ def loss_and_grad(controller, rig, fields, base_gains, scenarios, *, plant="hifi
     dists = sim_mod.stack([s.disturbance for s in scenarios])
     stats = sim_mod._reference_stats(refs, duration, dt)
     stochastic = any(sim_mod._is_stochastic(rig, s.disturbance) for s in scenarios)
-    cfg = LoopConfig(model, spec, n_steps, 1, 0, stochastic, float(duration))
+    cfg = LoopConfig(model, spec, n_steps, 1, 0, stochastic, float(duration), signals=(), batch=True)
     rig_b = sim_mod.stack([rig] * len(scenarios))
     keys = jnp.stack([jax.random.PRNGKey(int(s.seed)) for s in scenarios])
     periods = [None if getattr(s.reference, "period", None) is None else float(s.reference.period) for s in scenarios]
@@ -122,7 +122,9 @@ def loss_and_grad(controller, rig, fields, base_gains, scenarios, *, plant="hifi
         values = {f.name: _unit_to_value(f, z[i]) for i, f in enumerate(fields)}
         g = dataclasses.replace(base_gains, **values)
         cp = _tree_stack([spec.make_params(rig, g, p) for p in periods])
-        out = run_batch(cfg, rig_b, cp, refs, dists, keys, jnp.asarray(stats[4]), jnp.asarray(stats[0]), None)
+        out = jax.vmap(lambda *a: outcome(cfg, *a))(
+            rig_b, cp, refs, dists, keys, jnp.asarray(stats[4]), jnp.asarray(stats[0])
+        )
         return jnp.mean(out["metrics"]["rmse_rad"])
 
     return jax.jit(jax.value_and_grad(loss))
