@@ -30,7 +30,7 @@ def test_streaming_metrics_match_numpy():
     du = np.abs(np.diff(u, prepend=0.0))
     assert m["chatter_p99_rad_s"] == pytest.approx(np.percentile(du, 99), rel=0.025)
     w = t >= t[-1] + dt - 1.0  # last fifth of a 5-s run
-    assert m["rmse_last20_rad"] == pytest.approx(np.sqrt(np.mean(e[w] ** 2)), rel=1e-12)
+    assert m["rmse_final_window_rad"] == pytest.approx(np.sqrt(np.mean(e[w] ** 2)), rel=1e-12)
 
 
 def test_final_window():

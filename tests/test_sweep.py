@@ -201,7 +201,7 @@ def test_unstable_scenario_recorded_as_failed_not_dropped(baseline):
     assert (good["status"] == "ok").all() and (good["first_bad_step"] == -1).all()
     assert np.isfinite(good[list(METRIC_NAMES)].to_numpy()).all()
     # the load step (at 0.5 s) raises the final-window error; repeats (different noise seeds) differ slightly
-    g = good.groupby("load_pct")["rmse_last20_rad"].mean()
+    g = good.groupby("load_pct")["rmse_final_window_rad"].mean()
     assert g[50] > g[0]
     assert good[good["load_pct"] == 0]["rmse_rad"].nunique() == 6
 

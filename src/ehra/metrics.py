@@ -25,7 +25,9 @@ saturated_frac     -         fraction of samples with |u| at the drive speed lim
 pump_energy_J      J         sum of |D_p (P1 - P2) w_pump| dt (pump shaft energy, ideal pump)
 ================== ========= ==============================================================
 
-Final-window scores carry the suffix ``_last20`` (``rmse_last20_rad`` ...).
+Final-window scores carry the suffix ``_final_window`` (``rmse_final_window_rad`` ...);
+the window's length is ``meta["final_window_s"]`` of a run's Result. (ehra 0.1 named
+them ``*_last20``, which was wrong for runs shorter than 100 s.)
 
 The chatter histogram is not updated sample by sample: the simulation loop keeps the
 ``|du|`` of the steps of a segment (one value per step, a buffer whose size is the
@@ -194,7 +196,7 @@ def _hist_quantile(hist, q):
 def finalize(state: MetricState) -> dict:
     """Scores (a dict of scalars, names as in the module docstring)."""
     out = _finalize_acc(state.whole, "")
-    out.update(_finalize_acc(state.window, "_last20"))
+    out.update(_finalize_acc(state.window, "_final_window"))
     out["chatter_p99_rad_s"] = _hist_quantile(state.hist, 0.99)
     return out
 

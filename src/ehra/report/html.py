@@ -244,7 +244,7 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="")
         "<h2>Figures</h2>",
         _figures(figures, out),
         "<h2>Every score</h2>",
-        "<p>Definitions: <code>ehra.metrics</code>; <code>_last20</code>: the final window (last 20 s, or the "
+        "<p>Definitions: <code>ehra.metrics</code>; <code>_final_window</code>: the final window (last 20 s, or the "
         "last fifth of a run shorter than 100 s).</p>",
         _all_scores(rows),
         "<h2>Study parameters</h2>",

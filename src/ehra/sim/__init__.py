@@ -25,6 +25,7 @@ from ..params import Rig, to_dict
 from ..plant import get_plant
 from ..presets import get_preset
 from ..references import evaluate, paper_case
+from ..metrics import final_window
 from .loop import LoopConfig, run, run_batch, varying_leaves
 from .result import Result
 
@@ -469,6 +470,8 @@ def _meta(rig, spec, gains, model, reference, dist, duration, dt, store_every, d
         "disturbance": to_dict(dist),
         "rig": to_dict(rig),
         "duration": float(duration),
+        # length of the window of the *_final_window scores (ehra.metrics.final_window)
+        "final_window_s": float(final_window(float(duration))),
         "sample_time": dt,
         "store_every": store_every,
         "delay_steps": delay_steps,

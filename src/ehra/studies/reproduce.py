@@ -71,10 +71,10 @@ TABLE_COLUMNS = (
     "max_abs_err_rad",
     "mean_abs_err_rad",
     "std_err_rad",
-    "rmse_last20_rad",
-    "are_last20_pct",
-    "nare_last20_pct",
-    "max_abs_err_last20_rad",
+    "rmse_final_window_rad",
+    "are_final_window_pct",
+    "nare_final_window_pct",
+    "max_abs_err_final_window_rad",
     "effort_rms_rad_s",
     "chatter_p99_rad_s",
     "saturated_frac",
@@ -541,7 +541,7 @@ def build_claims(study: Study, cells: list, rows: list[dict]) -> dict:
             **p,
             "met_strict": bool(strict_met),
             "met_excluding_load_steps": bool(excl_met),
-            "table": {k: row_by[(case, feat)][k] for k in ("rmse_rad", "max_abs_err_rad", "max_abs_err_last20_rad")},
+            "table": {k: row_by[(case, feat)][k] for k in ("rmse_rad", "max_abs_err_rad", "max_abs_err_final_window_rad")},
             "all_controllers_strict_pct": {k: by[(case, k)]["claim1"]["strict_pct"] for k in study.controllers},
         }
         states = cell["claim2"]
@@ -624,20 +624,20 @@ def honesty_notes(study: Study, rows: list[dict], cells: list | None = None) -> 
             f"({win['rmse_rad']:.4g} rad against {f['rmse_rad']:.4g} rad, rank {f['rank_rmse']})."
         ]
         facts = []
-        if f["rmse_last20_rad"] < f["rmse_rad"] * 0.8:
+        if f["rmse_final_window_rad"] < f["rmse_rad"] * 0.8:
             facts.append(
-                f"its error is still falling (last-window RMSE {f['rmse_last20_rad']:.4g} rad vs "
+                f"its error is still falling (last-window RMSE {f['rmse_final_window_rad']:.4g} rad vs "
                 f"{f['rmse_rad']:.4g} rad over the whole run), so learning had not converged"
             )
-        if win["rmse_last20_rad"] < f["rmse_last20_rad"]:
+        if win["rmse_final_window_rad"] < f["rmse_final_window_rad"]:
             facts.append(
                 f"over the last window {win['controller'].upper()} is still better "
-                f"({win['rmse_last20_rad']:.4g} vs {f['rmse_last20_rad']:.4g} rad)"
+                f"({win['rmse_final_window_rad']:.4g} vs {f['rmse_final_window_rad']:.4g} rad)"
             )
         else:
             facts.append(
-                f"over the last window {feat.upper()} is better ({f['rmse_last20_rad']:.4g} vs "
-                f"{win['rmse_last20_rad']:.4g} rad): the whole-run figure is set by the early iterations"
+                f"over the last window {feat.upper()} is better ({f['rmse_final_window_rad']:.4g} vs "
+                f"{win['rmse_final_window_rad']:.4g} rad): the whole-run figure is set by the early iterations"
             )
         sf, sw = share.get((case, feat)), share.get((case, win["controller"]))
         if sf is not None and sw is not None:

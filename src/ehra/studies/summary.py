@@ -46,7 +46,7 @@ DEFAULT_SCORES = (
     "are_pct",
     "nare_pct",
     "max_abs_err_rad",
-    "rmse_last20_rad",
+    "rmse_final_window_rad",
     "effort_rms_rad_s",
     "chatter_p99_rad_s",
 )
