@@ -299,7 +299,7 @@ def fragile_controller():
     pid = get_controller("pid")
 
     def make_params(rig, gains, period):
-        if gains.kp > 500:
+        if gains.kp is not None and gains.kp > 500:
             raise ConfigError(f"gains.kp = {gains.kp}: the design needs kp <= 500")
         return pid.make_params(rig, gains, period)
 
@@ -310,10 +310,8 @@ def fragile_controller():
 
 
 def test_design_failure_is_a_failed_row_and_the_study_finishes(tmp_path, fragile_controller, capsys):
-    from ehra.controllers import get_controller
 
-    kp = get_controller("pid").gains_cls().kp
-    axis = f'[[axis]]\nname = "kp"\npath = "gains.pidfragile.kp"\nvalues = [{min(kp, 400.0)}, 900.0]\n'
+    axis = '[[axis]]\nname = "kp"\npath = "gains.pidfragile.kp"\nvalues = [60.0, 900.0]\n'
     f = _study_file(tmp_path, controllers='["pidfragile"]', items=axis)
     assert _cli("sweep", f, "--out", tmp_path / "o", "--jobs", "1", "--no-progress", "--no-summary") == 0
     from ehra.studies.sweep import read_results

@@ -568,6 +568,9 @@ def test_export_fmu_errors(tmp_path, capsys):
 # ---------------------------------------------------------------------------
 
 
+# expected: the docs' `ehra run --plant-fmu` example runs the paper disturbance against the
+# fixture FMU, which has no leakage input, and ehra says so (tests/test_faults.py checks it)
+@pytest.mark.filterwarnings("ignore:FMU .*the map has no input for the disturbance:UserWarning")
 def test_docs_examples_run(tmp_path, monkeypatch, capsys):
     import re
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 import ehra  # noqa: F401
-from ehra.controllers import list_controllers
 from ehra.references import Sine
 from ehra.sim import simulate_batch
 from ehra.verdict import SATURATED_FRACTION
@@ -18,6 +17,7 @@ DUR = 3.0
 #: (loop gain ~ 2 zeta_h w_h / 3.2, docs/controllers.md): measured 26-168x; the others 1-12x.
 FACTOR = {"pid": 300.0}
 FACTOR_OTHERS = 20.0
+BUILTIN = ("pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff")
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def family():
     names = list(FAMILY)
     rigs = [family_rig(n) for n in names]
     out = {}
-    for c in list_controllers():
+    for c in BUILTIN:  # not list_controllers(): other tests register custom ones in-process
         res = simulate_batch(rigs, c, Sine(amplitude=0.5, frequency=0.5), duration=DUR, store_every=int(DUR * 1000))
         out[c] = res
     return names, out
