@@ -56,7 +56,7 @@ def test_episode_driven_by_pid_reproduces_simulate():
     rig = _quiet_rig()
     n = 300
     ref_run = simulate(rig, "pid", "sinusoidal", plant="hifi", duration=n * 1e-3)
-    env = eg.PositionTrackingEnv("sinusoidal", rig=rig, dtype=np.float64)
+    env = eg.PositionTrackingEnv("sinusoidal", rig=rig, dtype=np.float64, max_episode_steps=n)
     spec = get_controller("pid")
     cp = spec.make_params(rig, make_gains(spec, {}), 2.0)
     step = jax.jit(spec.step)
@@ -73,8 +73,11 @@ def test_episode_driven_by_pid_reproduces_simulate():
         us.append(float(u))
         obs, reward, terminated, truncated, info = env.step(np.array([float(u) / wmax]))
         assert not terminated and not truncated
+        assert ("status" in info) == (k == n - 1)  # the verdict comes with the episode's last step
         thetas.append(info["theta"])
         rewards.append(reward)
+    # the same streaming health figures as the simulation: the same verdict
+    assert info["status"] == ref_run.status and info["verdict"] == ref_run.message
     np.testing.assert_allclose(us, ref_run.signals["u"], rtol=0, atol=1e-9 * wmax)
     np.testing.assert_allclose(thetas[:-1], ref_run.signals["theta"][1:], rtol=0, atol=1e-10)
     # documented reward: -(1 - exp(-(e/e_scale)^2)) - effort_weight a^2 with the true angle
@@ -181,14 +184,14 @@ def test_env_keeps_float64_inside_when_the_caller_turns_x64_off():
 
 def test_vector_info_masks_and_reset_info_match_the_single_env():
     venv = eg.PositionTrackingVectorEnv(num_envs=2, max_episode_steps=2)
-    single = eg.PositionTrackingEnv()
+    single = eg.PositionTrackingEnv(max_episode_steps=2)
     _, info = venv.reset(seed=0)
     _, sinfo = single.reset(seed=0)
     assert set(info) == set(sinfo) | {f"_{k}" for k in sinfo}
     np.testing.assert_array_equal(info["t"], [0.0, 0.0])
     assert info["_t"].dtype == bool and info["_t"].all()
-    _, _, _, _, sinfo = single.step(np.zeros(1))
-    for _ in range(2):
+    for _ in range(2):  # the second step ends the episode: both add status and verdict
+        _, _, _, _, sinfo = single.step(np.zeros(1))
         _, _, _, trunc, info = venv.step(np.zeros((2, 1)))
         assert set(info) == set(sinfo) | {f"_{k}" for k in sinfo}
         assert all(info[f"_{k}"].all() for k in sinfo)
@@ -196,3 +199,25 @@ def test_vector_info_masks_and_reset_info_match_the_single_env():
     _, _, _, _, info = venv.step(np.zeros((2, 1)))  # autoreset step: only t = 0 is reported
     np.testing.assert_array_equal(info["t"], [0.0, 0.0])
     assert info["_t"].all() and not info["_theta"].any()
+
+
+def test_episode_verdict_in_info_single_and_vector():
+    """A policy pinned at full pump speed is never an ``ok`` episode: the last step's info
+    says ``saturated`` (single env; vector env with the ``_status`` mask)."""
+    rig = _quiet_rig()
+    n = 200
+    env = eg.PositionTrackingEnv("sinusoidal", rig=rig, max_episode_steps=n)
+    env.reset(seed=0)
+    for _ in range(n):
+        _, _, terminated, _, info = env.step(np.array([1.0], dtype=np.float32))
+        if terminated:
+            break
+    assert info["status"] != "ok" and "saturated" in info["verdict"]
+    venv = eg.PositionTrackingVectorEnv(2, "sinusoidal", rig=rig, max_episode_steps=n)
+    venv.reset(seed=0)
+    for k in range(n):
+        _, _, term, trunc, info = venv.step(np.ones((2, 1), dtype=np.float32))
+        if k < n - 1 and not term.any():
+            assert "status" not in info
+    assert info["_status"].all() and all(st != "ok" for st in info["status"])
+    assert all("saturated" in m for m in info["verdict"])

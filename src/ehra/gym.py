@@ -75,6 +75,13 @@ after ``max_episode_steps`` (10 s = 10000 steps by default; pass the same
 ``max_episode_steps`` to the constructor when you change the limit). ``reset(seed=s)`` seeds the sensor and disturbance noise; the initial state is
 at rest at ``r(0)`` holding the load (``options={"theta0": x}`` to start elsewhere).
 
+Verdict: the environment accumulates the same streaming health figures as a simulation
+run (:func:`ehra.metrics.health_update` on the true signals) and, on the step that ends an
+episode (terminated, or the ``max_episode_steps``-th step), adds ``info["status"]`` (``ok``,
+``nonfinite``, ``diverged``, ``frozen``, ``unstable``, ``overpressure`` or ``saturated``,
+:mod:`ehra.verdict`) and ``info["verdict"]`` (its message); the vector environment reports
+them with the masks ``_status`` / ``_verdict`` set for the environments whose episode ended.
+
 Version history: v0 -- first version (within v0, ehra 0.1: bounded reward, terminal
 penalty of the worst remaining return, float32 spaces, Gymnasium vector-info masks).
 """
@@ -93,6 +100,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import disturbances as dist_mod
+from . import metrics as met
+from .verdict import judge
 from .errors import ConfigError
 from .plant import PlantInput, get_plant
 from .presets import get_preset
@@ -125,6 +134,7 @@ class EnvState(NamedTuple):
     noise: jax.Array  # band-limited load-noise filter state [N m]
     k: jax.Array  # control step index
     key: jax.Array  # PRNG key of this episode's noise
+    health: Any  # streaming health figures of the episode (ehra.metrics.HealthState)
 
 
 def env_id(case: str) -> str:
@@ -168,7 +178,7 @@ def _functions(plant_name: str, stochastic: bool):
         tl = dist_mod.torque(p.disturbance, 0.0, rig.load.torque, noise0)
         lf = dist_mod.leakage_factor(p.disturbance, 0.0)
         obs, s0, _, _, _ = observe(p, x0, s0, k0, key_steps, jnp.asarray(0.0), tl, lf)
-        return EnvState(x0, s0, noise0, k0, key_steps), jnp.nan_to_num(obs)
+        return EnvState(x0, s0, noise0, k0, key_steps, met.health_init()), jnp.nan_to_num(obs)
 
     def step(p: EnvParams, state: EnvState, action):
         rig = p.rig
@@ -180,6 +190,14 @@ def _functions(plant_name: str, stochastic: bool):
         z = jax.random.normal(jax.random.fold_in(state.key, k), (3,)) if stochastic else jnp.zeros(3)
         tl = dist_mod.torque(p.disturbance, t, rig.load.torque, state.noise)
         lf = dist_mod.leakage_factor(p.disturbance, t)
+        # the sample of step k for the verdict, as in the simulation loop: true signals at
+        # t_k and the command computed there
+        true_k = plant.outputs(state.x, PlantInput(u, tl, lf), rig)
+        ref_k = evaluate(p.reference, t)
+        health = met.health_update(
+            state.health, t, ref_k.r - true_k["theta"], ref_k.r, ref_k.r1, true_k["theta"], u,
+            true_k["p1"], true_k["p2"], rig, p.max_episode_steps * dt,
+        )
         x = integrate(plant.rhs, t, state.x, PlantInput(u, tl, lf), rig, dt, rig.control.substeps, rig.control.method)
         noise = dist_mod.noise_update(state.noise, z[2], p.disturbance, dt) if stochastic else state.noise
         k1 = k + 1
@@ -192,9 +210,20 @@ def _functions(plant_name: str, stochastic: bool):
         worst = -(1.0 + p.effort_weight) * jnp.maximum(p.max_episode_steps - k, 1)
         reward = jnp.where(finite, reward, worst)
         info = {"t": k1 * dt, "theta": true["theta"], "ref": ref.r, "u": u, "load_torque": tl}
-        return EnvState(x, sensor, noise, k1, state.key), jnp.nan_to_num(obs), reward, ~finite, info
+        return EnvState(x, sensor, noise, k1, state.key, health), jnp.nan_to_num(obs), reward, ~finite, info
 
     return jax.jit(reset), jax.jit(step), reset, step
+
+
+_health_final = jax.jit(met.health_finalize)
+
+
+def _episode_verdict(state: EnvState, rig, terminated: bool):
+    """Verdict of the episode that ends with ``state`` (one environment, concrete)."""
+    dt = float(np.asarray(rig.control.sample_time))
+    k = int(np.asarray(state.k))
+    health = {key: np.asarray(v) for key, v in _health_final(state.health, rig).items()}
+    return judge(health, k - 1 if terminated else -1, dt)
 
 
 def _make_params(case, rig, disturbance, e_scale, effort_weight, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS):
@@ -321,6 +350,9 @@ class PositionTrackingEnv(gymnasium.Env):
             info = {k: float(v) for k, v in info.items()}
             obs = np.asarray(obs, dtype=self.dtype)
             reward, terminated = float(reward), bool(terminated)
+            if terminated or int(np.asarray(self._state.k)) >= self.params.max_episode_steps:
+                v = _episode_verdict(self._state, self.params.rig, terminated)
+                info["status"], info["verdict"] = v.status, v.message
         return obs, reward, terminated, False, info
 
     def close(self):
@@ -428,11 +460,22 @@ class PositionTrackingVectorEnv(VectorEnv):
             terminated = np.asarray(terminated, dtype=bool)
             truncated = np.asarray(truncated, dtype=bool)
             raw = {k: np.asarray(v, dtype=np.float64) for k, v in info.items()}
+            ended = terminated | truncated
+            status = np.full(self.num_envs, "", dtype=object)
+            message = np.full(self.num_envs, "", dtype=object)
+            for i in np.nonzero(ended)[0]:  # the verdict of each episode that ends here
+                one = jax.tree.map(lambda a: np.asarray(a)[i], self._state)
+                rig_i = jax.tree.map(lambda a: np.asarray(a)[i], self.params.rig)
+                v = _episode_verdict(one, rig_i, bool(terminated[i]))
+                status[i], message[i] = v.status, v.message
         info = {}
         for k, v in raw.items():
             info[k] = v
             info[f"_{k}"] = np.ones(self.num_envs, dtype=bool) if k == "t" else ~resetting
-        self._autoreset = terminated | truncated
+        if ended.any():
+            info["status"], info["_status"] = status, ended.copy()
+            info["verdict"], info["_verdict"] = message, ended.copy()
+        self._autoreset = ended
         return obs, reward, terminated, truncated, info
 
     def close(self, **kwargs):
