@@ -40,9 +40,9 @@ from .controllers import get_controller, make_gains
 from .errors import ConfigError
 from .params import Effects, Rig
 from .plant import PlantInput, get_plant
-from .presets import get_preset
 from .references import Ref
 from .sensors import measure, sensor_init
+from .sim import _resolve_rig
 from .sim.integrators import integrate
 
 __all__ = ["loop_system", "margins", "PLANTS", "N_FREQ", "NEUTRAL_TOL"]
@@ -56,16 +56,6 @@ NEUTRAL_TOL = 1e-9
 external leakage) sit exactly on the unit circle."""
 
 PLANTS = ("design+drive", "design")
-
-
-def _rig(rig) -> Rig:
-    if rig is None:
-        return get_preset("ehra-rig-v1")
-    if isinstance(rig, str):
-        return get_preset(rig)
-    if not isinstance(rig, Rig):
-        raise ConfigError(f"rig = {rig!r}: expected a Rig or a preset name")
-    return rig
 
 
 def _plant_rig(rig: Rig, plant: str):
@@ -109,7 +99,7 @@ def loop_system(rig=None, controller="pid", gains=None, *, plant: str = "design+
         applied command [rad/s], output the controller's command [rad/s]), ``L = -G``,
         ``A_cl`` (closed-loop state matrix), ``u0`` (operating command [rad/s]).
     """
-    rig = _rig(rig)
+    rig = _resolve_rig(rig)
     spec = get_controller(controller)
     model, prig = _plant_rig(rig, plant)
     g = gains if (gains is not None and not isinstance(gains, dict)) else make_gains(spec, gains)

@@ -220,16 +220,21 @@ def evaluate_population(
         g, why = _valid_gains(spec, rig, base, c, periods)
         gains.append(g if g is not None else base)  # keep the batch shape; the result is discarded
         bad.append(why)
-    res = simulate_batch(
-        rig,
-        spec,
-        [sc.reference for sc in scenarios] * p,
-        [sc.disturbance for sc in scenarios] * p,
-        seeds=[sc.seed for sc in scenarios] * p,
-        plant=plant,
-        gains=[g for g in gains for _ in range(s)],
-        duration=duration,
-    )
+    def run(scen, delay_steps=0):
+        # every candidate on every scenario of ``scen``: one batch, candidate-major
+        return simulate_batch(
+            rig,
+            spec,
+            [sc.reference for sc in scen] * p,
+            [sc.disturbance for sc in scen] * p,
+            seeds=[sc.seed for sc in scen] * p,
+            plant=plant,
+            gains=[g for g in gains for _ in range(len(scen))],
+            duration=duration,
+            delay_steps=delay_steps,
+        )
+
+    res = run(scenarios)
     reasons, excess = violations(res, rig, constraints)
     rmse = np.asarray(res.metrics["rmse_rad"], float).reshape(p, s)
     excess = excess.reshape(p, s).sum(axis=1)
@@ -239,18 +244,7 @@ def evaluate_population(
     sat = np.asarray(res.metrics["saturated_frac"], float).reshape(p, s).max(axis=1)
     nd = min(constraints.delay_scenarios, s)
     if nd:
-        dsc = scenarios[:nd]
-        dres = simulate_batch(
-            rig,
-            spec,
-            [sc.reference for sc in dsc] * p,
-            [sc.disturbance for sc in dsc] * p,
-            seeds=[sc.seed for sc in dsc] * p,
-            plant=plant,
-            gains=[g for g in gains for _ in range(nd)],
-            duration=duration,
-            delay_steps=1,
-        )
+        dres = run(scenarios[:nd], delay_steps=1)
         dreasons, dexcess = violations(dres, rig, constraints)
         excess = excess + dexcess.reshape(p, nd).sum(axis=1)
         for i in range(p):
