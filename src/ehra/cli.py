@@ -21,6 +21,8 @@ COMMANDS = {
     "export-fmu": ("ehra.interop.fmu_export", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),
     "presets": ("ehra.cli_run", "list the rig presets"),
     "margins": ("ehra.cli_margins", "gain, phase and delay margins of the linearised loop of each controller"),
+    "excite": ("ehra.cli_identify", "excitation signals (multisine, PRBS, chirp, steps) within the rig's limits"),
+    "identify": ("ehra.cli_identify", "fit rig parameters to logged data (grey-box output error): rig.toml, report"),
 }
 
 

@@ -402,8 +402,13 @@ def _advice(a: str, b: str, fh: float) -> str:
             "more measured signals (the pressures) or fixing one of them separates them")
 
 
-def _identifiability(names, F_q, corr, rel_sd, fh, corr_limit=0.95, rel_limit=0.5) -> dict:
-    """Plain-words report from the parameters' Fisher information ``F_q`` (scaled)."""
+def _identifiability(names, F_q, corr, rel_sd, fh, corr_limit=0.95, rel_limit=0.5, pair_sd=0.05) -> dict:
+    """Plain-words report from the parameters' Fisher information ``F_q`` (scaled).
+
+    A pair is *not separable* when its correlation is at least ``corr_limit`` in
+    magnitude and one of the two has a relative sd of ``pair_sd`` or more (a correlated
+    pair whose members are both determined to a few percent is reported as such); a
+    parameter is *poorly determined* when its relative sd exceeds ``rel_limit``."""
     evals, evecs = np.linalg.eigh(F_q)
     evals = np.clip(evals, 0.0, None)
     sv = np.sqrt(evals)[::-1]
@@ -413,12 +418,15 @@ def _identifiability(names, F_q, corr, rel_sd, fh, corr_limit=0.95, rel_limit=0.
     n = len(names)
     for i in range(n):
         for j in range(i + 1, n):
-            if abs(corr[i, j]) >= corr_limit:
+            if abs(corr[i, j]) >= corr_limit and max(rel_sd[i], rel_sd[j]) < pair_sd:
+                notes.append(f"{names[i]} and {names[j]} are correlated ({corr[i, j]:+.4f}) but both are determined "
+                             f"(relative sd {100 * rel_sd[i]:.2g} % and {100 * rel_sd[j]:.2g} %).")
+            elif abs(corr[i, j]) >= corr_limit:
                 how = "together" if corr[i, j] > 0 else "against each other"
                 pairs.append({"a": names[i], "b": names[j], "correlation": float(corr[i, j]),
                               "advice": _advice(names[i], names[j], fh)})
                 notes.append(f"{names[i]} and {names[j]} cannot be told apart by these data (correlation "
-                             f"{corr[i, j]:+.3f}: their estimates move {how}); {_advice(names[i], names[j], fh)}.")
+                             f"{corr[i, j]:+.4f}: their estimates move {how}); {_advice(names[i], names[j], fh)}.")
     for i in range(n):
         if not np.isfinite(rel_sd[i]) or rel_sd[i] > rel_limit:
             weak.append({"name": names[i], "relative_sd": float(rel_sd[i]) if np.isfinite(rel_sd[i]) else None})
@@ -427,14 +435,14 @@ def _identifiability(names, F_q, corr, rel_sd, fh, corr_limit=0.95, rel_limit=0.
     small = evecs[:, -1]
     direction = " ".join(f"{c:+.2f} ln({names[k]})" for k, c in sorted(enumerate(small), key=lambda kc: -abs(kc[1]))
                          if abs(c) > 0.1)
-    if not notes:
+    if not pairs and not weak:
         notes.append(f"every parameter is identifiable from these data (no correlation above {corr_limit}, every "
                      f"relative sd below {100 * rel_limit:.0f} %).")
     notes.append(f"weakest direction (smallest singular value {sv[-1]:.3g}, condition number {cond:.3g}): {direction}.")
     return {"singular_values": sv.tolist(), "condition_number": cond, "weakest_direction": small.tolist(),
             "collinear_pairs": pairs, "poorly_determined": weak, "identifiable": not pairs and not weak,
             "notes": notes, "hydraulic_frequency_hz": fh, "correlation_limit": corr_limit,
-            "relative_sd_limit": rel_limit}
+            "relative_sd_limit": rel_limit, "pair_sd_limit": pair_sd}
 
 
 def identify(

@@ -1,0 +1,160 @@
+"""``ehra excite`` and ``ehra identify``: excitation signals and grey-box identification.
+
+``ehra excite --preset BASE --out DIR`` writes ``excitation.csv`` (``time`` [s],
+``reference`` [rad] or ``pump_speed`` [rad/s]), ``excitation.units.json``,
+``excite.json`` (settings, amplitude, every limit and the binding one, crest factor),
+``excitation.png``, ``run.toml`` (``ehra run --config DIR/run.toml`` plays the reference
+in closed loop; its ``timeseries.csv`` is a record for ``ehra identify``) and
+``manifest.json``.
+
+``ehra identify DATA.csv [...] --preset BASE --params NAMES --out DIR`` fits the named
+rig parameters by output error through ehra's own plant and writes ``rig.toml`` (the
+run-config spelling: ``ehra run --config``, ``ehra tune --config`` and the studies take
+it), ``identify.json``, ``report.html`` with PNG plots and ``manifest.json``. Library
+functions: :func:`ehra.identify.excite.excite`, :func:`ehra.identify.identify`
+(``docs/identification.md``).
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+
+
+def _base_args(p):
+    p.add_argument("--preset", help="base rig preset id (default ehra-rig-v1)")
+    p.add_argument("--config", help="run configuration TOML whose preset and [rig.*] tables give the base rig")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key of the base, e.g. rig.actuator.inertia=0.12 (repeatable)")
+
+
+def _base_table(args) -> dict:
+    from .config import apply_override, load_toml, parse_override
+
+    table = load_toml(args.config) if args.config else {}
+    if args.preset:
+        table["preset"] = args.preset
+    for item in args.set:
+        path, value = parse_override(item)
+        apply_override(table, path, value)
+    return table
+
+
+def _base_rig(table: dict):
+    from .params import Rig, from_dict
+    from .presets import get_preset
+
+    rig = get_preset(table.get("preset", "ehra-rig-v1"))
+    return from_dict(Rig, table.get("rig", {}), base=rig, prefix="rig")
+
+
+def configure_excite(p):
+    from .identify.excite import KINDS
+
+    _base_args(p)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--kind", choices=KINDS, default="multisine", help="signal (default multisine)")
+    p.add_argument("--target", choices=["reference", "pump"], default="reference",
+                   help="angle reference for the rig's position controller (default) or open-loop pump speed command")
+    p.add_argument("--duration", type=float, default=20.0, help="length [s] (default 20)")
+    p.add_argument("--f-min", type=float, default=0.2, help="lowest frequency [Hz] (default 0.2)")
+    p.add_argument("--f-max", type=float, default=10.0, help="highest frequency [Hz] (default 10)")
+    p.add_argument("--period", type=float, help="multisine period [s] (default: duration minus lead-in)")
+    p.add_argument("--hold", type=float, default=0.5, help="steps: time per level [s] (default 0.5)")
+    p.add_argument("--amplitude", type=float, help="amplitude [rad or rad/s] (default: the largest the limits allow)")
+    p.add_argument("--stroke-fraction", type=float, default=0.5, help="share of the half stroke used (default 0.5)")
+    p.add_argument("--speed-fraction", type=float, default=0.6, help="share of the drive speed limit (default 0.6)")
+    p.add_argument("--pressure-fraction", type=float, default=0.6,
+                   help="share of the pressure limit (relief crack or sensor range; default 0.6)")
+    p.add_argument("--lead-in", type=float, default=1.0, help="rest + fade-in at the start [s] (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random steps (default 0)")
+    p.add_argument("--plant", choices=["hifi", "design"], default="hifi", help="plant of run.toml (default hifi)")
+    p.add_argument("--controller", default="pid", help="controller of run.toml (default pid)")
+
+
+def main_excite(args) -> int:
+    from ._atomic import check_out_dir
+    from .identify.excite import ExciteSpec, excite
+    from .identify.report import EXCITE_FILES, write_excite
+
+    out = check_out_dir(args.out, "--out", owned=EXCITE_FILES)
+    table = _base_table(args)
+    rig = _base_rig(table)
+    spec = ExciteSpec(kind=args.kind, target=args.target, duration=args.duration, f_min=args.f_min,
+                      f_max=args.f_max, period=args.period, hold=args.hold, amplitude=args.amplitude,
+                      stroke_fraction=args.stroke_fraction, speed_fraction=args.speed_fraction,
+                      pressure_fraction=args.pressure_fraction, lead_in=args.lead_in, seed=args.seed)
+    exc = excite(rig, spec)
+    cmd = "ehra " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["excite"] else ""
+    write_excite(exc, out, rig.preset, plant=args.plant, controller=args.controller, command=cmd,
+                 rig_table=table.get("rig"))
+    lim = exc.limits
+    print(f"{spec.kind} {spec.target}: amplitude {exc.amplitude:.4g} {exc.unit} (binding limit: {lim['binding']}; "
+          f"peak pump {lim['peak_pump_speed_rad_s']:.4g} rad/s, peak dp {lim['peak_pressure_difference_pa'] / 1e6:.3g} "
+          f"MPa, peak angle {lim['peak_angle_rad']:.3g} rad), crest factor {exc.crest_factor:.3f}; wrote {out}")
+    return 0
+
+
+def configure_identify(p):
+    p.add_argument("data", nargs="+", help="record CSV file(s) to fit (several: fitted together)")
+    _base_args(p)
+    p.add_argument("--params", required=True,
+                   help="comma-separated rig parameters to identify, e.g. actuator.inertia,fluid.bulk_modulus_design")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--plant", choices=["design", "hifi"], default="design", help="plant model fitted (default design)")
+    p.add_argument("--columns", help="column map role=column[:unit],... roles time, input, theta, p1, p2, "
+                   "motor_speed, load_torque; units e.g. ms, deg, rpm, bar, kPa (default: ehra run's timeseries.csv names)")
+    p.add_argument("--input", choices=["command", "motor_speed"], default="command",
+                   help="the input column is the pump speed command (default) or the measured motor speed "
+                   "(the drive model is then bypassed)")
+    p.add_argument("--signals", help="fitted signals among theta, dp, p1, p2, motor_speed (default theta and dp "
+                   "when the pressures are logged)")
+    p.add_argument("--validate", action="append", default=[], metavar="CSV",
+                   help="held-out record for validation (repeatable)")
+    p.add_argument("--holdout", type=float,
+                   help="fraction of the end of each record held out for validation (default 0.2 without --validate)")
+    p.add_argument("--segment", type=float, help="multiple-shooting segment length [s] (default: one segment)")
+    p.add_argument("--loss", choices=["linear", "soft_l1", "huber", "cauchy", "arctan"], default="linear",
+                   help="least-squares loss (robust ones against outliers; default linear)")
+    p.add_argument("--f-scale", type=float, default=3.0, help="robust loss: residual [noise sd] where it flattens")
+    p.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI", help="bounds of a parameter")
+    p.add_argument("--max-nfev", type=int, default=50, help="evaluations per pass (default 50)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+
+
+def main_identify(args) -> int:
+    from ._atomic import check_out_dir
+    from .errors import ConfigError
+    from .identify import identify, load_record, parse_columns
+    from .identify.report import IDENTIFY_FILES, write_identify
+
+    out = check_out_dir(args.out, "--out", owned=IDENTIFY_FILES)
+    table = _base_table(args)
+    rig = _base_rig(table)
+    cols = parse_columns(args.columns)
+    recs = [load_record(p, cols, rig, args.input) for p in args.data]
+    vals = [load_record(p, cols, rig, args.input) for p in args.validate]
+    bounds = {}
+    for b in args.bound:
+        name, _, rng = b.partition("=")
+        try:
+            lo, hi = (float(v) for v in rng.split(":"))
+        except ValueError:
+            raise ConfigError(f"--bound {b!r}: expected NAME=LO:HI with numbers") from None
+        bounds[name.strip()] = (lo, hi)
+    holdout = args.holdout if args.holdout is not None else (0.0 if vals else 0.2)
+    signals = tuple(s.strip() for s in args.signals.split(",") if s.strip()) if args.signals else None
+    names = [s.strip() for s in args.params.split(",") if s.strip()]
+    res = identify(recs, rig, names, plant=args.plant, signals=signals, segment_duration=args.segment,
+                   holdout=holdout, validate=vals, loss=args.loss, f_scale=args.f_scale, bounds=bounds,
+                   max_nfev=args.max_nfev)
+    cmd = "ehra " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["identify"] else ""
+    write_identify(res, out, base_table=table, command=cmd, plots=not args.no_plots)
+    print(res.table())
+    for note in res.identifiability["notes"]:
+        print(f"- {note}")
+    for sc in res.validation:
+        figs = ", ".join(f"{s} fit {v['fit_percent']:.1f} %" for s, v in sc["signals"].items())
+        print(f"validation {sc['record']}: {figs}")
+    print(f"wrote {out}/rig.toml ({res.info['wall_s']:.1f} s)")
+    return 0
