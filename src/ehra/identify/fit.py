@@ -265,9 +265,10 @@ class _Problem:
         for b, x0s, dt, wc in zip(self.blocks, xs, self.dts, self.wc):
             ys, xe = simulate_segments(self.model, self.rig, jnp.asarray(q), jnp.asarray(x0s), b.u, b.tl, dt)
             ys, xe = np.asarray(ys), np.asarray(xe)
-            out.append(((ys - b.y) * self.w).ravel())
+            # a diverged simulation (a wild trial step) gives huge residuals: the step is refused
+            out.append(np.nan_to_num(((ys - b.y) * self.w).ravel(), nan=1e12, posinf=1e12, neginf=-1e12))
             if b.m > 1:
-                out.append(((xe[:-1] - x0s[1:]) * wc).ravel())
+                out.append(np.nan_to_num(((xe[:-1] - x0s[1:]) * wc).ravel(), nan=1e12, posinf=1e12, neginf=-1e12))
         return np.concatenate(out)
 
     def jacobian(self, z):
@@ -553,11 +554,24 @@ def identify(
     for i, s in enumerate(specs):
         lo[i] = s.to_q(s.lower) if (not s.log or s.lower > 0) else -np.inf
         hi[i] = s.to_q(s.upper) if np.isfinite(s.upper) else np.inf
+    if any(b.m > 1 for b in blocks):
+        _chain_initial_states(model, sim_rig, blocks, [r.dt for r in fit_recs])
+        prob = _Problem(model, sim_rig, blocks, sigma, 10.0, [r.dt for r in fit_recs])
     z = prob.z0()
+    # Levenberg-Marquardt (MINPACK) converges in far fewer evaluations than the bounded
+    # trust-region methods on the multiple-shooting problems here (docs/identification.md);
+    # it takes no bounds or robust loss, so those use scipy's 'dogbox'
+    method = "lm" if loss == "linear" and not bounds else "dogbox"
     nfev, history = 0, []
     for p in range(max(1, passes)):
-        sol = least_squares(prob.residual, z, jac=prob.jacobian, bounds=(lo, hi), method="trf", loss=loss,
-                            f_scale=f_scale, x_scale="jac", max_nfev=max_nfev)
+        if method == "lm":
+            sol = least_squares(prob.residual, z, jac=prob.jacobian, method="lm", x_scale="jac", max_nfev=max_nfev)
+            if np.any(sol.x < lo) or np.any(sol.x > hi):  # left the bounds: again, bounded, from inside
+                method = "dogbox"
+                z = np.clip(sol.x, lo + 1e-9, hi - 1e-9)
+        if method != "lm":
+            sol = least_squares(prob.residual, z, jac=prob.jacobian, bounds=(lo, hi), method=method, loss=loss,
+                                f_scale=f_scale, x_scale="jac", max_nfev=max_nfev)
         z = sol.x
         nfev += sol.nfev
         r = prob.residual(z)
@@ -565,7 +579,7 @@ def identify(
         n_s = len(signals)
         rs = r[mask].reshape(-1, n_s) / prob.w
         new_sigma = {s: float(np.sqrt(np.mean(rs[:, i] ** 2))) for i, s in enumerate(signals)}
-        history.append({"pass": p + 1, "sigma_used": dict(prob.sigma), "cost": float(sol.cost), "nfev": int(sol.nfev),
+        history.append({"pass": p + 1, "method": method, "sigma_used": dict(prob.sigma), "cost": float(sol.cost), "nfev": int(sol.nfev),
                         "status": int(sol.status), "message": str(sol.message)})
         if p < passes - 1:
             prob.set_sigma({s: max(v, 1e-12) for s, v in new_sigma.items()})
@@ -654,6 +668,19 @@ def identify(
         sigma=dict(prob.sigma), identifiability=ident, fit_scores=fit_scores, validation=val_scores, info=info,
         traces=traces,
     )
+
+
+def _chain_initial_states(model, rig, blocks, dts):
+    """Start values of the segment states: the first from the measurements, every next
+    one the end of the previous segment simulated at the start parameters (the chain is
+    continuous at the start, the fit then lets the segments part where the data say so)."""
+    q0 = jnp.zeros(len(model.specs))
+    for b, dt in zip(blocks, dts):
+        x = b.x0[0]
+        for j in range(1, b.m):
+            _, xe = simulate_segments(model, rig, q0, jnp.asarray(x)[None], b.u[j - 1: j], b.tl[j - 1: j], dt)
+            x = np.asarray(xe)[0]
+            b.x0[j] = x
 
 
 def _advance(model, rig, q, rec: Record, x0):

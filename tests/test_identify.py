@@ -1,0 +1,277 @@
+"""ehra.identify: excitation limits, data checks, recovery and coverage of the 95 %
+intervals, an unidentifiable pair, rig.toml round trip through ``ehra run --config``.
+
+Short records on the design plant with sensor noise and quantisation on; the fit is
+compiled once and reused across seeds and parameter sets (the data are arguments)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import ehra
+from ehra import references as R
+from ehra.identify import DataError, Record, identify, load_record, parse_columns
+from ehra.identify.excite import ExciteSpec, excite
+from ehra.errors import ConfigError
+from ehra.params import replace_path
+from ehra.sim import simulate
+
+NAMES = ["actuator.inertia", "fluid.bulk_modulus_design", "actuator.internal_leakage"]
+SETS = [(0.12, 0.8e9, 3.0e-13), (0.09, 1.0e9, 1.5e-13)]
+SEEDS = 8
+DURATION = 3.0
+
+
+@pytest.fixture(scope="module")
+def base():
+    r = ehra.get_preset("ehra-rig-v1-design")
+    return dataclasses.replace(r, sensors=dataclasses.replace(r.sensors, noise=True, quantise=True))
+
+
+def _true(base, vals, names=NAMES):
+    rig = base
+    for n, v in zip(names, vals):
+        rig = replace_path(rig, n, v)
+    return rig
+
+
+def _record(rig, seed, ref=None, duration=DURATION, name="syn"):
+    # a random offset per seed: the encoder's quantisation error differs between seeds
+    # (with the same path it would be the same error every time, not noise)
+    offset = float(np.random.default_rng(seed).uniform(0.0, 0.02))
+    s = simulate(rig, "pid", ref or R.Sine(amplitude=0.3, frequency=1.5, offset=offset), "none", plant="design",
+                 duration=duration, seed=seed).signals
+    return Record(name, s["t"], s["u"], s["meas_theta"], s["meas_p1"], s["meas_p2"])
+
+
+@pytest.fixture(scope="module")
+def coverage_runs(base):
+    out = []
+    for vals in SETS:
+        true = _true(base, vals)
+        for seed in range(SEEDS):
+            res = identify(_record(true, seed), base, NAMES, plant="design", keep_traces=False)
+            out.append((np.array(vals), res))
+    return out
+
+
+def test_recovery_and_coverage(coverage_runs):
+    """True values inside the 95 % intervals at about the nominal rate, and the
+    standardised errors (est - true)/sd with mean square about 1 (intervals neither too
+    narrow nor too wide). Bounds: 2 x 8 seeds x 3 parameters = 48 intervals; misses ~
+    Binomial(48, 0.05) (mean 2.4, sd 1.5): at most 7 allowed (P(X > 7) < 0.4 %); mean of
+    z^2 over 48 values of a chi^2_1 has sd 0.2: [0.4, 1.8] is -3 .. +4 sd."""
+    inside, z2 = [], []
+    for true, res in coverage_runs:
+        assert res.names == NAMES
+        inside += list((res.ci95[:, 0] <= true) & (true <= res.ci95[:, 1]))
+        z2 += list(((res.estimate - true) / res.std) ** 2)
+        # every estimate within 5 % of the truth (the intervals are ~1 % wide)
+        assert np.all(np.abs(res.estimate / true - 1) < 0.05), (res.estimate, true)
+    misses = len(inside) - int(np.sum(inside))
+    assert misses <= 7, f"{misses} of {len(inside)} intervals miss the true value"
+    assert 0.4 < np.mean(z2) < 1.8, np.mean(z2)
+
+
+def test_result_fields(coverage_runs):
+    true, res = coverage_runs[0]
+    d = res.to_dict()
+    assert [p["name"] for p in d["parameters"]] == NAMES
+    assert np.allclose(np.diag(res.correlation), 1.0)
+    assert np.all(np.abs(res.correlation) <= 1 + 1e-9)
+    # the residual variance in noise units is about 1 after the noise re-estimation
+    assert 0.8 < res.info["residual_variance"] < 1.25
+    sc = res.fit_scores[0]["signals"]
+    assert sc["theta"]["fit_percent"] > 99
+    # the fit is noise-limited: the residuals are the sensors' noise (sqrt(2) x 25 kPa on
+    # the pressure difference; encoder step / sqrt(12) on the angle)
+    assert sc["dp"]["rms_error"] == pytest.approx(np.sqrt(2) * 25e3, rel=0.1)
+    assert sc["theta"]["rms_error"] == pytest.approx(2 * np.pi / 2**17 / np.sqrt(12), rel=0.2)
+    # correct model structure: white residuals for the pressure (pure sensor noise)
+    assert sc["dp"]["autocorr_outside"] <= 3
+
+
+def test_unidentifiable_pair_reported(base):
+    """Bulk modulus and chamber-1 volume from a small-stroke record: the data see
+    only beta (1/V1 + 1/V2), so the pair is reported as not separable."""
+    true = _true(base, (0.8e9,), ["fluid.bulk_modulus_design"])
+    rec = _record(true, 1, R.Sine(amplitude=0.05, frequency=2.0), duration=3.0)
+    res = identify(rec, base, ["fluid.bulk_modulus_design", "actuator.volume_1"], plant="design", keep_traces=False)
+    ident = res.identifiability
+    assert not ident["identifiable"]
+    assert {(p["a"], p["b"]) for p in ident["collinear_pairs"]} == {("fluid.bulk_modulus_design", "actuator.volume_1")}
+    assert abs(res.correlation[0, 1]) > 0.99
+    assert any("cannot be told apart" in n and "stroke" in n for n in ident["notes"])
+    assert ident["condition_number"] > 100
+
+
+def test_multiple_shooting_agrees(base):
+    """Segments of 0.5 s joined by continuity residuals: the estimates agree with single
+    shooting within half a standard deviation, and the intervals are not narrower (the
+    soft joins give away some of the information of the long-term drift: the leakage's
+    interval is wider, docs/identification.md)."""
+    true = _true(base, SETS[0])
+    rec = _record(true, 3)
+    one = identify(rec, base, NAMES, plant="design", keep_traces=False)
+    ms = identify(rec, base, NAMES, plant="design", segment_duration=0.5, keep_traces=False)
+    assert ms.info["segments"] == [6]
+    assert np.all(np.abs(ms.estimate - one.estimate) < 0.5 * ms.std), (ms.estimate, one.estimate, ms.std)
+    assert np.all(ms.std >= 0.9 * one.std)
+    assert np.all((ms.ci95[:, 0] <= true_vals(SETS[0])) & (true_vals(SETS[0]) <= ms.ci95[:, 1]))
+
+
+def true_vals(vals):
+    return np.array(vals)
+
+
+def test_excite_limits(base):
+    rig = ehra.get_preset("ehra-rig-v1")
+    for kind in ("multisine", "prbs", "chirp", "steps"):
+        e = excite(rig, kind=kind, duration=6.0, f_max=8.0)
+        lim = e.limits
+        da, dp = float(rig.actuator.displacement), float(rig.pump.displacement)
+        # the binding limit is met with equality, the others hold
+        w = np.max(np.abs(np.gradient(e.value, e.t))) * da / dp
+        assert w <= 0.6 * float(rig.drive.speed_limit) * (1 + 1e-6)
+        assert np.max(np.abs(e.value)) <= 0.5 * 2.0 * (1 + 1e-9)
+        assert lim["peak_pressure_difference_pa"] <= 0.6 * lim["pressure_limit_pa"] * (1 + 1e-6)
+        assert lim["binding"] in ("stroke", "pump_speed", "pressure")
+        assert np.allclose(e.value[e.t < 0.5], 0.0)  # at rest during the first half of the lead-in
+    with pytest.raises(ConfigError, match="exceeds the rig's"):
+        excite(rig, kind="multisine", amplitude=1.0)
+
+
+def test_multisine_band_and_crest():
+    rig = ehra.get_preset("ehra-rig-v1")
+    spec = ExciteSpec(kind="multisine", duration=11.0, lead_in=1.0, f_min=0.5, f_max=5.0)
+    e = excite(rig, spec)
+    x = e.value[(e.t >= 1.0)][:-1]  # one period, 10 s
+    X = np.abs(np.fft.rfft(x)) / x.size
+    f = np.fft.rfftfreq(x.size, 1e-3)
+    inband = (f >= 0.5 - 1e-9) & (f <= 5.0 + 1e-9)
+    assert np.sum(X[~inband] ** 2) < 1e-12 * np.sum(X[inband] ** 2)
+    lines = X[inband][X[inband] > 1e-9]
+    assert lines.size == 46 and np.ptp(lines) < 1e-9 * lines.max()  # flat amplitude spectrum
+    assert e.crest_factor < 1.7  # Schroeder phases + clipping; a random-phase multisine is ~3
+
+
+def _write_csv(path, rec, **cols):
+    import pandas as pd
+
+    data = {"time": rec.t, "pump_speed": rec.u, "meas_theta": rec.theta, "meas_p1": rec.p1, "meas_p2": rec.p2}
+    data.update(cols)
+    pd.DataFrame(data).to_csv(path, index=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def small_record(base):
+    return _record(_true(base, SETS[0]), 0, duration=1.0)
+
+
+def test_bad_data_errors(tmp_path, small_record, base):
+    rec = small_record
+    ok = _write_csv(tmp_path / "ok.csv", rec)
+    assert load_record(ok, rig=base).n == rec.n
+    t = rec.t.copy()
+    t[100:] += 0.01
+    with pytest.raises(DataError, match=r"column 'time'.*irregular step.*row 102"):
+        load_record(_write_csv(tmp_path / "gap.csv", rec, time=t), rig=base)
+    t = rec.t.copy()
+    t[50] = t[48]
+    with pytest.raises(DataError, match="not strictly increasing at row 52"):
+        load_record(_write_csv(tmp_path / "mono.csv", rec, time=t), rig=base)
+    th = rec.theta.copy()
+    th[10] = np.nan
+    with pytest.raises(DataError, match=r"column 'meas_theta' \(theta\).*non-finite.*row 12"):
+        load_record(_write_csv(tmp_path / "nan.csv", rec, meas_theta=th), rig=base)
+    p = np.minimum(rec.p1, np.quantile(rec.p1, 0.9))
+    with pytest.raises(DataError, match=r"'meas_p1'.*saturated.*maximum"):
+        load_record(_write_csv(tmp_path / "sat.csv", rec, meas_p1=p), rig=base)
+    with pytest.raises(DataError, match=r"'meas_theta'.*expected radians.*deg"):
+        load_record(_write_csv(tmp_path / "deg.csv", rec, meas_theta=np.degrees(rec.theta) * 30), rig=base)
+    with pytest.raises(DataError, match=r"'meas_p1'.*expected gauge pressures in Pa.*bar"):
+        load_record(_write_csv(tmp_path / "bar.csv", rec, meas_p1=rec.p1 / 1e5), rig=base)
+    with pytest.raises(DataError, match=r"'pump_speed'.*rpm"):
+        load_record(_write_csv(tmp_path / "rpm.csv", rec, pump_speed=rec.u * 60 / (2 * np.pi) + 400), rig=base)
+    with pytest.raises(DataError, match=r"time in ms"):
+        load_record(_write_csv(tmp_path / "ms.csv", rec, time=rec.t * 1e3), rig=base)
+    with pytest.raises(DataError, match="column 'angle' .*is missing"):
+        load_record(ok, parse_columns("theta=angle:deg"), rig=base)
+    with pytest.raises(DataError, match="unknown unit"):
+        parse_columns("theta=angle:furlong")
+    with pytest.raises(DataError, match="is a Pa unit but theta"):
+        parse_columns("theta=angle:bar")
+
+
+def test_unit_conversion(tmp_path, small_record, base):
+    rec = small_record
+    import pandas as pd
+
+    pd.DataFrame({"t_ms": rec.t * 1e3, "cmd": rec.u * 60 / (2 * np.pi), "ang": np.degrees(rec.theta),
+                  "pa": rec.p1 / 1e5, "pb": rec.p2 / 1e6}).to_csv(tmp_path / "u.csv", index=False)
+    got = load_record(tmp_path / "u.csv", parse_columns("time=t_ms:ms,input=cmd:rpm,theta=ang:deg,p1=pa:bar,p2=pb:MPa"),
+                      rig=base)
+    for a, b in ((got.t, rec.t), (got.u, rec.u), (got.theta, rec.theta), (got.p1, rec.p1), (got.p2, rec.p2)):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_cli_identify_rig_toml_round_trip(tmp_path, base, small_record):
+    """``ehra identify`` on a CSV, then ``ehra run --config rig.toml`` runs the identified
+    rig (its resolved config holds the estimates)."""
+    import tomllib
+
+    from ehra.cli import main
+
+    rec = _record(_true(base, SETS[0]), 5, duration=2.0)
+    csv = _write_csv(tmp_path / "rec.csv", rec)
+    out = tmp_path / "id"
+    rc = main(["identify", str(csv), "--preset", "ehra-rig-v1-design", "--set", "rig.sensors.noise=true",
+               "--set", "rig.sensors.quantise=true", "--params", ",".join(NAMES), "--out", str(out), "--no-plots"])
+    assert rc == 0
+    files = {p.name for p in out.iterdir()}
+    assert {"rig.toml", "identify.json", "report.html", "manifest.json"} <= files
+    data = json.loads((out / "identify.json").read_text())
+    est = {p["name"]: p["estimate"] for p in data["parameters"]}
+    assert abs(est["actuator.inertia"] / 0.12 - 1) < 0.05
+    assert data["validation"] and data["validation"][0]["signals"]["theta"]["fit_percent"] > 95
+    table = tomllib.loads((out / "rig.toml").read_text())
+    assert table["rig"]["actuator"]["inertia"] == pytest.approx(est["actuator.inertia"], rel=1e-12)
+    run_out = tmp_path / "run"
+    assert main(["run", "--config", str(out / "rig.toml"), "--duration", "0.5", "--out", str(run_out),
+                 "--no-plots"]) == 0
+    resolved = tomllib.loads((run_out / "config.toml").read_text())
+    assert resolved["plant"] == "design"
+    assert resolved["rig"]["actuator"]["inertia"] == pytest.approx(est["actuator.inertia"], rel=1e-12)
+    assert resolved["rig"]["fluid"]["bulk_modulus_design"] == pytest.approx(est["fluid.bulk_modulus_design"], rel=1e-12)
+
+
+def test_cli_excite_run_toml(tmp_path):
+    """``ehra excite`` writes a CSV that ehra's CSV reference reads back exactly, and a
+    run.toml that ``ehra run`` accepts."""
+    from ehra.cli import main
+    from ehra.config import load_toml, resolve
+
+    out = tmp_path / "ex"
+    assert main(["excite", "--preset", "ehra-rig-v1", "--kind", "prbs", "--duration", "3", "--f-max", "5",
+                 "--out", str(out)]) == 0
+    meta = json.loads((out / "excite.json").read_text())
+    assert meta["limits"]["binding"] in ("stroke", "pump_speed", "pressure")
+    rc = resolve(load_toml(out / "run.toml"))
+    data = np.loadtxt(out / "excitation.csv", delimiter=",", skiprows=1)
+    r = np.array([float(R.evaluate(rc.reference, float(t)).r) for t in data[::250, 0]])
+    assert np.allclose(r, data[::250, 1], atol=1e-6)
+    assert rc.duration == pytest.approx(3.0)
+
+
+def test_param_errors(base, small_record):
+    with pytest.raises(ConfigError, match="unknown field 'inertiaa'"):
+        identify(small_record, base, ["actuator.inertiaa"])
+    with pytest.raises(ConfigError, match="static"):
+        identify(small_record, base, ["effects.friction"])
+    with pytest.raises(DataError, match="not logged"):
+        identify(dataclasses.replace(small_record, p1=None), base, ["actuator.inertia"], signals=("theta", "dp"))
