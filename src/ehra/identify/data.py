@@ -108,7 +108,9 @@ def parse_columns(spec: str | None) -> dict:
     """``"time=t:ms,input=cmd:rpm,theta=angle:deg"`` -> ``{role: (column, unit)}``.
 
     Roles: time, input, theta, p1, p2, motor_speed, load_torque. The unit (after the
-    last ``:``) is one of :data:`UNITS` (default: the role's SI unit)."""
+    last ``:``) is one of :data:`UNITS` (default: the role's SI unit). An empty column
+    (``load_torque=``) leaves an optional role out even where a column of its default
+    name exists."""
     out = {}
     if not spec:
         return out
@@ -171,6 +173,10 @@ def load_record(path, columns: dict | None = None, rig=None, input_kind: str = "
     for role, (si, required, defaults) in ROLES.items():
         if role in columns:
             col, unit = columns[role]
+            if col == "":
+                if required:
+                    raise DataError(f"--columns {role}=: {role} is required: expected a column name")
+                continue  # role=  (empty): not used even if a default-named column exists
             if col not in df.columns:
                 raise DataError(f"{path}: column {col!r} (for {role}) is missing: the file has {list(df.columns)}")
         else:

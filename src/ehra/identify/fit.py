@@ -141,7 +141,7 @@ def _block(rec: Record, plant: str, rig, signals, seg_samples: int | None) -> _B
     n = rec.n
     m = 1 if not seg_samples else max(1, n // int(seg_samples))
     L = n // m
-    tl = rec.load_torque if rec.load_torque is not None else np.full(n, float(rig.load.torque))
+    tl = rec.load_torque if rec.load_torque is not None else np.zeros(n)  # else: the rig's load.torque
     y = np.stack([rec.signal(s) for s in signals], axis=-1)
     x0 = np.stack([state_from_measurement(plant, rig, rec, j * L) for j in range(m)])
     return _Block(rec, m, L, rec.u[: m * L].reshape(m, L), tl[: m * L].reshape(m, L),
@@ -320,7 +320,7 @@ class _Problem:
 
 def replay(model: FitModel, rig, q, rec: Record, x0) -> np.ndarray:
     """Simulated signals ``(n, n_s)`` of a whole record from state ``x0`` (one segment)."""
-    tl = rec.load_torque if rec.load_torque is not None else np.full(rec.n, float(rig.load.torque))
+    tl = rec.load_torque if rec.load_torque is not None else np.zeros(rec.n)
     ys, _ = simulate_segments(model, rig, jnp.asarray(q), jnp.asarray(x0)[None], rec.u[None], tl[None], rec.dt)
     return np.asarray(ys)[0]
 
@@ -532,7 +532,14 @@ def identify(
                 raise DataError(f"{r.name}: signal {s!r} is fitted but not logged (map its column(s) with --columns)")
     specs = param_specs(rig, list(params), bounds)
     sim_rig = _sim_rig(rig, plant, input_kind)
-    model = FitModel(get_plant(plant), specs, signals, len(get_plant(plant).state_names))
+    loads = {r.load_torque is not None for r in records + validate}
+    if len(loads) > 1:
+        raise DataError("identify: some records have a load torque column and some do not: expected all or none")
+    measured_load = loads.pop()
+    if measured_load and "load.torque" in params:
+        raise ConfigError("--params load.torque: the records give the load torque (a load_torque column): "
+                          "expected it not identified, or the column not mapped")
+    model = FitModel(get_plant(plant), specs, signals, len(get_plant(plant).state_names), measured_load)
     fit_recs, held = [], []
     for r in records:
         if holdout > 0 and not validate:
@@ -684,6 +691,6 @@ def _chain_initial_states(model, rig, blocks, dts):
 
 
 def _advance(model, rig, q, rec: Record, x0):
-    tl = rec.load_torque if rec.load_torque is not None else np.full(rec.n, float(rig.load.torque))
+    tl = rec.load_torque if rec.load_torque is not None else np.zeros(rec.n)
     _, xe = simulate_segments(model, rig, q, jnp.asarray(x0)[None], rec.u[None], tl[None], rec.dt)
     return np.asarray(xe)[0]

@@ -160,6 +160,7 @@ class FitModel(NamedTuple):
     specs: tuple
     signals: tuple
     n_x: int
+    measured_load: bool = False  # False: the load torque is the rig's load.torque (may be identified)
 
 
 def _signal(out, name):
@@ -180,7 +181,9 @@ def simulate_segment(model: FitModel, rig, q, x0, u, tl, dt):
     x0 : array, shape (n_x,)
         State at the segment's first sample.
     u, tl : array, shape (L,)
-        Input [rad/s] and load torque [N m] at the segment's samples.
+        Input [rad/s] and load torque [N m] at the segment's samples (without a
+        measured load, ``model.measured_load = False``: added to the rig's
+        ``load.torque``, so that an identified load torque acts).
     dt : float
         Sample time [s].
 
@@ -203,6 +206,8 @@ def simulate_segment(model: FitModel, rig, q, x0, u, tl, dt):
         x_new = integrate(plant.rhs, 0.0, x, PlantInput(uk, tlk, 1.0), r, dt, substeps, method)
         return (x_new, uk), y
 
+    if not model.measured_load:
+        tl = tl + r.load.torque
     (x_end, _), ys = jax.lax.scan(step, (x0, u[0]), (u, tl))
     return ys, x_end
 
