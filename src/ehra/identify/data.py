@@ -201,7 +201,7 @@ def load_record(path, columns: dict | None = None, rig=None, input_kind: str = "
                             f"at row {i + 2} ({raw[i]!r}): expected finite numbers in {unit or si} (fill or cut the gap)")
         arrays[role] = raw * (UNITS[unit][1] if unit else 1.0)
         units_used[role] = (col, unit or si)
-    rec = Record(name=path.name, t=arrays["time"], u=arrays["input"], theta=arrays["theta"],
+    rec = Record(name=str(path), t=arrays["time"], u=arrays["input"], theta=arrays["theta"],
                  p1=arrays.get("p1"), p2=arrays.get("p2"), motor_speed=arrays.get("motor_speed"),
                  load_torque=arrays.get("load_torque"), input_kind=input_kind)
     if check:

@@ -461,6 +461,7 @@ def identify(
     bounds=None,
     max_nfev: int = 50,
     passes: int = 2,
+    warm_start: float | None = 4.0,
     keep_traces: bool = True,
 ) -> IdentifyResult:
     """Fit the rig parameters ``params`` to logged ``records`` by output error.
@@ -497,6 +498,10 @@ def identify(
         Function evaluations per pass.
     passes : int
         Fits with re-estimated noise levels (default 2: the rig's figures, then the residuals').
+    warm_start : float or None
+        Growing horizon [s]: fit the first ``warm_start`` seconds of every record, then
+        4 x as many, ..., each from the previous stage's parameters, then the whole
+        records (``None`` or 0: the whole records at once).
 
     Returns
     -------
@@ -555,39 +560,65 @@ def identify(
         seg_samples = max(20, int(round(segment_duration / records[0].dt)))
     blocks = [_block(r, plant, sim_rig, signals, seg_samples) for r in fit_recs]
     sigma = _default_sigma(rig, signals)
-    prob = _Problem(model, sim_rig, blocks, sigma, 10.0, [r.dt for r in fit_recs])
-    lo = np.full(prob.n_z, -np.inf)
-    hi = np.full(prob.n_z, np.inf)
-    for i, s in enumerate(specs):
-        lo[i] = s.to_q(s.lower) if (not s.log or s.lower > 0) else -np.inf
-        hi[i] = s.to_q(s.upper) if np.isfinite(s.upper) else np.inf
-    if any(b.m > 1 for b in blocks):
-        _chain_initial_states(model, sim_rig, blocks, [r.dt for r in fit_recs])
-        prob = _Problem(model, sim_rig, blocks, sigma, 10.0, [r.dt for r in fit_recs])
-    z = prob.z0()
     # Levenberg-Marquardt (MINPACK) converges in far fewer evaluations than the bounded
     # trust-region methods on the multiple-shooting problems here (docs/identification.md);
     # it takes no bounds or robust loss, so those use scipy's 'dogbox'
     method = "lm" if loss == "linear" and not bounds else "dogbox"
+    dts = [r.dt for r in fit_recs]
     nfev, history = 0, []
-    for p in range(max(1, passes)):
+    q_start = np.zeros(len(specs))
+
+    def solve(prob, z, method, label):
+        nonlocal nfev
+        lo = np.full(prob.n_z, -np.inf)
+        hi = np.full(prob.n_z, np.inf)
+        for i, sp in enumerate(specs):
+            lo[i] = sp.to_q(sp.lower) if (not sp.log or sp.lower > 0) else -np.inf
+            hi[i] = sp.to_q(sp.upper) if np.isfinite(sp.upper) else np.inf
         if method == "lm":
             sol = least_squares(prob.residual, z, jac=prob.jacobian, method="lm", x_scale="jac", max_nfev=max_nfev)
-            if np.any(sol.x < lo) or np.any(sol.x > hi):  # left the bounds: again, bounded, from inside
+            if np.any(sol.x < lo) or np.any(sol.x > hi):  # left the bounds: again, bounded, from the start
                 method = "dogbox"
-                z = np.clip(sol.x, lo + 1e-9, hi - 1e-9)
+                nfev += sol.nfev
         if method != "lm":
-            sol = least_squares(prob.residual, z, jac=prob.jacobian, bounds=(lo, hi), method=method, loss=loss,
-                                f_scale=f_scale, x_scale="jac", max_nfev=max_nfev)
-        z = sol.x
+            sol = least_squares(prob.residual, np.clip(z, lo + 1e-9, hi - 1e-9), jac=prob.jacobian, bounds=(lo, hi),
+                                method=method, loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev)
         nfev += sol.nfev
+        history.append({"pass": label, "method": method, "sigma_used": dict(prob.sigma), "cost": float(sol.cost),
+                        "nfev": int(sol.nfev), "status": int(sol.status), "message": str(sol.message)})
+        return sol.x, method
+
+    # growing horizon: a long single-shooting replay of an integrating plant has a cost
+    # surface full of local minima far from the start; fitting the first warm_start
+    # seconds, then 4x as many, ... up to the whole record starts every stage close
+    n_warm = int(round(warm_start / fit_recs[0].dt)) if warm_start else 0
+    horizons = []
+    h = n_warm
+    while n_warm and h < min(r.n for r in fit_recs):
+        horizons.append(h)
+        h *= 4
+    for h in horizons:
+        sub = [r.slice(0, min(h, r.n)) for r in fit_recs]
+        blocks_h = [_block(r, plant, sim_rig, signals, seg_samples) for r in sub]
+        if any(b.m > 1 for b in blocks_h):
+            _chain_initial_states(model, sim_rig, blocks_h, dts, q_start)
+        prob_h = _Problem(model, sim_rig, blocks_h, sigma, 10.0, dts)
+        z_h = prob_h.z0()
+        z_h[: len(specs)] = q_start
+        z_h, _ = solve(prob_h, z_h, method, f"horizon {h * fit_recs[0].dt:g} s")
+        q_start = z_h[: len(specs)]
+    if any(b.m > 1 for b in blocks):
+        _chain_initial_states(model, sim_rig, blocks, dts, q_start)
+    prob = _Problem(model, sim_rig, blocks, sigma, 10.0, dts)
+    z = prob.z0()
+    z[: len(specs)] = q_start
+    for p in range(max(1, passes)):
+        z, method = solve(prob, z, method, p + 1)
         r = prob.residual(z)
         mask = prob.data_rows()
         n_s = len(signals)
         rs = r[mask].reshape(-1, n_s) / prob.w
         new_sigma = {s: float(np.sqrt(np.mean(rs[:, i] ** 2))) for i, s in enumerate(signals)}
-        history.append({"pass": p + 1, "method": method, "sigma_used": dict(prob.sigma), "cost": float(sol.cost), "nfev": int(sol.nfev),
-                        "status": int(sol.status), "message": str(sol.message)})
         if p < passes - 1:
             prob.set_sigma({s: max(v, 1e-12) for s, v in new_sigma.items()})
     J = prob.jacobian(z)
@@ -677,11 +708,11 @@ def identify(
     )
 
 
-def _chain_initial_states(model, rig, blocks, dts):
+def _chain_initial_states(model, rig, blocks, dts, q_start=None):
     """Start values of the segment states: the first from the measurements, every next
     one the end of the previous segment simulated at the start parameters (the chain is
     continuous at the start, the fit then lets the segments part where the data say so)."""
-    q0 = jnp.zeros(len(model.specs))
+    q0 = jnp.zeros(len(model.specs)) if q_start is None else jnp.asarray(q_start)
     for b, dt in zip(blocks, dts):
         x = b.x0[0]
         for j in range(1, b.m):
