@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import ehra
+import ehra._atomic
 from ehra import references as R
 from ehra.identify import DataError, Record, identify, load_record, parse_columns
 from ehra.identify.excite import ExciteSpec, excite
@@ -284,3 +285,31 @@ def test_param_errors(base, small_record):
         identify(small_record, base, ["effects.friction"])
     with pytest.raises(DataError, match="not logged"):
         identify(dataclasses.replace(small_record, p1=None), base, ["actuator.inertia"], signals=("theta", "dp"))
+
+
+def test_no_effect_parameter(base, small_record):
+    """A parameter the fitted plant does not use (the drive lag on the design model) is
+    reported without an interval, not as perfectly determined."""
+    res = identify(small_record, base, ["actuator.inertia", "drive.time_constant"], plant="design",
+                   keep_traces=False)
+    assert np.isinf(res.std[1]) and np.all(np.isnan(res.ci95[1]))
+    assert np.isfinite(res.std[0]) and res.ci95[0, 0] < res.estimate[0] < res.ci95[0, 1]
+    assert not res.identifiability["identifiable"]
+    assert any("drive.time_constant has no effect" in n for n in res.identifiability["notes"])
+    assert json.loads(json.dumps(ehra._atomic.jsonable(res.to_dict())))["parameters"][1]["ci95"] == [None, None]
+
+
+def test_pump_target_open_loop_within_limits():
+    """An open-loop pump command from ``excite --target pump`` replayed by
+    ``simulate_command`` on the design model without load: the angle reaches the stroke
+    limit it was scaled to and no further, the pressure difference its predicted peak."""
+    from ehra.identify import simulate_command
+
+    rig = replace_path(ehra.get_preset("ehra-rig-v1-design"), "load.torque", 0.0)
+    e = excite(rig, kind="multisine", target="pump", duration=4.0)
+    sim = simulate_command(rig, e.t, e.value, plant="design")
+    lim = e.limits
+    assert lim["binding"] == "stroke"
+    assert np.max(np.abs(sim["theta"])) == pytest.approx(0.5 * 2.0, rel=1e-3)
+    assert np.max(np.abs(sim["dp"])) == pytest.approx(lim["peak_pressure_difference_pa"], rel=1e-3)
+    assert np.max(np.abs(e.value)) <= 0.6 * 314.0 * (1 + 1e-9)

@@ -19,17 +19,23 @@ of the stroke, for the rig's own position controller (closed loop; what keeps th
 safe with a load). ``pump``: the signal is an open-loop *pump speed command*.
 
 Amplitude limit (``limits``). With the unit shape ``s(t)`` and its derivatives (central
-differences on the output grid), the angle ``theta = theta_c + A s`` (reference) or
-``theta = (D_p/D_a) A S(t)`` with ``S`` the running integral of ``s`` minus its mean
-(pump) must satisfy
+differences on the output grid), the angle ``theta = theta_c + A s`` (reference) or, for
+``pump``, ``A`` times the angle and pressure difference of the design model driven by
+``s`` from rest at 0 rad without load (hydraulic mode included) must satisfy
 
 * stroke: ``max |theta - theta_c| <= stroke_fraction (theta_max - theta_min) / 2``;
 * pump speed: the flow ``D_a |theta'|`` needs ``|w| = D_a |theta'| / D_p <= speed_fraction w_max``
   (for ``pump``: ``A <= speed_fraction w_max``);
 * pressure: ``|J theta'' + B theta'| + |T_L| <= D_a pressure_fraction p_max`` with
   ``p_max`` the lower of the relief cracking pressure and the sensor full scale minus
-  the charge pressure (the pressure difference that accelerates the load and holds
-  it, leakage and friction besides B neglected).
+  the charge pressure (reference: the rigid-body torque that accelerates the load and
+  holds it, leakage and friction besides B and the oil's compliance neglected, so the
+  closed loop's own pressure peaks are not in it; pump: ``D_a |dp|`` of the design
+  model's response instead of the rigid-body torque).
+
+The open-loop pump command ignores the holding flow the leakage takes under a load: the
+angle drifts by about ``C_il T_L / (D_a^2)`` rad/s (0.08 rad/s on ``ehra-rig-v1``), so
+``pump`` is for short records or an unloaded rig.
 
 The amplitude is the smallest of the three (or the given one, an error if larger).
 """
@@ -222,8 +228,15 @@ def excite(rig, spec: ExciteSpec | None = None, **kwargs) -> Excitation:
         th = s
         lim_speed = spec.speed_fraction * wmax * dp_ / da
     else:
-        th = np.cumsum(s) * dt * dp_ / da  # angle per unit of pump speed
-        th = th - 0.5 * (th.max() + th.min())
+        # the design model's response to the unit command, without load, from rest at 0 rad
+        # (the hydraulic mode included: near f_h the pressure exceeds the rigid-body figure)
+        from .fit import simulate_command
+
+        import dataclasses as _dc
+
+        unloaded = _dc.replace(rig, load=_dc.replace(rig.load, torque=0.0))
+        resp = simulate_command(unloaded, t, s, plant="design")
+        th, dp_unit = resp["theta"], resp["dp"]
         lim_speed = spec.speed_fraction * wmax
     d1 = np.gradient(th, dt)
     d2 = np.gradient(d1, dt)
@@ -237,7 +250,11 @@ def excite(rig, spec: ExciteSpec | None = None, **kwargs) -> Excitation:
     if room <= 0:
         raise ConfigError(f"the load torque {tl:g} N m needs more than {100 * spec.pressure_fraction:g} % of the "
                           f"rig's pressure limit {p_max:g} Pa: no room for excitation")
-    limits["pressure"] = room / (np.max(np.abs(J * d2 + B * d1)) or 1e-300)
+    if spec.target == "reference":
+        torque_unit = np.abs(J * d2 + B * d1)
+    else:
+        torque_unit = np.abs(da * dp_unit)
+    limits["pressure"] = room / (np.max(torque_unit) or 1e-300)
     binding = min(("stroke", "pump_speed", "pressure"), key=lambda k: limits[k])
     amp_max = limits[binding]
     if spec.amplitude is not None:
@@ -254,7 +271,7 @@ def excite(rig, spec: ExciteSpec | None = None, **kwargs) -> Excitation:
         "binding": binding,
         "peak_angle_rad": float(np.max(np.abs(ang))),
         "peak_pump_speed_rad_s": float(np.max(np.abs(amp * d1)) * da / dp_) if spec.target == "reference" else amp,
-        "peak_pressure_difference_pa": float((np.max(np.abs(J * amp * d2 + B * amp * d1)) + tl) / da),
+        "peak_pressure_difference_pa": float((amp * np.max(torque_unit) + tl) / da),
         "pressure_limit_pa": p_max, "speed_limit_rad_s": wmax, "half_stroke_rad": half,
     })
     cf = _crest(s[t >= spec.lead_in])

@@ -41,7 +41,7 @@ from ..plant import get_plant
 from .data import DataError, Record
 from .model import FitModel, SIGNAL_UNITS, param_specs, rig_with, segments_and_jacobian, simulate_segments
 
-__all__ = ["identify", "IdentifyResult", "hydraulic_frequency", "state_from_measurement", "replay",
+__all__ = ["identify", "IdentifyResult", "hydraulic_frequency", "state_from_measurement", "replay", "simulate_command",
            "validation_scores"]
 
 Z95 = 1.959963984540054
@@ -403,7 +403,7 @@ def _advice(a: str, b: str, fh: float) -> str:
             "more measured signals (the pressures) or fixing one of them separates them")
 
 
-def _identifiability(names, F_q, corr, rel_sd, fh, corr_limit=0.95, rel_limit=0.5, pair_sd=0.05) -> dict:
+def _identifiability(names, F_q, corr, rel_sd, fh, corr_limit=0.95, rel_limit=0.5, pair_sd=0.05, skip=()) -> dict:
     """Plain-words report from the parameters' Fisher information ``F_q`` (scaled).
 
     A pair is *not separable* when its correlation is at least ``corr_limit`` in
@@ -429,7 +429,9 @@ def _identifiability(names, F_q, corr, rel_sd, fh, corr_limit=0.95, rel_limit=0.
                 notes.append(f"{names[i]} and {names[j]} cannot be told apart by these data (correlation "
                              f"{corr[i, j]:+.4f}: their estimates move {how}); {_advice(names[i], names[j], fh)}.")
     for i in range(n):
-        if not np.isfinite(rel_sd[i]) or rel_sd[i] > rel_limit:
+        if i in skip:
+            weak.append({"name": names[i], "relative_sd": None, "no_effect": True})
+        elif not np.isfinite(rel_sd[i]) or rel_sd[i] > rel_limit:
             weak.append({"name": names[i], "relative_sd": float(rel_sd[i]) if np.isfinite(rel_sd[i]) else None})
             notes.append(f"{names[i]} is poorly determined (relative standard deviation "
                          f"{100 * rel_sd[i]:.0f} %): the data carry little information on it.")
@@ -632,29 +634,34 @@ def identify(
     n_p = len(specs)
     cov_q = cov_z[:n_p, :n_p]
     sd_q = np.sqrt(np.clip(np.diag(cov_q), 0, None))
+    # a parameter without effect on the fitted signals (zero Jacobian column) is not
+    # determined at all: infinite sd and no interval (the pseudo-inverse would say 0)
+    colnorm = np.linalg.norm(J[:, :n_p], axis=0)
+    no_effect = colnorm <= 1e-12 * max(colnorm.max(), 1e-300)
+    sd_q = np.where(no_effect, np.inf, sd_q)
     q = z[:n_p]
     est = np.array([float(s.to_value(q[i])) for i, s in enumerate(specs)])
     init = np.array([s.initial for s in specs])
     sd = np.array([est[i] * sd_q[i] if s.log else s.scale * sd_q[i] for i, s in enumerate(specs)])
     ci = np.array([[float(s.to_value(q[i] - Z95 * sd_q[i])), float(s.to_value(q[i] + Z95 * sd_q[i]))]
-                   for i, s in enumerate(specs)])
+                   if np.isfinite(sd_q[i]) else [np.nan, np.nan] for i, s in enumerate(specs)])
+    sd_fin = np.where(no_effect, 0.0, sd_q)
     with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov_q / np.outer(sd_q, sd_q)
-    corr = np.nan_to_num(corr)
+        corr = cov_q / np.outer(sd_fin, sd_fin)
+    corr = np.nan_to_num(corr, nan=0.0, posinf=0.0, neginf=0.0)
     np.fill_diagonal(corr, 1.0)
     # information on the parameters with the segment states eliminated (Schur complement)
     try:
         F_q = np.linalg.pinv(cov_q / s2, rcond=1e-14)
     except np.linalg.LinAlgError:  # pragma: no cover
         F_q = np.zeros((n_p, n_p))
-    rel_sd = np.where(est != 0, sd / np.abs(np.where(est != 0, est, 1)), np.inf)
-    # a column without effect on the signals: infinite sd
-    colnorm = np.linalg.norm(J[:, :n_p], axis=0)
-    rel_sd = np.where(colnorm <= 1e-12 * max(colnorm.max(), 1e-300), np.inf, rel_sd)
+    with np.errstate(invalid="ignore"):
+        rel_sd = np.where(est != 0, sd / np.abs(np.where(est != 0, est, 1)), np.inf)
+    rel_sd = np.where(no_effect, np.inf, rel_sd)
     fh = hydraulic_frequency(rig)
-    ident = _identifiability([s.name for s in specs], F_q, corr, rel_sd, fh)
+    ident = _identifiability([s.name for s in specs], F_q, corr, rel_sd, fh, skip=set(np.nonzero(no_effect)[0]))
     for i, s in enumerate(specs):
-        if colnorm[i] <= 1e-12 * max(colnorm.max(), 1e-300):
+        if no_effect[i]:
             ident["notes"].insert(0, f"{s.name} has no effect on the fitted signals with plant {plant!r} (its "
                                   "Jacobian column is zero): drop it or fit the other plant.")
             ident["identifiable"] = False
@@ -725,3 +732,41 @@ def _advance(model, rig, q, rec: Record, x0):
     tl = rec.load_torque if rec.load_torque is not None else np.zeros(rec.n)
     _, xe = simulate_segments(model, rig, q, jnp.asarray(x0)[None], rec.u[None], tl[None], rec.dt)
     return np.asarray(xe)[0]
+
+
+def simulate_command(rig, t, u, plant: str = "hifi", load_torque=None, x0=None) -> dict:
+    """Open-loop replay of a pump speed command (e.g. ``ehra excite --target pump``).
+
+    Parameters
+    ----------
+    rig : Rig or str
+    t : array, shape (n,)
+        Uniform sample times [s].
+    u : array, shape (n,)
+        Pump speed command [rad/s], held over each sample.
+    plant : {'hifi', 'design'}
+    load_torque : array (n,) or None
+        Load torque [N m] (default: the rig's ``load.torque``).
+    x0 : array (n_x,) or None
+        Initial state (default: at rest at 0 rad holding the load).
+
+    Returns
+    -------
+    dict
+        ``t`` and the true signals ``theta`` [rad], ``dp``, ``p1``, ``p2`` [Pa],
+        ``motor_speed`` [rad/s], each (n,).
+    """
+    from .model import SIGNALS
+
+    rig = _resolve_rig(rig)
+    t = np.asarray(t, float)
+    u = np.asarray(u, float)
+    pm = get_plant(plant)
+    model = FitModel(pm, (), SIGNALS, len(pm.state_names), load_torque is not None)
+    tl = np.zeros_like(u) if load_torque is None else np.asarray(load_torque, float)
+    if x0 is None:
+        x0 = np.asarray(pm.initial_state(rig, 0.0, float(tl[0]) if load_torque is not None else None))
+    dt = float(np.median(np.diff(t)))
+    ys, _ = simulate_segments(model, rig, jnp.zeros(0), jnp.asarray(x0)[None], u[None], tl[None], dt)
+    ys = np.asarray(ys)[0]
+    return {"t": t, **{s: ys[:, i] for i, s in enumerate(SIGNALS)}}
