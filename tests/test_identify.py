@@ -313,3 +313,14 @@ def test_pump_target_open_loop_within_limits():
     assert np.max(np.abs(sim["theta"])) == pytest.approx(0.5 * 2.0, rel=1e-3)
     assert np.max(np.abs(sim["dp"])) == pytest.approx(lim["peak_pressure_difference_pa"], rel=1e-3)
     assert np.max(np.abs(e.value)) <= 0.6 * 314.0 * (1 + 1e-9)
+
+
+def test_zero_clip_is_saturation_charge_pressure_is_not(tmp_path, small_record, base):
+    rec = small_record
+    p = rec.p2.copy()
+    p[: rec.n // 2] = 0.0
+    with pytest.raises(DataError, match=r"'meas_p2'.*saturated.*minimum 0 Pa"):
+        load_record(_write_csv(tmp_path / "zero.csv", rec, meas_p2=p), rig=base)
+    p = rec.p2.copy()
+    p[: rec.n // 2] = 5e5  # a noise-free low side at the charge pressure
+    assert load_record(_write_csv(tmp_path / "charge.csv", rec, meas_p2=p), rig=base).n == rec.n

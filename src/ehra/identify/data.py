@@ -10,8 +10,8 @@ are used (``time``, ``pump_speed``, ``meas_theta``, ``meas_p1``, ``meas_p2``, an
 Every problem is a :class:`DataError` (an :class:`ehra.errors.EhraError`) naming the
 file, the column, the row and what was expected: missing columns, non-numeric or
 non-finite values, non-increasing time, gaps (a step more than 1 % off the median
-sample time), saturated pressure channels (the extreme value repeated in >= 1 % of the
-samples: clipping), angles beyond the rig's stroke, and magnitudes that do not fit the
+sample time), saturated pressure channels (the maximum, or a minimum at or below 1 kPa,
+repeated in >= 1 % of the samples: clipping), angles beyond the rig's stroke, and magnitudes that do not fit the
 stated unit (degrees given as rad, bar as Pa, rpm as rad/s, ms as s).
 """
 
@@ -276,8 +276,12 @@ def check_record(rec: Record, rig=None, columns: dict | None = None) -> None:
                             f"(MPa or bar? give {role}=COLUMN:bar)")
         if pmax > 1e9:
             raise DataError(f"{where}: {name(role)} reaches {pmax:.4g} Pa: expected below 1 GPa (wrong unit?)")
+        # clipping at the top of the range, or at (or below) zero; a low chamber that sits
+        # at the charge pressure (the design model's low side, a noise-free log) is no fault
         for label, ext in (("maximum", float(np.max(p))), ("minimum", float(np.min(p)))):
             count = int(np.sum(p == ext))
+            if label == "minimum" and ext > 1e3:
+                continue
             if count >= max(10, 0.01 * rec.n):
                 raise DataError(
                     f"{where}: {name(role)} is saturated: {count} samples ({100 * count / rec.n:.1f} %) sit at its "
