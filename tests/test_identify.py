@@ -324,3 +324,17 @@ def test_zero_clip_is_saturation_charge_pressure_is_not(tmp_path, small_record, 
     p = rec.p2.copy()
     p[: rec.n // 2] = 5e5  # a noise-free low side at the charge pressure
     assert load_record(_write_csv(tmp_path / "charge.csv", rec, meas_p2=p), rig=base).n == rec.n
+
+
+def test_validation_record(base):
+    """A held-out record (another seed and amplitude) replayed with the estimates from
+    its fitted initial state: the residuals are the sensor noise, white on dp."""
+    true = _true(base, SETS[0])
+    fit = _record(true, 11)
+    val = _record(true, 12, R.Sine(amplitude=0.2, frequency=2.5, offset=0.01), duration=2.0, name="val")
+    res = identify(fit, base, NAMES, plant="design", validate=[val], keep_traces=False)
+    (v,) = res.validation
+    assert v["record"] == "val"
+    assert v["signals"]["theta"]["rms_error"] == pytest.approx(2 * np.pi / 2**17 / np.sqrt(12), rel=0.3)
+    assert v["signals"]["dp"]["rms_error"] == pytest.approx(np.sqrt(2) * 25e3, rel=0.1)
+    assert v["signals"]["dp"]["white"]

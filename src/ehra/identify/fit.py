@@ -488,8 +488,8 @@ def identify(
         Fraction (0 to 0.9) of the end of every record kept out of the fit for
         validation (0: none; ``validate`` records are used when given).
     validate : list of Record
-        Held-out records for validation (simulated from the state estimated from their
-        first samples).
+        Held-out records for validation (replayed from the initial state fitted to their
+        first second, the parameters fixed).
     loss : {'linear', 'soft_l1', 'huber', 'cauchy', 'arctan'}
         ``least_squares`` loss (robust against outliers; the covariance assumes 'linear').
     f_scale : float
@@ -695,7 +695,7 @@ def identify(
             traces.append((rec.name, rec.t, meas, ys, rec.u))
     fitted_sim = _sim_rig(fitted, plant, input_kind)
     for rec in validate:
-        x0 = state_from_measurement(plant, fitted_sim, rec, 0)
+        x0 = _estimate_x0(model, fitted_sim, rec, prob.sigma)
         ys = replay(model, sim_rig, qj, rec, x0)
         meas = np.stack([rec.signal(s) for s in signals], -1)
         val_scores.append(validation_scores(rec.name, signals, meas, ys, rec.u))
@@ -713,6 +713,21 @@ def identify(
         sigma=dict(prob.sigma), identifiability=ident, fit_scores=fit_scores, validation=val_scores, info=info,
         traces=traces,
     )
+
+
+def _estimate_x0(model: FitModel, rig, rec: Record, sigma: dict, seconds: float = 1.0) -> np.ndarray:
+    """Initial state of a validation record: least squares over the state alone (the
+    parameters fixed in ``rig``) on its first ``seconds``, from the measured state; as
+    MATLAB's ``compare`` estimates it. A state taken from noisy pressures alone sets the
+    open-loop replay off by a lasting angle offset."""
+    from scipy.optimize import least_squares
+
+    m0 = model._replace(specs=())
+    n = min(rec.n, max(20, int(round(seconds / rec.dt))))
+    b = _block(rec.slice(0, n), m0.plant.name, rig, m0.signals, None)
+    prob = _Problem(m0, rig, [b], sigma, 10.0, [rec.dt])
+    sol = least_squares(prob.residual, prob.z0(), jac=prob.jacobian, method="lm", x_scale="jac", max_nfev=20)
+    return prob.split(sol.x)[1][0][0]
 
 
 def _chain_initial_states(model, rig, blocks, dts, q_start=None):
