@@ -338,3 +338,21 @@ def test_validation_record(base):
     assert v["signals"]["theta"]["rms_error"] == pytest.approx(2 * np.pi / 2**17 / np.sqrt(12), rel=0.3)
     assert v["signals"]["dp"]["rms_error"] == pytest.approx(np.sqrt(2) * 25e3, rel=0.1)
     assert v["signals"]["dp"]["white"]
+
+
+def test_robust_loss_outliers(base):
+    """20 pressure spikes of 2 MPa: the linear fit's intervals of the inertia and modulus
+    (determined by the pressure) widen about 4x, soft_l1
+    (noise from the MAD, IRLS weights in the covariance) stays near the clean fit."""
+    true = _true(base, SETS[0])
+    rec = _record(true, 3)
+    p1 = rec.p1.copy()
+    p1[np.random.default_rng(0).choice(rec.n, 20, replace=False)] += 2e6
+    dirty = dataclasses.replace(rec, p1=p1)
+    clean = identify(rec, base, NAMES, plant="design", keep_traces=False)
+    lin = identify(dirty, base, NAMES, plant="design", keep_traces=False)
+    rob = identify(dirty, base, NAMES, plant="design", loss="soft_l1", keep_traces=False)
+    assert np.all(lin.std[:2] > 3 * clean.std[:2])
+    assert np.all(rob.std < 1.5 * clean.std)
+    assert np.all(np.abs(rob.estimate - clean.estimate) < 0.5 * clean.std)
+    assert np.all((rob.ci95[:, 0] <= np.array(SETS[0])) & (np.array(SETS[0]) <= rob.ci95[:, 1]))

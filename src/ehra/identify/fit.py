@@ -459,7 +459,7 @@ def identify(
     holdout: float = 0.0,
     validate=(),
     loss: str = "linear",
-    f_scale: float = 1.0,
+    f_scale: float = 3.0,
     bounds=None,
     max_nfev: int = 50,
     passes: int = 2,
@@ -491,7 +491,10 @@ def identify(
         Held-out records for validation (replayed from the initial state fitted to their
         first second, the parameters fixed).
     loss : {'linear', 'soft_l1', 'huber', 'cauchy', 'arctan'}
-        ``least_squares`` loss (robust against outliers; the covariance assumes 'linear').
+        ``least_squares`` loss (robust against outliers: the noise levels are then
+        re-estimated by the median absolute deviation, and the covariance weights every
+        residual by ``sqrt(rho'((r/f_scale)^2))``, the reweighted least-squares weights at
+        the optimum: an approximation).
     f_scale : float
         Residual (in noise units) where a robust loss starts to flatten.
     bounds : dict, optional
@@ -620,13 +623,25 @@ def identify(
         mask = prob.data_rows()
         n_s = len(signals)
         rs = r[mask].reshape(-1, n_s) / prob.w
-        new_sigma = {s: float(np.sqrt(np.mean(rs[:, i] ** 2))) for i, s in enumerate(signals)}
+        if loss == "linear":
+            new_sigma = {s: float(np.sqrt(np.mean(rs[:, i] ** 2))) for i, s in enumerate(signals)}
+        else:  # robust: the scale of the bulk of the residuals (MAD), not inflated by outliers
+            new_sigma = {s: float(1.4826 * np.median(np.abs(rs[:, i] - np.median(rs[:, i]))))
+                         for i, s in enumerate(signals)}
         if p < passes - 1:
             prob.set_sigma({s: max(v, 1e-12) for s, v in new_sigma.items()})
     J = prob.jacobian(z)
     r = prob.residual(z)
     mask = prob.data_rows()
     n_data = int(mask.sum())
+    if loss != "linear":
+        # a robust loss: rows weighted by sqrt(rho'(z)), z = (r / f_scale)^2, the weights of
+        # the iteratively reweighted least squares at the optimum (outliers count little)
+        zz = (r / f_scale) ** 2
+        d_rho = {"soft_l1": lambda v: 1 / np.sqrt(1 + v), "huber": lambda v: np.where(v <= 1, 1.0, 1 / np.sqrt(v)),
+                 "cauchy": lambda v: 1 / (1 + v), "arctan": lambda v: 1 / (1 + v ** 2)}[loss](zz)
+        wr = np.sqrt(d_rho)
+        J, r = J * wr[:, None], r * wr
     s2 = float(np.sum(r ** 2) / max(n_data - prob.n_z, 1))
     U, S, Vt = np.linalg.svd(J, full_matrices=False)
     keep = S > S[0] * 1e-12
