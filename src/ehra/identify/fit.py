@@ -56,7 +56,7 @@ def hydraulic_frequency(rig) -> float:
     return float(np.sqrt(k / float(a.inertia)) / (2 * np.pi))
 
 
-def _resolve_rig(base):
+def _base_rig_of(base):
     from ..params import Rig
     from ..presets import get_preset
 
@@ -515,7 +515,7 @@ def identify(
     from scipy.optimize import least_squares
 
     t_start = time.perf_counter()
-    rig = _resolve_rig(base)
+    rig = _base_rig_of(base)
     records = [records] if isinstance(records, Record) else list(records)
     validate = [validate] if isinstance(validate, Record) else list(validate)
     if not records:
@@ -788,7 +788,7 @@ def simulate_command(rig, t, u, plant: str = "hifi", load_torque=None, x0=None) 
     """
     from .model import SIGNALS
 
-    rig = _resolve_rig(rig)
+    rig = _base_rig_of(rig)
     t = np.asarray(t, float)
     u = np.asarray(u, float)
     pm = get_plant(plant)
