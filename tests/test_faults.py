@@ -188,26 +188,27 @@ def test_out_is_checked_before_simulating(tmp_path, capsys):
 # --------------------------------------------------------------------------- ehra reproduce
 
 TINY_STUDY = """
-schema = 1
+schema = 2
 id = "tiny-faults"
 version = 1
 title = "one controller, one case"
-rig = "ehra-rig-v1"
-plant = "hifi"
-duration = 1.0
 seed = 5
 controllers = ["pid"]
 featured = "pid"
-[rig_overrides]
+[base]
+preset = "ehra-rig-v1"
+plant = "hifi"
+duration = 1.0
+[base.disturbance]
+step_times = [0.5]
+step_values = [20.0]
 [gains]
 [[cases]]
 name = "sinusoidal"
-kind = "sine"
+[cases.reference]
+kind = "Sine"
 amplitude = 0.5
 frequency = 0.5
-[disturbance]
-step_times = [0.5]
-step_values = [20.0]
 [claims]
 position_error_pct = 0.5
 position_skip_s = 0.2
@@ -266,11 +267,13 @@ name = "faults"
 kind = "{kind}"
 seed = 3
 controllers = {controllers}
-duration = 1.0
 chunk_size = 2
 {count}
-[reference]
-kind = "sine"
+[base]
+duration = 1.0
+disturbance = "none"
+[base.reference]
+kind = "Sine"
 amplitude = 0.3
 frequency = 0.5
 {items}

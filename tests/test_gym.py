@@ -221,3 +221,20 @@ def test_episode_verdict_in_info_single_and_vector():
             assert "status" not in info
     assert info["_status"].all() and all(st != "ok" for st in info["status"])
     assert all("saturated" in m for m in info["verdict"])
+
+
+def test_paper_disturbance_is_the_one_simulate_builds_ramped_over_the_episode():
+    """One "paper" disturbance (ehra.scenario.DISTURBANCES): the env ramps the leakage over
+    its episode as simulate ramps it over its run (it used a fixed 100 s before)."""
+    from ehra.disturbances import paper_disturbance
+    from ehra.params import to_dict
+
+    n = 50
+    env = eg.PositionTrackingEnv("sinusoidal", disturbance="paper", max_episode_steps=n)
+    run = simulate("ehra-rig-v1", "pid", "sinusoidal", "paper", plant="design", duration=n * 1e-3)
+    assert to_dict(env.params.disturbance) == run.meta["disturbance"]
+    assert to_dict(env.params.disturbance) == to_dict(paper_disturbance(40.0, n * 1e-3))
+    assert env.params.disturbance.leakage_ramp_time == pytest.approx(n * 1e-3)
+    env.close()
+    with pytest.raises(ehra.errors.ConfigError, match="paper"):
+        eg.PositionTrackingEnv("sinusoidal", disturbance="papr")

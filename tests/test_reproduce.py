@@ -81,16 +81,18 @@ def test_study_round_trips_and_loads_from_a_path(tmp_path):
     "where, key",
     [
         ((), "colour"),
-        (("cases", 0), "amplitud"),
-        (("disturbance",), "step_time"),
+        (("cases", 0, "reference"), "amplitud"),
+        (("base", "disturbance"), "step_time"),
         (("claims",), "position_error"),
-        (("rig_overrides", "actuator"), "inertai"),
+        (("base", "rig", "actuator"), "inertai"),
         (("gains",), "lqr"),
+        (("base",), "colour"),
     ],
-    ids=["top", "case", "disturbance", "claims", "rig_overrides", "gains"],
+    ids=["top", "case", "disturbance", "claims", "rig", "gains", "base"],
 )
 def test_unknown_key_is_an_error_naming_it(where, key):
     data = _raw()
+    data["base"]["disturbance"] = {"base": "paper"}
     node = data
     for w in where:
         if isinstance(node, dict) and w not in node:
@@ -104,19 +106,28 @@ def test_unknown_key_is_an_error_naming_it(where, key):
 @pytest.mark.parametrize(
     "edit, match",
     [
-        (lambda d: d.update(duration=-1.0), "duration"),
-        (lambda d: d.update(duration=1.0005), "multiple of the sample time"),
-        (lambda d: d["cases"][1].update(kind="square"), "kind"),
-        (lambda d: d["cases"][0].update(amplitude=-0.5), "amplitude"),
-        (lambda d: d["cases"][2].update(levels=[0.0, "x"]), "levels"),
+        (lambda d: d["base"].update(duration=-1.0), "duration"),
+        (lambda d: d["base"].update(duration=1.0005), "multiple of the sample time"),
+        (lambda d: d["cases"][1].update(reference={"kind": "square"}), "kind"),
+        (lambda d: d["cases"][0].update(reference={"amplitude": -0.5}), "amplitude"),
+        (lambda d: d["cases"][2].update(reference={"levels": [0.0, "x"]}), "levels"),
         (lambda d: d.update(featured="lqr"), "featured"),
         (lambda d: d.update(controllers=["pid", "pid"]), "twice"),
-        (lambda d: d.update(plant="fmu"), "plant"),
-        (lambda d: d.update(rig="ehra-rig-v9"), "ehra-rig-v9"),
+        (lambda d: d["base"].update(plant="fmu"), "plant"),
+        (lambda d: d["base"].update(preset="ehra-rig-v9"), "ehra-rig-v9"),
         (lambda d: d["paper_table1"]["chirp"].update(pid=[0.1]), "paper_table1.chirp.pid"),
         (lambda d: d.pop("cases"), "cases"),
+        # schema-1 spellings name the new one
+        (lambda d: d.update(rig="ehra-rig-v1"), r"\[base\] preset"),
+        (lambda d: d.update(rig_overrides={}), r"\[base.rig"),
+        (lambda d: d.update(disturbance={"noise_std": 1.0}), r"\[base.disturbance\]"),
+        (lambda d: d["cases"][0].update(kind="sine"), r"\[cases.reference\]"),
+        (lambda d: d["cases"][0].update(reference={"kind": "sine"}), "'Sine'"),
+        (lambda d: d.update(schema=1), "schema 2"),
+        (lambda d: d["base"].update(seed=1), "top-level seed"),
     ],
-    ids=["neg-duration", "duration-grid", "kind", "range", "levels-type", "featured", "dup", "plant", "rig", "paper", "missing"],
+    ids=["neg-duration", "duration-grid", "kind", "range", "levels-type", "featured", "dup", "plant", "rig", "paper",
+         "missing", "old-rig", "old-overrides", "old-disturbance", "old-kind", "old-kind-case", "old-schema", "base-seed"],
 )
 def test_bad_values_are_config_errors(edit, match):
     data = copy.deepcopy(_raw())
@@ -223,7 +234,7 @@ def _short_study(tmp: Path) -> Path:
     )
     feat = "ibsoc" if "ibsoc" in ctrls else ctrls[-1]
     text = text.replace('featured = "ibsoc"', f'featured = "{feat}"')
-    text = text.replace("step_times = [30.0, 70.0]", "step_times = [2.0, 3.5]")
+    text = text.replace('disturbance = "paper"', 'disturbance = { base = "paper", step_times = [2.0, 3.5] }')
     text = text.replace("position_skip_s = 10.0", "position_skip_s = 1.0")
     p = tmp / "short-study.toml"
     p.write_text(text)
@@ -294,7 +305,7 @@ def test_reproduce_writes_every_file_with_a_complete_finite_table(runs):
     assert set(listed) == on_disk
     for name, f in listed.items():
         assert hashlib.sha256((out / name).read_bytes()).hexdigest() == f["sha256"]
-    assert man["study"]["duration"] == 5.0 and man["study"]["controllers"] == list(study.controllers)
+    assert man["study"]["base"]["duration"] == 5.0 and man["study"]["controllers"] == list(study.controllers)
     assert man["study"]["resolved"]["case_seeds"] == study.case_seeds()
     md = (out / "table1.md").read_text()
     for case in CASES:

@@ -41,11 +41,13 @@ BASE = {
     "kind": "sweep",
     "seed": 11,
     "controllers": ["pid"],
-    "duration": 1.0,
     "chunk_size": 2,
     "repeats": 2,
-    "reference": {"kind": "sine", "amplitude": 0.3, "frequency": 0.5},
-    "disturbance": {"noise_std": 1.0},
+    "base": {
+        "duration": 1.0,
+        "reference": {"kind": "Sine", "amplitude": 0.3, "frequency": 0.5},
+        "disturbance": {"noise_std": 1.0},
+    },
     "axis": [
         {"name": "load_pct", "path": "disturbance.load_step_pct", "values": [0, 50]},
         # inertia 1e-7 kg m^2 makes the explicit integrator blow up: a NaN scenario
@@ -66,12 +68,18 @@ def _toml(d: dict) -> str:
             return "[" + ", ".join(val(x) for x in v) + "]"
         return repr(v)
 
+    def table(name, t):
+        out = [f"[{name}]"] + [f"{kk} = {val(vv)}" for kk, vv in t.items() if not isinstance(vv, dict)]
+        for kk, vv in t.items():
+            if isinstance(vv, dict):
+                out += table(f"{name}.{kk}", vv)
+        return out
+
     lines = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, (dict, list)) or
              (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
     for k, v in d.items():
         if isinstance(v, dict):
-            lines.append(f"[{k}]")
-            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items()]
+            lines += table(k, v)
         elif isinstance(v, list) and v and isinstance(v[0], dict):
             for item in v:
                 lines.append(f"[[{k}]]")
@@ -106,7 +114,15 @@ def baseline(tmp_path_factory):
     [
         ({"colour": "red"}, "colour"),
         ({"kind": "grid"}, "kind"),
-        ({"duration": 1.0005}, "duration"),
+        ({"base": {**BASE["base"], "duration": 1.0005}}, "duration"),
+        # old spellings name the new one
+        ({"duration": 1.0}, "base.duration"),
+        ({"preset": "ehra-rig-v1"}, "base.preset"),
+        ({"reference": {"kind": "Sine"}}, "base.reference"),
+        ({"base": {**BASE["base"], "reference": {"kind": "sine"}}}, "'Sine'"),
+        ({"base": {**BASE["base"], "disturbance": {"preset": "paper"}}}, "base.disturbance.base"),
+        ({"base": {**BASE["base"], "seed": 3}}, "top-level seed"),
+        ({"base": {**BASE["base"], "colour": 1}}, "base.colour"),
         ({"chunk_size": 0}, "chunk_size"),
         ({"controllers": ["pid", "nosuch"]}, "nosuch"),
         ({"axis": [{"name": "x", "path": "rig.actuator.inertia", "values": [0.1], "step": 1}]}, "axis[0].step"),

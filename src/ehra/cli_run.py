@@ -23,11 +23,16 @@ from .errors import ConfigError
 
 
 def configure_parser(p):
-    p.add_argument("--controller", help="pid, fpid, fsmc, ibsc, ibsoc (default pid)")
-    p.add_argument("--case", help="sinusoidal, chirp, multistep or sawtooth (default sinusoidal)")
+    # choices and help from the registries (ehra.scenario): a registered controller or
+    # plant shows up here without an edit
+    from .references import CASES
+    from .scenario import DEFAULTS, controller_names, plant_names
+
+    p.add_argument("--controller", help=f"{', '.join(controller_names())} (default {DEFAULTS['controller']})")
+    p.add_argument("--case", help=f"{', '.join(CASES)} (default {DEFAULTS['case']})")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--preset", help="rig preset id (default ehra-rig-v1)")
-    p.add_argument("--plant", choices=["hifi", "design"], help="plant model (default hifi)")
+    p.add_argument("--plant", choices=plant_names(), help=f"plant model (default {DEFAULTS['plant']})")
     p.add_argument("--config", help="TOML configuration file (see docs/cli.md)")
     p.add_argument("--gains", help="gains file written by ehra tune (sets the controller and its [gains])")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (repeatable)")

@@ -33,8 +33,8 @@ The physics is ehra's own: the plant's ``rhs`` (:func:`ehra.plant.get_plant`,
 high-fidelity by default) integrated over each control period by
 :func:`ehra.sim.integrators.integrate` (the rig's method and substeps), the load torque
 and leakage drift of :mod:`ehra.disturbances`, the sensors of :func:`ehra.sensors.measure`,
-the reference of :func:`ehra.references.evaluate` -- the same functions as
-:mod:`ehra.sim.loop`, so an episode driven by a controller's commands reproduces
+the reference of :func:`ehra.references.evaluate` -- composed by the same step functions
+(:mod:`ehra.sim.step`) as :mod:`ehra.sim.loop`, so an episode driven by a controller's commands reproduces
 :func:`ehra.sim.simulate` (tested).
 
 Spaces (one control period ``dt`` = ``rig.control.sample_time`` per step)
@@ -99,15 +99,13 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from . import disturbances as dist_mod
 from . import metrics as met
 from .verdict import judge
 from .errors import ConfigError
 from .plant import PlantInput, get_plant
-from .presets import get_preset
-from .references import CASES, evaluate, paper_case
-from .sensors import measure, sensor_init
-from .sim.integrators import integrate
+from .references import CASES, evaluate
+from .sensors import measure
+from .sim import step as S
 
 __all__ = ["PositionTrackingEnv", "PositionTrackingVectorEnv", "env_id", "ENV_IDS", "OBS_NAMES"]
 
@@ -159,7 +157,7 @@ def _functions(plant_name: str, stochastic: bool):
         rig = p.rig
         t = k * rig.control.sample_time
         ref = evaluate(p.reference, t)
-        z = jax.random.normal(jax.random.fold_in(key, k), (3,)) if stochastic else jnp.zeros(3)
+        z = S.normals(key, k, stochastic)
         true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
         obs, sensor = measure(t, true, sensor, z[:2], rig)
         vec = jnp.stack([obs.theta, obs.omega, obs.p1, obs.p2, ref.r, ref.r1]).astype(float)
@@ -167,18 +165,11 @@ def _functions(plant_name: str, stochastic: bool):
 
     def reset(p: EnvParams, key, theta0):
         rig = p.rig
-        key_init, key_steps = jax.random.split(key)
-        tl0 = dist_mod.torque(p.disturbance, 0.0, rig.load.torque, 0.0)
-        x0 = plant.initial_state(rig, theta0, tl0)
-        noise0 = (
-            dist_mod.noise_initial(jax.random.normal(key_init, ()), p.disturbance) if stochastic else jnp.asarray(0.0)
-        )
-        s0 = sensor_init(jnp.asarray(theta0, float), rig)
+        ini = S.initial(plant, rig, p.disturbance, key, theta0, None, stochastic)
         k0 = jnp.asarray(0)
-        tl = dist_mod.torque(p.disturbance, 0.0, rig.load.torque, noise0)
-        lf = dist_mod.leakage_factor(p.disturbance, 0.0)
-        obs, s0, _, _, _ = observe(p, x0, s0, k0, key_steps, jnp.asarray(0.0), tl, lf)
-        return EnvState(x0, s0, noise0, k0, key_steps, met.health_init()), jnp.nan_to_num(obs)
+        tl, lf = S.exogenous(p.disturbance, rig, 0.0, ini.noise)
+        obs, s0, _, _, _ = observe(p, ini.x, ini.sensor, k0, ini.key_steps, jnp.asarray(0.0), tl, lf)
+        return EnvState(ini.x, s0, ini.noise, k0, ini.key_steps, met.health_init()), jnp.nan_to_num(obs)
 
     def step(p: EnvParams, state: EnvState, action):
         rig = p.rig
@@ -187,9 +178,8 @@ def _functions(plant_name: str, stochastic: bool):
         u = a * rig.drive.speed_limit
         k = state.k
         t = k * dt
-        z = jax.random.normal(jax.random.fold_in(state.key, k), (3,)) if stochastic else jnp.zeros(3)
-        tl = dist_mod.torque(p.disturbance, t, rig.load.torque, state.noise)
-        lf = dist_mod.leakage_factor(p.disturbance, t)
+        z = S.normals(state.key, k, stochastic)
+        tl, lf = S.exogenous(p.disturbance, rig, t, state.noise)
         # the sample of step k for the verdict, as in the simulation loop: true signals at
         # t_k and the command computed there
         true_k = plant.outputs(state.x, PlantInput(u, tl, lf), rig)
@@ -198,11 +188,9 @@ def _functions(plant_name: str, stochastic: bool):
             state.health, t, ref_k.r - true_k["theta"], ref_k.r, ref_k.r1, true_k["theta"], u,
             true_k["p1"], true_k["p2"], rig, p.max_episode_steps * dt,
         )
-        x = integrate(plant.rhs, t, state.x, PlantInput(u, tl, lf), rig, dt, rig.control.substeps, rig.control.method)
-        noise = dist_mod.noise_update(state.noise, z[2], p.disturbance, dt) if stochastic else state.noise
+        x, noise = S.plant_side(plant, rig, t, state.x, u, tl, lf, state.noise, z, p.disturbance, stochastic)
         k1 = k + 1
-        tl1 = dist_mod.torque(p.disturbance, k1 * dt, rig.load.torque, noise)
-        lf1 = dist_mod.leakage_factor(p.disturbance, k1 * dt)
+        tl1, lf1 = S.exogenous(p.disturbance, rig, k1 * dt, noise)
         obs, sensor, true, ref, _ = observe(p, x, state.sensor, k1, state.key, u, tl1, lf1)
         err = ref.r - true["theta"]
         reward = -(1.0 - jnp.exp(-((err / p.e_scale) ** 2))) - p.effort_weight * a * a
@@ -227,23 +215,22 @@ def _episode_verdict(state: EnvState, rig, terminated: bool):
 
 
 def _make_params(case, rig, disturbance, e_scale, effort_weight, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS):
-    if isinstance(rig, str) or rig is None:
-        rig = get_preset(rig or "ehra-rig-v1")
+    from .scenario import resolve_disturbance, resolve_reference, resolve_rig
+
+    rig = resolve_rig(rig)
     if reference is None:
         if case not in CASES:
             raise ConfigError(f"case = {case!r}: expected one of {list(CASES)}")
-        reference = paper_case(case)
-    if disturbance is None:
-        disturbance = dist_mod.Disturbance()
-    elif disturbance == "paper":
-        disturbance = dist_mod.paper_disturbance(float(rig.load.torque), 100.0)
-    elif not isinstance(disturbance, dist_mod.Disturbance):
-        raise ConfigError(f"disturbance = {disturbance!r}: expected None, 'paper' or a Disturbance")
+        reference = resolve_reference(case)
     for name, value in (("e_scale", e_scale), ("effort_weight", effort_weight)):
         if not (isinstance(value, (int, float)) and np.isfinite(value)) or value < 0 or (name == "e_scale" and value == 0):
             raise ConfigError(f"{name} = {value!r}: expected a {'positive' if name == 'e_scale' else 'non-negative'} number")
     if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
         raise ConfigError(f"max_episode_steps = {max_episode_steps!r}: expected a positive integer")
+    # a named disturbance ("paper") is built over the episode, as simulate builds it over
+    # the run: the leakage ramp spans max_episode_steps control periods
+    episode_s = int(max_episode_steps) * float(rig.control.sample_time)
+    disturbance = resolve_disturbance(disturbance, rig, episode_s)
     return EnvParams(rig, reference, disturbance, float(e_scale), float(effort_weight), int(max_episode_steps))
 
 
@@ -293,8 +280,11 @@ class PositionTrackingEnv(gymnasium.Env):
         Rig or preset (default ``ehra-rig-v1``).
     plant : {'hifi', 'design'}
         Plant model integrated between steps.
-    disturbance : None, 'paper' or Disturbance
-        Load torque and leakage drift (default: the nominal load only).
+    disturbance : None, 'paper', 'none' or Disturbance
+        Load torque and leakage drift (default: the nominal load only). A name is
+        built as :func:`ehra.simulate` builds it (:data:`ehra.scenario.DISTURBANCES`):
+        ``'paper'``'s leakage ramp spans the episode (``max_episode_steps`` control
+        periods), as it spans the run of a simulation.
     e_scale : float
         Error scale of the reward [rad]: an error of ``e_scale`` costs ``1 - 1/e`` per step.
     effort_weight : float

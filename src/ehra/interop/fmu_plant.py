@@ -52,8 +52,8 @@ import numpy as np
 from .. import disturbances as dist_mod
 from .. import metrics as met
 from ..errors import ConfigError, SimulationError
-from ..references import evaluate
-from ..sensors import measure, sensor_init
+from ..sensors import sensor_init
+from ..sim import step as S
 from .fmu_map import FmuMap, load_map, parse_map, resolve_units
 
 __all__ = ["simulate_fmu", "inspect_fmu", "FmuError", "FmuInfo"]
@@ -235,15 +235,11 @@ def _step_function(spec, stochastic: bool):
         c, s, noise = carry
         dt = rig.control.sample_time
         t = k * dt
-        ref = evaluate(reference, t)
         z = y[4:7] if stochastic else jnp.zeros(3)
-        tl = dist_mod.torque(disturbance, t, rig.load.torque, noise)
-        lf = dist_mod.leakage_factor(disturbance, t)
+        tl, lf = S.exogenous(disturbance, rig, t, noise)
         true = {"theta": y[0], "omega": y[1], "p1": y[2], "p2": y[3]}
-        obs, s = measure(t, true, s, z[:2], rig)
-        u, c = spec.step(c, obs, ref, cparams)
-        if stochastic:
-            noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
+        ref, obs, s, u, c = S.controller_side(spec, c, s, t, true, z, reference, cparams, rig)
+        noise = S.noise_step(noise, z, disturbance, dt, stochastic)
         diag = [jnp.asarray(v, float) for v in spec.diagnostics(c, cparams).values()]
         out = jnp.stack(
             [jnp.asarray(v, float) for v in (u, tl, lf, ref.r, ref.r1, obs.theta, obs.omega, obs.p1, obs.p2)] + diag
@@ -293,13 +289,12 @@ def _normals(key_steps, n_steps: int):
 @lru_cache(maxsize=None)
 def _compiled_init(spec, stochastic: bool):
     def init(rig, cparams, disturbance, key, theta0):
-        key_init, key_steps = jax.random.split(key)
+        key_init, key_steps = S.keys(key)
         noise0 = (
             dist_mod.noise_initial(jax.random.normal(key_init, ()), disturbance) if stochastic else jnp.asarray(0.0)
         )
         carry = (spec.init(cparams), sensor_init(jnp.asarray(theta0, float), rig), noise0)
-        tl0 = dist_mod.torque(disturbance, 0.0, rig.load.torque, 0.0)
-        lf0 = dist_mod.leakage_factor(disturbance, 0.0)
+        tl0, lf0 = S.exogenous(disturbance, rig, 0.0, 0.0)
         return carry, key_steps, jnp.stack([jnp.asarray(tl0, float), jnp.asarray(lf0, float)])
 
     return jax.jit(init)
@@ -566,33 +561,20 @@ def simulate_fmu(
     """
     import fmpy
 
-    from ..sim import (
-        _check_refs,
-        _gains_for,
-        _is_stochastic,
-        _meta,
-        _period,
-        _reference_stats,
-        _resolve_disturbance,
-        _resolve_reference,
-        _resolve_rig,
-        n_steps_for,
-        stack,
-    )
-    from ..controllers import get_controller
+    from ..scenario import Scenario
+    from ..sim import _meta, prepare
     from ..sim.result import Result
 
-    rig = _resolve_rig(rig)
-    spec = get_controller(controller)
-    reference = _resolve_reference(reference)
-    dt = float(rig.control.sample_time)
-    n_steps = n_steps_for(duration, dt)
-    dist = _resolve_disturbance(disturbance, rig, duration)
-    g = _gains_for(spec, gains)
-    cparams = spec.make_params(rig, g, _period(reference))
-    stats = [s[0] for s in _reference_stats(stack([reference]), duration, dt)]
-    _check_refs(stats, rig, False)
-    stochastic = _is_stochastic(rig, dist)
+    # the setup of every run (ehra.sim.prepare); the FMU integrates itself, so ehra's
+    # cost guard on integrator steps does not apply
+    prep = prepare(
+        Scenario(rig=rig, reference=reference, disturbance=disturbance, gains=gains, controller=controller,
+                 plant="fmu", duration=duration, seed=seed),
+        allow_large=True, model=False,
+    )
+    rig, reference, dist = prep.scenario.rig, prep.scenario.reference, prep.scenario.disturbance
+    spec, g, cparams, stats = prep.spec, prep.gains, prep.cparams, prep.stats
+    dt, n_steps, stochastic = prep.dt, prep.n_steps, prep.stochastic
 
     info = inspect_fmu(fmu_path, map_path, validation=fmu_validation)
     md = info.model_description

@@ -208,7 +208,7 @@ def _convergence(study, cells, out):
 
 
 def _estimation(study, cells, out):
-    from ..studies.reproduce import ESTIMATED_STATES
+    from ..analysis import ESTIMATED_STATES
 
     feat = study.featured
     by = _by(cells)

@@ -17,33 +17,19 @@ import numpy as np
 
 from .. import __version__
 from ..controllers import get_controller, make_gains
-from ..disturbances import Disturbance, paper_disturbance
+from ..disturbances import Disturbance
 from .._guard import check_cost
 from ..config import check_seed
 from ..errors import ConfigError, ReferenceSpecError, SimulationError
 from ..params import Rig, to_dict
 from ..plant import get_plant
-from ..presets import get_preset
-from ..references import evaluate, paper_case
+from ..references import evaluate
+from ..scenario import Scenario
 from ..metrics import final_window
 from .loop import LoopConfig, run, run_batch, varying_leaves
 from .result import Result
 
-__all__ = ["simulate", "simulate_batch", "Result", "n_steps_for", "scenario_seeds", "stack"]
-
-
-def n_steps_for(duration: float, sample_time: float) -> int:
-    """Number of control steps, checking that ``sample_time`` divides ``duration``."""
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
-        raise ConfigError(f"duration = {duration!r} s: expected a positive number")
-    sample_time = float(sample_time)
-    n = duration / sample_time
-    if abs(n - round(n)) > 1e-9 * max(1.0, n):
-        raise ConfigError(
-            f"sample time {sample_time!r} s does not divide duration {duration!r} s "
-            f"(ratio {n!r}): expected an integer number of control steps"
-        )
-    return int(round(n))
+__all__ = ["simulate", "simulate_batch", "prepare", "Prepared", "Result", "n_steps_for", "scenario_seeds", "stack"]
 
 
 def scenario_seeds(master_seed: int, n: int) -> np.ndarray:
@@ -51,142 +37,26 @@ def scenario_seeds(master_seed: int, n: int) -> np.ndarray:
     return np.random.SeedSequence(int(master_seed)).generate_state(n, dtype=np.uint32)
 
 
-def stack(items: Sequence[Any]):
-    """Stack pytrees of identical structure along a new leading axis."""
-    items = list(items)
-    try:
-        return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)
-    except ValueError as exc:
-        raise ConfigError(
-            "batch members differ in structure (a static option, a reference kind, the number "
-            f"of load steps or a switch): {exc}"
-        ) from None
-
-
-def _resolve_rig(rig) -> Rig:
-    if rig is None:
-        return get_preset("ehra-rig-v1")
-    if isinstance(rig, str):
-        return get_preset(rig)
-    if not isinstance(rig, Rig):
-        raise ConfigError(f"rig = {rig!r}: expected a Rig or a preset name")
-    return rig
-
-
-def _resolve_reference(reference):
-    if reference is None:
-        return paper_case("sinusoidal")
-    if isinstance(reference, str):
-        return paper_case(reference)
-    if not hasattr(reference, "value"):
-        raise ConfigError(f"reference = {reference!r}: expected a reference object or a case name")
-    return reference
-
-
-def _resolve_disturbance(disturbance, rig: Rig, duration: float) -> Disturbance:
-    if disturbance is None:
-        return Disturbance()
-    if isinstance(disturbance, str):
-        if disturbance == "paper":
-            return _warn_events_outside(paper_disturbance(float(rig.load.torque), duration), duration)
-        if disturbance == "none":
-            return Disturbance()
-        raise ConfigError(f"disturbance = {disturbance!r}: expected 'paper', 'none' or a Disturbance")
-    if not isinstance(disturbance, Disturbance):
-        raise ConfigError(f"disturbance = {disturbance!r}: expected a Disturbance")
-    return _warn_events_outside(disturbance, duration)
-
-
-def _warn_events_outside(dist: Disturbance, duration: float) -> Disturbance:
-    """Warn when load steps of ``dist`` fall at or after the end of the run (they never act)."""
-    times = np.atleast_1d(np.asarray(dist.step_times, float))
-    if times.ndim == 1 and times.size and np.any(times >= duration):
-        late = ", ".join(f"{t:g}" for t in times[times >= duration])
-        warnings.warn(
-            f"load step(s) of the disturbance at t = {late} s lie outside the {duration:g} s run and never act "
-            f"(the paper's protocol runs 100 s; lengthen the run or give step_times inside it)",
-            stacklevel=4,
-        )
-    return dist
-
-
-def _is_stochastic(rig: Rig, dist: Disturbance) -> bool:
-    noisy_sensor = rig.sensors.noise and np.any(np.asarray(rig.sensors.pressure_noise) > 0)
-    return bool(noisy_sensor or np.any(np.asarray(dist.noise_std) > 0))
-
-
-@jax.jit
-def _ref_stats_batch(refs, grid):
-    def one(ref):
-        rr = jax.vmap(lambda t: evaluate(ref, t))(grid)
-        return jnp.max(jnp.abs(rr.r)), jnp.max(jnp.abs(rr.r1)), jnp.min(rr.r), jnp.max(rr.r), rr.r[0]
-
-    return jax.lax.map(one, refs)
-
-
-def _reference_stats(refs_stacked, duration: float, dt: float):
-    n = min(int(round(duration / dt)), 20000)
-    grid = jnp.linspace(0.0, duration, n + 1)
-    return [np.asarray(a) for a in _ref_stats_batch(refs_stacked, grid)]
-
-
-def _check_refs(stats, rig: Rig, allow: bool):
-    peak, vmax, rmin, rmax, _ = stats
-    limit = np.asarray(rig.pump.displacement * rig.drive.speed_limit / rig.actuator.displacement)
-    problems = []
-    if np.any(vmax > limit):
-        i = int(np.argmax(vmax - limit))
-        problems.append(
-            f"reference speed {float(np.atleast_1d(vmax)[i] if np.ndim(vmax) else vmax):.4g} rad/s exceeds the "
-            f"pump limit D_p*w_max/D_a = {float(np.max(limit)):.4g} rad/s"
-        )
-    if np.any(rmax > np.asarray(rig.actuator.theta_max)) or np.any(rmin < np.asarray(rig.actuator.theta_min)):
-        problems.append(
-            f"reference angle range [{float(np.min(rmin)):.4g}, {float(np.max(rmax)):.4g}] rad leaves the stroke"
-        )
-    if problems:
-        msg = "; ".join(problems)
-        if not allow:
-            raise ReferenceSpecError(msg + " (pass allow_infeasible=True to run it anyway)")
-        warnings.warn(msg, stacklevel=3)
-
-
-def _check_x0(x0, model):
-    if x0 is None:
-        return None
-    x0 = np.asarray(x0, float)
-    n = len(model.state_names)
-    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
-        raise ConfigError(
-            f"x0 = {x0.tolist()!r}: expected {n} finite values {list(model.state_names)} for plant {model.name!r}"
-        )
-    return x0
-
-
-def _gains_for(spec, gains):
-    if gains is None or isinstance(gains, dict):
-        return make_gains(spec, gains)
-    if not isinstance(gains, spec.gains_cls):
-        raise ConfigError(f"gains for {spec.name!r}: expected a dict or {spec.gains_cls.__name__}, got {gains!r}")
-    return gains
-
-
-def _period(reference):
-    p = getattr(reference, "period", None)
-    return None if p is None else float(p)
-
-
-def _check_options(store_every, delay_steps, n_steps):
-    if not isinstance(store_every, int) or store_every < 1:
-        raise ConfigError(f"store_every = {store_every!r}: expected a positive integer")
-    if n_steps % store_every:
-        raise ConfigError(f"store_every = {store_every} does not divide the {n_steps} control steps")
-    if not isinstance(delay_steps, int) or delay_steps < 0:
-        raise ConfigError(f"delay_steps = {delay_steps!r}: expected a non-negative integer")
+from .prepare import (  # noqa: E402  (the setup of a run; private names kept for ehra.interop)
+    Prepared,
+    _check_options,
+    _check_refs,
+    _check_x0,
+    _gains_for,
+    _is_stochastic,
+    _period,
+    _reference_stats,
+    _resolve_disturbance,
+    _resolve_reference,
+    _resolve_rig,
+    n_steps_for,
+    prepare,
+    stack,
+)
 
 
 def simulate(
-    rig: Rig | str | None = None,
+    rig: Rig | str | Scenario | None = None,
     controller="pid",
     reference=None,
     disturbance=None,
@@ -208,8 +78,10 @@ def simulate(
 
     Parameters
     ----------
-    rig : Rig or str, optional
-        Rig or preset name (default ``ehra-rig-v1``).
+    rig : Rig, str or Scenario, optional
+        Rig or preset name (default ``ehra-rig-v1``), or a whole
+        :class:`ehra.scenario.Scenario` (then the run's options below are its own and
+        only ``raise_on_nonfinite``, ``segment_steps`` and ``allow_large`` apply).
     controller : str or ControllerSpec
         ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc`` or a registered spec.
     reference : reference or str, optional
@@ -249,36 +121,22 @@ def simulate(
     -------
     Result
     """
-    rig = _resolve_rig(rig)
-    spec = get_controller(controller)
-    model = get_plant(plant)
-    reference = _resolve_reference(reference)
-    dt = float(rig.control.sample_time)
-    n_steps = n_steps_for(duration, dt)
-    _check_options(store_every, delay_steps, n_steps)
-    check_seed(seed)
-    check_cost(n_steps, rig.control.substeps, store_every, delay_steps, 1, allow_large)
-    dist = _resolve_disturbance(disturbance, rig, duration)
-    g = _gains_for(spec, gains)
-    cparams = spec.make_params(rig, g, _period(reference))
-    stats = _reference_stats(stack([reference]), duration, dt)
-    stats = [s[0] for s in stats]
-    _check_refs(stats, rig, allow_infeasible)
-    x0 = _check_x0(x0, model)
-    if theta0 is None and x0 is not None:
-        theta0 = float(x0[0])
-    th0 = float(stats[4]) if theta0 is None else float(theta0)
-    cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, _is_stochastic(rig, dist), float(duration))
-    key = jax.random.PRNGKey(int(seed))
-    out = run(
-        cfg, rig, cparams, reference, dist, key, jnp.asarray(th0), jnp.asarray(float(stats[0])), x0,
-        segment_steps=segment_steps,
-    )
+    if isinstance(rig, Scenario):
+        scenario = rig
+    else:
+        scenario = Scenario(
+            rig=rig, reference=reference, disturbance=disturbance, gains=gains, controller=controller, plant=plant,
+            duration=duration, seed=seed, delay_steps=delay_steps, store_every=store_every,
+            allow_infeasible=allow_infeasible, theta0=theta0, x0=x0,
+        )
+    prep = prepare(scenario, allow_large=allow_large)
+    sc = prep.scenario
+    out = run(prep.loop_config(), *prep.loop_args(), segment_steps=segment_steps)
     res = Result(
         signals=out["signals"],
         metrics={k: float(v) for k, v in out["metrics"].items()},
-        meta=_meta(rig, spec, getattr(cparams, "gains", g), model, reference, dist, duration, dt, store_every,
-                   delay_steps, seed=int(seed)),
+        meta=_meta(sc.rig, prep.spec, getattr(prep.cparams, "gains", prep.gains), prep.model, sc.reference,
+                   sc.disturbance, sc.duration, prep.dt, sc.store_every, sc.delay_steps, seed=int(sc.seed)),
         first_bad_step=int(out["first_bad_step"]),
         final_state=np.asarray(out["final_state"]),
         health={k: np.asarray(v) for k, v in out["health"].items()},

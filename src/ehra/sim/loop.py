@@ -52,18 +52,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import disturbances as dist_mod
 from .. import metrics as met
 from ..plant.base import PlantInput
-from ..references import evaluate
-from ..sensors import measure, sensor_init
-from .integrators import integrate
+from . import step as S
 
 __all__ = [
     "run",
     "run_batch",
     "outcome",
     "LoopConfig",
+    "LoopState",
     "SIGNALS",
     "segment_steps_for",
     "varying_leaves",
@@ -112,60 +110,59 @@ class _Args(NamedTuple):
     x0: object
 
 
-def _init(cfg: LoopConfig, a: _Args):
+class LoopState(NamedTuple):
+    """The carry of the scan: the state of one run between two control steps.
+
+    In a batch the plant state ``x`` is carried as a tuple of its components
+    (contiguous ``(batch,)`` vectors, no ``(batch, n_x)`` columns); a single run keeps
+    the array.
+    """
+
+    x: object  # plant state (n_x,) or tuple of n_x components
+    ctrl: object  # controller state
+    sensor: object  # SensorState
+    noise: jax.Array  # band-limited load-noise filter state [N m]
+    ubuf: jax.Array  # transport-delay queue of commands (max(delay_steps, 1),) [rad/s]
+    u_prev: jax.Array  # command of the previous step [rad/s]
+    u_held: jax.Array  # command applied over the last interval [rad/s]
+    scores: object  # streaming scores (ehra.metrics.init)
+    bad_k: jax.Array  # first step with a non-finite state (-1: none)
+    health: object  # streaming health figures (ehra.metrics.health_init)
+
+
+def _init(cfg: LoopConfig, a: _Args) -> LoopState:
     plant, ctrl, rig = cfg.plant, cfg.controller, a.rig
-    key_init, _ = jax.random.split(a.key)
-    tl0 = dist_mod.torque(a.disturbance, 0.0, rig.load.torque, 0.0)
-    x0 = plant.initial_state(rig, a.theta0, tl0) if a.x0 is None else jnp.asarray(a.x0, float)
-    noise0 = (
-        dist_mod.noise_initial(jax.random.normal(key_init, ()), a.disturbance)
-        if cfg.stochastic
-        else jnp.asarray(0.0)
-    )
-    c0 = ctrl.init(a.cparams)
-    s0 = sensor_init(jnp.asarray(a.theta0, float), rig)
+    ini = S.initial(plant, rig, a.disturbance, a.key, a.theta0, a.x0, cfg.stochastic)
+    x0 = ini.x
     ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
     z = jnp.asarray(0.0)
-    # in a batch the plant state is carried as a tuple of its components (contiguous
-    # (batch,) vectors, no (batch, n_x) columns); a single run keeps the array
     xs0 = tuple(x0[i] for i in range(x0.shape[0])) if cfg.batch else x0
-    return (xs0, c0, s0, noise0, ubuf0, z, z, met.init(), jnp.asarray(-1), met.health_init())
+    return LoopState(xs0, ctrl.init(a.cparams), ini.sensor, ini.noise, ubuf0, z, z, met.init(), jnp.asarray(-1),
+                     met.health_init())
 
 
 def _wanted(cfg: LoopConfig, name: str) -> bool:
     return cfg.signals is None or name in cfg.signals
 
 
-def _step(cfg: LoopConfig, a: _Args, carry, k):
+def _step(cfg: LoopConfig, a: _Args, carry: LoopState, k):
     plant, ctrl, rig = cfg.plant, cfg.controller, a.rig
     dt = rig.control.sample_time
     u_limit = rig.drive.speed_limit
     r_thresh = 0.01 * a.ref_peak
     w_start = cfg.duration - met.final_window(cfg.duration)
-    _, key_steps = jax.random.split(a.key)
+    _, key_steps = S.keys(a.key)
     disturbance = a.disturbance
 
     xs, c, s, noise, ubuf, u_prev, u_held, ms, bad_k, hs = carry
     x = jnp.stack(xs) if isinstance(xs, tuple) else xs
     t = k * dt
-    ref = evaluate(a.reference, t)
-    if cfg.stochastic:
-        z = jax.random.normal(jax.random.fold_in(key_steps, k), (3,))
-    else:
-        z = jnp.zeros(3)
-    tl = dist_mod.torque(disturbance, t, rig.load.torque, noise)
-    lf = dist_mod.leakage_factor(disturbance, t)
+    z = S.normals(key_steps, k, cfg.stochastic)
+    tl, lf = S.exogenous(disturbance, rig, t, noise)
     # the command applied over the last interval (for outputs such as an ideal drive's speed)
     true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
-    obs, s = measure(t, true, s, z[:2], rig)
-    u, c = ctrl.step(c, obs, ref, a.cparams)
-    u = jnp.asarray(u, float)
-    if cfg.delay_steps > 0:
-        u_applied = ubuf[0]
-        ubuf = jnp.concatenate([ubuf[1:], u[None]])
-    else:
-        u_applied = u
-    inp = PlantInput(u_applied, tl, lf)
+    ref, obs, s, u, c = S.controller_side(ctrl, c, s, t, true, z, a.reference, a.cparams, rig)
+    u_applied, ubuf = S.delayed(ubuf, u, cfg.delay_steps)
     pump_power = rig.pump.displacement * (true["p1"] - true["p2"]) * true["motor_speed"]
     e = ref.r - true["theta"]
     ms = met.update(
@@ -198,9 +195,7 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
         for name, val in ctrl.diagnostics(c, a.cparams).items():
             if _wanted(cfg, f"ctrl_{name}"):
                 record[f"ctrl_{name}"] = jnp.asarray(val, float)
-    x_new = integrate(plant.rhs, t, xs, inp, rig, dt, rig.control.substeps, rig.control.method, cfg.batch)
-    if cfg.stochastic:
-        noise = dist_mod.noise_update(noise, z[2], disturbance, dt)
+    x_new, noise = S.plant_side(plant, rig, t, xs, u_applied, tl, lf, noise, z, disturbance, cfg.stochastic, cfg.batch)
     if isinstance(x_new, tuple):
         finite = jnp.isfinite(u)
         for xi in x_new:
@@ -210,14 +205,12 @@ def _step(cfg: LoopConfig, a: _Args, carry, k):
     bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
     # |du| of every step goes out of the step (a buffer of the segment's length) and into
     # the chatter histogram once per segment (metrics.add_du): no scatter per step
-    return (x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k, hs), (record, u - u_prev)
+    return LoopState(x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k, hs), (record, u - u_prev)
 
 
-def _with_du(carry, du):
+def _with_du(carry: LoopState, du) -> LoopState:
     """The carry with the segment's command changes ``du`` added to its histogram."""
-    carry = list(carry)
-    carry[7] = met.add_du(carry[7], du)
-    return tuple(carry)
+    return carry._replace(scores=met.add_du(carry.scores, du))
 
 
 def _segment(cfg: LoopConfig, n: int, fresh: bool, a: _Args, carry, k0):
@@ -259,12 +252,11 @@ def _advance(cfg: LoopConfig, n: int, a: _Args, carry, k0):
     return _with_du(carry, du), rec
 
 
-def _finish(carry, rig):
-    xs_f, c_f, *_rest, ms, bad_k, hs = carry
-    x_f = jnp.stack(xs_f) if isinstance(xs_f, tuple) else xs_f
+def _finish(carry: LoopState, rig):
+    x_f = jnp.stack(carry.x) if isinstance(carry.x, tuple) else carry.x
     return {
-        "metrics": met.finalize(ms), "final_state": x_f, "first_bad_step": bad_k,
-        "health": met.health_finalize(hs, rig),
+        "metrics": met.finalize(carry.scores), "final_state": x_f, "first_bad_step": carry.bad_k,
+        "health": met.health_finalize(carry.health, rig),
     }
 
 

@@ -11,16 +11,21 @@ Every key is validated: an unknown key raises :class:`ehra.errors.ConfigError` n
 key (with its dotted path) and the keys that are allowed; a wrong type or an out-of-range
 value names the key, the value and what was expected.
 
-Layout (``schema = 1``)::
+Layout (``schema = 2``; the run is a scenario table of :mod:`ehra.scenario`, the
+spelling of ``ehra run --config``)::
 
-    schema, id, version, title, rig, plant, duration, seed, controllers, featured
-    [rig_overrides]        nested tables of ehra.params.Rig fields
+    schema, id, version, title, seed, controllers, featured
+    [base]                 the scenario of every run: preset, plant, duration,
+                           disturbance ("paper", "none" or a table), [base.rig.<component>]
     [gains.<controller>]   fields of the controller's gains dataclass
-    [[cases]]              name, kind (sine | chirp | multistep | sawtooth), fields of the class
-    [disturbance]          fields of ehra.disturbances.Disturbance (leakage_ramp_time
-                           defaults to the duration)
+    [[cases]]              name, and case = "<paper case>" or a [cases.reference] table
+                           (kind = "Sine" | "Chirp" | "MultiStep" | "Sawtooth" + fields,
+                           or fields alone: they change the case's reference)
     [claims]               thresholds and windows of the paper's two claims
     [paper_table1.<case>]  <controller> = [rmse_rad, are_pct]
+
+Schema 1 (``rig = "<preset>"``, ``[rig_overrides]``, ``kind = "sine"`` in a case, a
+top-level ``[disturbance]``) is an error that names the new spelling.
 """
 
 from __future__ import annotations
@@ -35,31 +40,49 @@ from pathlib import Path
 from typing import Any
 
 from ..disturbances import Disturbance
-from ..errors import ConfigError
+from ..errors import ConfigError, EhraError
 from ..params import Rig, from_dict, to_dict
-from ..references import Chirp, MultiStep, Sawtooth, Sine
+from ..scenario import REFERENCES, build_disturbance, build_reference
 
 __all__ = [
     "Study",
     "CaseSpec",
     "ClaimSpec",
-    "REFERENCE_KINDS",
     "load_study",
     "parse_study",
     "list_studies",
     "study_path",
 ]
 
-SCHEMA = 1
+SCHEMA = 2
 
-#: reference kind in a study file -> reference class of :mod:`ehra.references`
-REFERENCE_KINDS = {"sine": Sine, "chirp": Chirp, "multistep": MultiStep, "sawtooth": Sawtooth}
+#: reference kind -> reference class (the registry of :mod:`ehra.scenario`)
+REFERENCE_KINDS = REFERENCES
 
 _TOP_KEYS = {
-    "schema", "id", "version", "title", "rig", "plant", "duration", "seed", "controllers",
-    "featured", "rig_overrides", "gains", "cases", "disturbance", "claims", "paper_table1",
+    "schema", "id", "version", "title", "seed", "controllers", "featured", "base", "gains", "cases",
+    "claims", "paper_table1",
 }
-_REQUIRED = ("schema", "id", "version", "rig", "plant", "duration", "seed", "controllers", "cases")
+_REQUIRED = ("schema", "id", "version", "seed", "controllers", "cases")
+#: keys of the [base] scenario table of a reproduction study
+_BASE_KEYS = {"preset", "plant", "duration", "disturbance", "rig"}
+_BASE_DEFAULTS = {"preset": "ehra-rig-v1", "plant": "hifi", "duration": 100.0, "disturbance": "paper", "rig": {}}
+#: schema-1 keys -> the spelling to write
+_OLD_TOP = {
+    "rig": "[base] preset = ...",
+    "plant": "[base] plant = ...",
+    "duration": "[base] duration = ...",
+    "rig_overrides": "[base.rig.<component>] tables",
+    "disturbance": '[base] disturbance = "paper" or a [base.disturbance] table (base = "paper" | "none" + fields)',
+}
+#: [base] keys of a scenario table that a reproduction study takes elsewhere
+_NOT_IN_BASE = {
+    "controller": "the study's controllers = [...] list",
+    "seed": "the study's top-level seed",
+    "gains": "[gains.<controller>] tables",
+    "case": "[[cases]] entries",
+    "reference": "[[cases]] entries (case = ... or [cases.reference])",
+}
 
 
 @dataclass(frozen=True)
@@ -70,21 +93,30 @@ class CaseSpec:
     ----------
     name : str
         Case name (``sinusoidal``, ``chirp``, ...), used in tables and file names.
-    kind : str
-        Key of :data:`REFERENCE_KINDS`.
-    params : dict
-        Fields of the reference class (rad, s, Hz).
+    case : str
+        Case of study ``ehra-paper-v1`` whose reference it starts from (default: ``name``).
+    table : dict
+        The ``[cases.reference]`` table (a reference table of :mod:`ehra.scenario`;
+        empty: the case's reference as it is).
     """
 
     name: str
-    kind: str
-    params: dict
+    case: str
+    table: dict = field(default_factory=dict)
 
     def reference(self):
         """The reference object (a validated :mod:`ehra.references` dataclass)."""
-        cls = REFERENCE_KINDS[self.kind]
-        kwargs = {k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in self.params.items()}
-        return cls(**kwargs)
+        return build_reference(self.table, self.case, f"cases.{self.name}.reference")
+
+    @property
+    def kind(self) -> str:
+        """Class name of the reference (a key of :data:`ehra.scenario.REFERENCES`)."""
+        return type(self.reference()).__name__
+
+    @property
+    def params(self) -> dict:
+        """Fields of the reference (rad, s, Hz)."""
+        return to_dict(self.reference())
 
 
 @dataclass(frozen=True)
@@ -136,9 +168,9 @@ class Study:
     gains : dict
         Per-controller gain overrides (``{}``: documented defaults).
     cases : tuple of CaseSpec
-    disturbance : dict
-        Fields of :class:`ehra.disturbances.Disturbance`; ``leakage_ramp_time`` missing
-        means the run duration.
+    disturbance : str or dict
+        ``[base] disturbance``: a name of :data:`ehra.scenario.DISTURBANCES` or a table
+        (``base`` + fields of :class:`ehra.disturbances.Disturbance`).
     claims : ClaimSpec
     paper_table1 : dict
         ``{case: {controller: (rmse_rad, are_pct)}}``.
@@ -158,7 +190,7 @@ class Study:
     featured: str
     gains: dict
     cases: tuple
-    disturbance: dict
+    disturbance: Any
     claims: ClaimSpec = field(default_factory=ClaimSpec)
     paper_table1: dict = field(default_factory=dict)
     source: str = ""
@@ -171,16 +203,13 @@ class Study:
 
         rig = get_preset(self.rig_preset)
         if self.rig_overrides:
-            rig = from_dict(Rig, self.rig_overrides, base=rig, prefix="rig_overrides")
+            rig = from_dict(Rig, self.rig_overrides, base=rig, prefix="base.rig")
             rig = dataclasses.replace(rig, preset=f"{self.rig_preset}+overrides")
         return rig
 
     def disturbance_obj(self) -> Disturbance:
-        """The disturbance of every run (the ramp spans the run unless set)."""
-        d = dict(self.disturbance)
-        d.setdefault("leakage_ramp_time", float(self.duration))
-        kwargs = {k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in d.items()}
-        return Disturbance(**kwargs)
+        """The disturbance of every run (``"paper"``: its leakage ramp spans the run)."""
+        return build_disturbance(self.disturbance, self.rig(), float(self.duration), "base.disturbance")
 
     def case(self, name: str) -> CaseSpec:
         for c in self.cases:
@@ -202,12 +231,15 @@ class Study:
     def replace(self, **changes) -> "Study":
         """A copy with fields replaced (``duration``, ``seed``, ...), re-validated."""
         data = self.to_dict()
-        mapping = {"rig_preset": "rig"}
+        mapping = {"rig_preset": "preset", "rig_overrides": "rig"}
         for k, v in changes.items():
             key = mapping.get(k, k)
-            if key not in data:
-                raise ConfigError(f"unknown study field {k!r}: expected one of {sorted(data)}")
-            data[key] = v
+            if key in _BASE_KEYS:
+                data["base"][key] = v
+            elif key not in data:
+                raise ConfigError(f"unknown study field {k!r}: expected one of {sorted(set(data) | _BASE_KEYS)}")
+            else:
+                data[key] = v
         return parse_study(data, source=self.source)
 
     def to_dict(self) -> dict:
@@ -217,16 +249,21 @@ class Study:
             "id": self.id,
             "version": self.version,
             "title": self.title,
-            "rig": self.rig_preset,
-            "plant": self.plant,
-            "duration": self.duration,
             "seed": self.seed,
             "controllers": list(self.controllers),
             "featured": self.featured,
-            "rig_overrides": copy.deepcopy(self.rig_overrides),
+            "base": {
+                "preset": self.rig_preset,
+                "plant": self.plant,
+                "duration": self.duration,
+                "disturbance": copy.deepcopy(self.disturbance),
+                "rig": copy.deepcopy(self.rig_overrides),
+            },
             "gains": copy.deepcopy(self.gains),
-            "cases": [{"name": c.name, "kind": c.kind, **copy.deepcopy(c.params)} for c in self.cases],
-            "disturbance": copy.deepcopy(self.disturbance),
+            "cases": [
+                {"name": c.name, "case": c.case, **({"reference": copy.deepcopy(c.table)} if c.table else {})}
+                for c in self.cases
+            ],
             "claims": dataclasses.asdict(self.claims),
             "paper_table1": {c: {k: list(v) for k, v in row.items()} for c, row in self.paper_table1.items()},
         }
@@ -328,12 +365,6 @@ def _number(value, path: str, lo=None, lo_open=True, integer=False) -> float:
 
 
 
-def _numbers(table: dict, where: str) -> None:
-    """Check that every value of ``table`` is a number or a list of numbers."""
-    for k, v in table.items():
-        for j, x in enumerate(v) if isinstance(v, list) else [(None, v)]:
-            _number(x, f"{where}.{k}" if j is None else f"{where}.{k}[{j}]")
-
 def _string(value, path: str) -> str:
     if not isinstance(value, str) or not value:
         raise ConfigError(f"{path} = {value!r}: expected a non-empty string")
@@ -344,51 +375,87 @@ def _case(entry, i: int) -> CaseSpec:
     where = f"cases[{i}]"
     if not isinstance(entry, dict):
         raise ConfigError(f"{where}: expected a table, got {entry!r}")
-    for k in ("name", "kind"):
-        if k not in entry:
-            raise ConfigError(f"{where}: missing key {k!r}")
+    if "name" not in entry:
+        raise ConfigError(f"{where}: missing key 'name'")
     name = _string(entry["name"], f"{where}.name")
-    kind = _string(entry["kind"], f"{where}.kind")
-    if kind not in REFERENCE_KINDS:
-        raise ConfigError(f"{where}.kind = {kind!r}: expected one of {sorted(REFERENCE_KINDS)}")
-    cls = REFERENCE_KINDS[kind]
-    fields = {f.name for f in dataclasses.fields(cls) if not f.metadata.get("static")}
-    params = {k: v for k, v in entry.items() if k not in ("name", "kind")}
-    _unknown(params, fields, f"cases.{name}")
-    _numbers(params, f"cases.{name}")
-    spec = CaseSpec(name=name, kind=kind, params=copy.deepcopy(params))
+    if "kind" in entry:
+        raise ConfigError(
+            f"cases.{name}.kind is the schema-1 spelling: write a [cases.reference] table with kind = "
+            f"{'/'.join(REFERENCES)} and the reference's fields (or case = \"<paper case>\")"
+        )
+    _unknown(entry, {"name", "case", "reference"}, f"cases.{name}")
+    from ..references import CASES
+
+    case = _string(entry.get("case", name), f"cases.{name}.case")
+    table = entry.get("reference", {}) or {}
+    if not isinstance(table, dict):
+        raise ConfigError(f"cases.{name}.reference = {table!r}: expected a table")
+    if case not in CASES and "kind" not in table:
+        raise ConfigError(
+            f"cases.{name}.case = {case!r}: expected one of {list(CASES)} (the case whose reference "
+            "[cases.reference] changes), or give a whole reference: [cases.reference] kind = ... and its fields"
+        )
+    spec = CaseSpec(name=name, case=case if case in CASES else CASES[0], table=copy.deepcopy(table))
     try:
-        spec.reference()  # range checks of the reference class
-    except (TypeError, ValueError) as exc:
+        spec.reference()  # unknown keys, types and range checks of the reference class
+    except ConfigError:
+        raise
+    except (EhraError, TypeError, ValueError) as exc:
         raise ConfigError(f"cases.{name}: {exc}") from None
     return spec
+
+
+def _base(raw) -> dict:
+    """The [base] scenario table merged over its defaults, validated."""
+    from ..plant import get_plant
+    from ..presets import get_preset, list_presets
+
+    if not isinstance(raw, dict):
+        raise ConfigError(f"base = {raw!r}: expected a scenario table")
+    for k, instead in _NOT_IN_BASE.items():
+        if k in raw:
+            raise ConfigError(f"base.{k}: a reproduction study's [base] does not take it: write {instead}")
+    _unknown(raw, _BASE_KEYS, "base")
+    base = {**copy.deepcopy(_BASE_DEFAULTS), **copy.deepcopy(raw)}
+    preset = _string(base["preset"], "base.preset")
+    if preset not in list_presets():
+        raise ConfigError(f"base.preset = {preset!r}: expected one of {list_presets()}")
+    plant = _string(base["plant"], "base.plant")
+    get_plant(plant)
+    base["duration"] = _number(base["duration"], "base.duration", lo=0.0)
+    if not isinstance(base["rig"], dict):
+        raise ConfigError(f"base.rig = {base['rig']!r}: expected nested tables of Rig fields")
+    if base["rig"]:
+        from_dict(Rig, base["rig"], base=get_preset(preset), prefix="base.rig")
+    if not isinstance(base["disturbance"], (str, dict)):
+        raise ConfigError(f"base.disturbance = {base['disturbance']!r}: expected 'paper', 'none' or a table")
+    return base
 
 
 def parse_study(data: dict[str, Any], source: str = "") -> Study:
     """Validate a study given as a dict (the parsed TOML) and return a :class:`Study`."""
     if not isinstance(data, dict):
         raise ConfigError(f"study: expected a table, got {data!r}")
+    for k, instead in _OLD_TOP.items():
+        if k in data:
+            raise ConfigError(f"{k} is the schema-1 spelling: write {instead} (schema = {SCHEMA})")
     _unknown(data, _TOP_KEYS, "")
     for k in _REQUIRED:
         if k not in data:
             raise ConfigError(f"study {source!r}: missing key {k!r}")
     schema = _number(data["schema"], "schema", integer=True)
     if schema != SCHEMA:
-        raise ConfigError(f"schema = {schema!r}: this version of ehra reads schema {SCHEMA}")
+        raise ConfigError(
+            f"schema = {schema!r}: this version of ehra reads schema {SCHEMA} (the run in a [base] scenario table: "
+            "preset, plant, duration, disturbance, [base.rig.*]; cases with case = ... or [cases.reference])"
+        )
     sid = _string(data["id"], "id")
     version = _number(data["version"], "version", lo=0, integer=True)
     title = data.get("title", "")
     if not isinstance(title, str):
         raise ConfigError(f"title = {title!r}: expected a string")
-    rig_preset = _string(data["rig"], "rig")
-    from ..plant import get_plant
-    from ..presets import list_presets
-
-    if rig_preset not in list_presets():
-        raise ConfigError(f"rig = {rig_preset!r}: expected one of {list_presets()}")
-    plant = _string(data["plant"], "plant")
-    get_plant(plant)
-    duration = _number(data["duration"], "duration", lo=0.0)
+    base = _base(data.get("base", {}))
+    rig_preset, plant, duration = base["preset"], base["plant"], base["duration"]
     seed = _number(data["seed"], "seed", lo=0, lo_open=False, integer=True)
     from ..config import check_seed
 
@@ -401,13 +468,7 @@ def parse_study(data: dict[str, Any], source: str = "") -> Study:
     featured = data.get("featured", ctrls[-1])
     if featured not in ctrls:
         raise ConfigError(f"featured = {featured!r}: expected one of the study's controllers {ctrls}")
-    overrides = data.get("rig_overrides", {}) or {}
-    if not isinstance(overrides, dict):
-        raise ConfigError(f"rig_overrides = {overrides!r}: expected a table")
-    from ..presets import get_preset
-
-    if overrides:
-        from_dict(Rig, overrides, base=get_preset(rig_preset), prefix="rig_overrides")
+    overrides = base["rig"]
     gains = data.get("gains", {}) or {}
     if not isinstance(gains, dict):
         raise ConfigError(f"gains = {gains!r}: expected a table of per-controller tables")
@@ -422,11 +483,7 @@ def parse_study(data: dict[str, Any], source: str = "") -> Study:
     names = [c.name for c in cases]
     if len(set(names)) != len(names):
         raise ConfigError(f"cases: names {names} are not unique")
-    dist = data.get("disturbance", {}) or {}
-    if not isinstance(dist, dict):
-        raise ConfigError(f"disturbance = {dist!r}: expected a table")
-    _unknown(dist, {f.name for f in dataclasses.fields(Disturbance)}, "disturbance")
-    _numbers(dist, "disturbance")
+    dist = base["disturbance"]
     claims_raw = data.get("claims", {}) or {}
     if not isinstance(claims_raw, dict):
         raise ConfigError(f"claims = {claims_raw!r}: expected a table")
@@ -465,7 +522,7 @@ def parse_study(data: dict[str, Any], source: str = "") -> Study:
     try:
         study.disturbance_obj()
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"disturbance: {exc}") from None
+        raise ConfigError(f"base.disturbance: {exc}") from None
     dt = float(study.rig().control.sample_time)
     n = duration / dt
     if abs(n - round(n)) > 1e-9 * max(1.0, n):

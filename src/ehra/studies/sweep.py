@@ -105,7 +105,6 @@ DISTS = {
     "choice": ("values",),
 }
 _DIST_OPTIONAL = {"clip", "p", "median"}
-REFERENCE_KINDS = ("sine", "chirp", "multistep", "sawtooth")
 FIXED_COLUMNS = (
     "scenario",
     "draw",
@@ -119,10 +118,22 @@ FIXED_COLUMNS = (
     "first_bad_step",
 )
 _TOP_KEYS = {
-    "name", "description", "kind", "seed", "preset", "plant", "controllers", "duration",
-    "chunk_size", "repeats", "n", "delay_steps", "fail_error_rad", "design", "load_step_time",
-    "rig", "reference", "disturbance", "gains", "axis", "param",
+    "name", "description", "kind", "seed", "controllers", "chunk_size", "repeats", "n",
+    "fail_error_rad", "design", "load_step_time", "base", "gains", "axis", "param",
 }
+#: keys of the scenario table that moved into ``[base]`` (earlier layout)
+_BASE_KEYS = ("preset", "plant", "duration", "delay_steps", "rig", "reference", "disturbance", "case")
+#: keys of a scenario table that a study's ``[base]`` does not take, and why
+_NOT_IN_BASE = {
+    "controller": "the study's controllers = [...] list",
+    "seed": "the study's top-level seed (the master seed of every draw)",
+    "gains": "[gains.<controller>] tables at the top of the study",
+    "store_every": "nothing (a study stores scores only)",
+    "fmu": "nothing (studies run ehra's own plants)",
+    "allow_infeasible": "nothing (a study checks the base reference and runs every scenario)",
+}
+#: defaults of a study's [base] (a scenario table; 20 s runs)
+BASE_DEFAULTS = {"duration": 20.0}
 
 
 # ---------------------------------------------------------------------------
@@ -268,19 +279,26 @@ class Study:
 
     # -- derived objects (rebuilt on demand; the study stays a plain picklable value) --
     @functools.cached_property
+    def base_scenario(self):
+        """The :class:`ehra.scenario.Scenario` of ``[base]`` (controller: the default's)."""
+        return _parse_base(self.config.get("base", {}))[0]
+
+    @property
     def base_rig(self):
-        from ..params import Rig, from_dict
-        from ..presets import get_preset
+        return self.base_scenario.rig
 
-        rig = get_preset(self.preset)
-        return from_dict(Rig, self.config.get("rig", {}), base=rig, prefix="rig")
-
-    @functools.cached_property
+    @property
     def base_reference(self):
-        return _build_reference(self.config.get("reference", {}))
+        return self.base_scenario.reference
 
     def base_disturbance(self, rig=None):
-        return _build_disturbance(self.config.get("disturbance", {}), rig or self.base_rig, self.duration)
+        """The base disturbance built on ``rig`` (a named one follows the rig's load)."""
+        from ..scenario import DEFAULTS, build_disturbance
+
+        if rig is None:
+            return self.base_scenario.disturbance
+        spec = self.config.get("base", {}).get("disturbance", DEFAULTS["disturbance"])
+        return build_disturbance(spec, rig, self.duration, "base.disturbance")
 
     def base_gains(self, controller: str):
         from ..controllers import get_controller, make_gains
@@ -353,55 +371,17 @@ def _number(value, where, lo=None, hi=None, lo_open=True, hi_open=True, integer=
     return value
 
 
-def _build_reference(table: dict):
-    from .. import references as R
-    from ..params import from_dict
+def _parse_base(base):
+    """The scenario of a study's ``[base]`` (:func:`ehra.scenario.parse_scenario`) and
+    its merged table."""
+    from ..scenario import DEFAULTS, parse_scenario
 
-    table = dict(table)
-    if "case" in table:
-        _check_keys(table, {"case"}, "reference")
-        try:
-            return R.paper_case(table["case"])
-        except EhraError as exc:
-            raise ConfigError(f"reference.case: {exc}") from None
-    kind = table.pop("kind", "sine")
-    classes = {"sine": R.Sine, "chirp": R.Chirp, "multistep": R.MultiStep, "sawtooth": R.Sawtooth}
-    if kind not in classes:
-        raise ConfigError(f"reference.kind = {kind!r}: expected one of {list(classes)} (or reference.case)")
-    cls = classes[kind]
-    tuples = {f.name: table.pop(f.name) for f in dataclasses.fields(cls) if f.name in table and isinstance(f.default, tuple)}
-    obj = from_dict(cls, table, prefix="reference")
-    for k, v in tuples.items():
-        if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-            raise ConfigError(f"reference.{k} = {v!r}: expected a list of numbers")
-        obj = dataclasses.replace(obj, **{k: tuple(float(x) for x in v)})
-    return obj
-
-
-def _build_disturbance(table: dict, rig, duration: float):
-    from ..disturbances import Disturbance, paper_disturbance
-    from ..params import from_dict
-
-    table = dict(table)
-    preset = table.pop("preset", "none")
-    if preset == "paper":
-        base = paper_disturbance(float(rig.load.torque), duration)
-    elif preset == "none":
-        base = Disturbance()
-    else:
-        raise ConfigError(f"disturbance.preset = {preset!r}: expected 'paper' or 'none'")
-    tuples = {k: table.pop(k) for k in ("step_times", "step_values") if k in table}
-    obj = from_dict(Disturbance, table, base=base, prefix="disturbance")
-    for k, v in tuples.items():
-        if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-            raise ConfigError(f"disturbance.{k} = {v!r}: expected a list of numbers")
-    if tuples:
-        obj = dataclasses.replace(
-            obj,
-            step_times=tuple(float(x) for x in tuples.get("step_times", obj.step_times)),
-            step_values=tuple(float(x) for x in tuples.get("step_values", obj.step_values)),
-        )
-    return obj
+    if not isinstance(base, dict):
+        raise _err("base", f"expected a scenario table, got {base!r}")
+    for k, instead in _NOT_IN_BASE.items():
+        if k in base:
+            raise ConfigError(f"base.{k}: a study's [base] does not take it: write {instead}")
+    return parse_scenario(base, where="base", defaults={**DEFAULTS, **BASE_DEFAULTS})
 
 
 def _parse_item(table, where, is_axis, controllers):
@@ -541,6 +521,13 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     from ..metrics import METRIC_NAMES
     from ..sim import n_steps_for
 
+    if isinstance(data, dict):
+        for k in _BASE_KEYS:
+            if k in data:
+                raise ConfigError(
+                    f"{k}: the study's scenario is its [base] table now: write base.{k} "
+                    f"(e.g. [base] {k} = ...; [base.{k}] for a table)"
+                )
     _check_keys(data, _TOP_KEYS, "")
     for req in ("name", "kind", "controllers"):
         if req not in data:
@@ -552,10 +539,8 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     if kind not in ("sweep", "montecarlo"):
         raise _err("kind", f"{kind!r}: expected 'sweep' or 'montecarlo'")
     seed = _number(data.get("seed", 0), "seed", 0, 2**63, lo_open=False, integer=True)
-    preset = data.get("preset", "ehra-rig-v1")
-    plant = data.get("plant", "hifi")
-    if plant not in ("hifi", "design"):
-        raise _err("plant", f"{plant!r}: expected 'hifi' or 'design'")
+    base_sc, base_cfg = _parse_base(data.get("base", {}))
+    preset, plant = base_cfg["preset"], base_sc.plant
     ctrls = data["controllers"]
     if not isinstance(ctrls, list) or not ctrls or not all(isinstance(c, str) for c in ctrls):
         raise _err("controllers", f"{ctrls!r}: expected a non-empty list of controller names")
@@ -570,7 +555,7 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
                 f"{missing!r} not available in this installation (registered: {available}); "
                 "remove them from the study or install the controller modules",
             )
-    duration = float(_number(data.get("duration", 20.0), "duration", 0.0))
+    duration = float(base_sc.duration)
     if kind == "sweep" and "n" in data:
         raise ConfigError("n: applies to Monte Carlo studies; a sweep takes 'repeats' (draws per grid point)")
     if kind == "montecarlo" and "repeats" in data:
@@ -581,16 +566,15 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     chunk_size = _number(data.get("chunk_size", 32), "chunk_size", 1, None, lo_open=False, integer=True)
     repeats = _number(data.get("repeats", 1), "repeats", 1, None, lo_open=False, integer=True)
     n = _number(data.get("n", 100), "n", 1, None, lo_open=False, integer=True)
-    delay = _number(data.get("delay_steps", 0), "delay_steps", 0, None, lo_open=False, integer=True)
+    delay = base_sc.delay_steps
     design = data.get("design", "nominal")
     if design not in ("nominal", "perturbed"):
         raise _err("design", f"{design!r}: expected 'nominal' or 'perturbed'")
     description = data.get("description", "")
     if not isinstance(description, str):
         raise _err("description", f"{description!r}: expected a string")
-    for t in ("rig", "reference", "disturbance", "gains"):
-        if t in data and not isinstance(data[t], dict):
-            raise _err(t, f"expected a table, got {data[t]!r}")
+    if "gains" in data and not isinstance(data["gains"], dict):
+        raise _err("gains", f"expected a table, got {data['gains']!r}")
     for c in data.get("gains", {}):
         if c not in ctrls:
             raise ConfigError(f"unknown key gains.{c}: expected one of the study's controllers {ctrls}")
@@ -615,15 +599,11 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     if kind == "montecarlo" and not params:
         raise ConfigError(f"{source}: a Monte Carlo study needs at least one [[param]]")
 
-    # base objects: build them now so their errors surface at load time
-    from ..params import Rig, from_dict
-    from ..presets import get_preset
-
-    rig = from_dict(Rig, data.get("rig", {}), base=get_preset(preset), prefix="rig")
+    rig = base_sc.rig
     try:
         n_steps_for(duration, float(rig.control.sample_time))
     except ConfigError as exc:
-        raise ConfigError(f"duration: {exc}") from None
+        raise ConfigError(f"base.duration: {exc}") from None
     lst = data.get("load_step_time", duration / 2.0)
     lst = float(_number(lst, "load_step_time", 0.0, duration))
     fail = data.get("fail_error_rad", 0.5 * float(rig.actuator.theta_max - rig.actuator.theta_min))
