@@ -1,4 +1,4 @@
-"""``ehra run``: one closed-loop run from the command line, and ``ehra presets``.
+"""``ehra run``: one closed-loop run from the command line.
 
 Writes into ``--out DIR``: ``timeseries.csv`` (every stored signal; columns ``time``,
 ``pump_speed`` and the other signal names, :meth:`ehra.sim.Result.to_csv`) with its units
@@ -19,14 +19,14 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 
-def configure_parser(p):
+def configure(p):
     # choices and help from the registries (ehra.scenario): a registered controller or
     # plant shows up here without an edit
-    from .references import CASES
-    from .scenario import DEFAULTS, controller_names, plant_names
+    from ..references import CASES
+    from ..scenario import DEFAULTS, controller_names, plant_names
 
     p.add_argument("--controller", help=f"{', '.join(controller_names())} (default {DEFAULTS['controller']})")
     p.add_argument("--case", help=f"{', '.join(CASES)} (default {DEFAULTS['case']})")
@@ -50,34 +50,13 @@ def configure_parser(p):
     )
 
 
-def configure_presets(p):
-    p.add_argument("--show", metavar="ID", help="print every value of preset ID with its unit")
-
-
-def main_presets(args) -> int:
-    from .presets import describe, format_value, get_preset, list_presets
-
-    if not getattr(args, "show", None):
-        for name in list_presets():
-            print(name)
-        return 0
-    rows = describe(get_preset(args.show))
-    width = max(len(r[0]) for r in rows)
-    vwidth = max(len(format_value(r[1])) for r in rows)
-    print(f"preset {args.show} (units: SI; docs/model.md)")
-    for name, value, unit, doc in rows:
-        line = f"  {name:<{width}}  {format_value(value):>{vwidth}}  {unit:<8}"
-        print((line + (f"  {doc}" if doc else "")).rstrip())
-    return 0
-
-
 def build_table(args) -> dict:
     """The configuration table from ``--config``, the named options and ``--set``."""
-    from .config import apply_override, load_toml, parse_override
+    from ..config import apply_override, load_toml, parse_override
 
     table = load_toml(args.config) if args.config else {}
     if getattr(args, "gains", None):
-        from .tune.gainsfile import read_gains
+        from ..tune.gainsfile import read_gains
 
         controller, gains = read_gains(args.gains)
         given = getattr(args, "controller", None) or table.get("controller")
@@ -110,7 +89,7 @@ def _fmu_table(args, table: dict) -> dict | None:
         for flag, value in (("--plant-fmu", args.plant_fmu), ("--map", args.map)):
             if not Path(value).is_file():
                 raise ConfigError(f"{flag} {value!r}: file does not exist")
-        from ._atomic import sha256
+        from .._atomic import sha256
 
         fmu = {"path": args.plant_fmu, "map": args.map, "sha256": sha256(args.plant_fmu)}
     if fmu is None:
@@ -121,11 +100,11 @@ def _fmu_table(args, table: dict) -> dict | None:
 
 
 def main(args) -> int:
-    from . import __version__
-    from ._atomic import atomic_dir, check_out_dir, dumps, write_manifest, write_text
-    from .config import dump_toml, resolve
-    from .params import to_dict
-    from .sim import simulate
+    from .. import __version__
+    from .._atomic import atomic_dir, check_out_dir, dumps, write_manifest, write_text
+    from ..config import dump_toml, resolve
+    from ..params import to_dict
+    from ..sim import simulate
 
     out = check_out_dir(args.out, "--out", owned=RUN_FILES)  # before any work
     table = build_table(args)
@@ -136,7 +115,7 @@ def main(args) -> int:
     rc = resolve(table)
     t0 = time.perf_counter()
     if fmu is not None:
-        from .interop.fmu_plant import simulate_fmu
+        from ..interop.fmu_plant import simulate_fmu
 
         res = simulate_fmu(
             fmu["path"], fmu["map"], rc.controller, rc.reference, rc.disturbance,
@@ -179,6 +158,6 @@ def main(args) -> int:
         f"{rc.controller} on {rc.plant} ({rc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "
         f"max |e| {res.metrics['max_abs_err_rad']:.6g} rad, status {res.message}; wrote {out}"
     )
-    from .verdict import EXIT_CODES
+    from ..verdict import EXIT_CODES
 
     return EXIT_CODES[res.status]  # 0 ok; documented per status in ehra.verdict.EXIT_CODES

@@ -13,7 +13,7 @@ import json
 import warnings
 
 
-def configure_parser(p):
+def configure(p):
     p.add_argument("--controller", action="append", help="controller (repeatable; default: every registered one)")
     p.add_argument("--preset", help="rig preset id (default ehra-rig-v1)")
     p.add_argument("--config", help="TOML configuration file (as for ehra run)")
@@ -26,9 +26,9 @@ def configure_parser(p):
 
 
 def main(args) -> int:
-    from .config import apply_override, load_toml, parse_override, resolve
-    from .controllers import list_controllers, make_gains, get_controller
-    from .margins import margins
+    from ..config import apply_override, load_toml, parse_override, resolve
+    from ..controllers import list_controllers, make_gains, get_controller
+    from ..margins import margins
 
     table = load_toml(args.config) if args.config else {}
     if args.preset:

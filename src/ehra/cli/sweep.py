@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["configure_parser", "main", "add_common_arguments", "run_from_args"]
+__all__ = ["configure", "main", "add_common_arguments", "run_from_args"]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,7 +29,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-summary", action="store_true", help="do not write summary.md and figures")
 
 
-def configure_parser(p: argparse.ArgumentParser) -> None:
+def configure(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
     p.add_argument("--repeats", type=int, default=None, help="override the study's repeats (draws per grid point)")
 
@@ -38,7 +38,7 @@ def run_from_args(args, kind: str, n=None) -> int:
     import dataclasses
 
     from ..errors import ConfigError
-    from .sweep import load_study, run_study
+    from ..studies.sweep import load_study, run_study
 
     study = load_study(args.study)
     if study.kind != kind:
@@ -55,7 +55,7 @@ def run_from_args(args, kind: str, n=None) -> int:
         raise ConfigError(f"--jobs {args.jobs}: expected a positive integer")
     df = run_study(study, args.out, jobs=args.jobs, scheduler=args.scheduler, progress=not args.no_progress)
     if not args.no_summary:
-        from .summary import write_summary
+        from ..studies.summary import write_summary
 
         path = write_summary(args.out)
         print(f"summary: {path}")

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import argparse
 
-from .sweep_cli import add_common_arguments, run_from_args
+from .sweep import add_common_arguments, run_from_args
 
-__all__ = ["configure_parser", "main"]
+__all__ = ["configure", "main"]
 
 
-def configure_parser(p: argparse.ArgumentParser) -> None:
+def configure(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
     p.add_argument("--n", type=int, default=None, help="number of draws (default: the study's n)")
 

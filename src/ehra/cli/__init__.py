@@ -1,8 +1,13 @@
-"""Command-line interface: ``ehra <command> ...``.
+"""Command-line interface: ``ehra <command> ...`` (also ``python -m ehra.cli``).
 
-Each subcommand lives in its own module, which provides ``configure_parser(parser)``
-and ``main(args) -> int``; this file only dispatches. Subcommands map one-to-one onto
-library functions.
+Every subcommand is a module of this package, ``ehra.cli.<name>``, with
+``configure(parser)`` (its arguments; choices and help from the registries of
+:mod:`ehra.scenario`) and ``main(args) -> int``; :data:`COMMANDS` lists them and this
+file only dispatches. Subcommands map one-to-one onto library functions.
+
+A module outside the package may be listed too (``ehra.cli_tune``): it provides
+``configure_parser(parser)`` or ``configure_<name>(parser)`` and ``main(args)`` or
+``main_<name>(args)``.
 """
 
 from __future__ import annotations
@@ -11,16 +16,16 @@ import argparse
 import importlib
 import sys
 
-# name -> (module, one-line help)
+# name -> (module, one-line help): the registry of subcommands
 COMMANDS = {
-    "run": ("ehra.cli_run", "simulate one closed-loop run and write CSV, metrics, config and plots"),
-    "reproduce": ("ehra.studies.reproduce", "redo the paper's study: Table 1, figures, claims, HTML report"),
+    "run": ("ehra.cli.run", "simulate one closed-loop run and write CSV, metrics, config and plots"),
+    "reproduce": ("ehra.cli.reproduce", "redo the paper's study: Table 1, figures, claims, HTML report"),
     "tune": ("ehra.cli_tune", "tune a controller's gains: equal-budget CMA-ES, held-out check, gains.toml"),
-    "sweep": ("ehra.studies.sweep_cli", "run a grid sweep study (resumable, parallel or on Dask)"),
-    "montecarlo": ("ehra.studies.montecarlo_cli", "run a Monte Carlo study over perturbed plants"),
-    "export-fmu": ("ehra.interop.fmu_export", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),
-    "presets": ("ehra.cli_run", "list the rig presets"),
-    "margins": ("ehra.cli_margins", "gain, phase and delay margins of the linearised loop of each controller"),
+    "sweep": ("ehra.cli.sweep", "run a grid sweep study (resumable, parallel or on Dask)"),
+    "montecarlo": ("ehra.cli.montecarlo", "run a Monte Carlo study over perturbed plants"),
+    "export-fmu": ("ehra.cli.export_fmu", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),
+    "presets": ("ehra.cli.presets", "list the rig presets"),
+    "margins": ("ehra.cli.margins", "gain, phase and delay margins of the linearised loop of each controller"),
 }
 
 
@@ -39,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ehra",
         description="Simulate pump-driven electro-hydraulic rotary actuators and benchmark their controllers.",
     )
-    from . import __version__
+    from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"ehra {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -48,9 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
         if module is None:
             continue
         p = sub.add_parser(name, help=help_text, description=help_text)
-        configure = getattr(module, f"configure_{name.replace('-', '_')}", None) or module.configure_parser
+        ident = name.replace("-", "_")
+        configure = (getattr(module, "configure", None) or getattr(module, f"configure_{ident}", None)
+                     or module.configure_parser)
         configure(p)
-        p.set_defaults(_entry=getattr(module, f"main_{name.replace('-', '_')}", None) or module.main)
+        p.set_defaults(_entry=getattr(module, f"main_{ident}", None) or module.main)
     return parser
 
 
@@ -58,7 +65,7 @@ def markdown_help(width: int = 100) -> str:
     """``docs/cli.md``: the help of ``ehra`` and of every subcommand, from the argparse
     parsers themselves (formatted ``width`` columns wide, independent of the terminal).
     ``scripts/gen_docs.py`` writes it; a test checks that the file matches."""
-    from .config import __doc__ as config_doc
+    from ..config import __doc__ as config_doc
 
     def fixed(parser):
         parser.formatter_class = lambda prog: argparse.HelpFormatter(prog, width=width, max_help_position=32)
@@ -88,10 +95,10 @@ def markdown_help(width: int = 100) -> str:
 
 
 def main(argv=None) -> int:
-    from ._atomic import describe_os_error
-    from ._cache import enable_compilation_cache
-    from ._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, install_sigterm
-    from .errors import EhraError
+    from .._atomic import describe_os_error
+    from .._cache import enable_compilation_cache
+    from .._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, install_sigterm
+    from ..errors import EhraError
 
     enable_compilation_cache()  # a second invocation loads compiled loops from disk
     install_sigterm()  # SIGTERM runs the same clean-up as Ctrl-C (worker pools stopped)
