@@ -85,6 +85,32 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     return directory
 
 
+def ensure_compilation_cache() -> None:
+    """Turn on the persistent compilation cache (:func:`enable_compilation_cache`,
+    ``$EHRA_CACHE_DIR``) unless a cache directory is set already: worker processes and
+    later runs then reuse each other's compiled programs."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    enable_compilation_cache()
+
+
+def set_compilation_cache(cache_dir) -> str | None:
+    """Point JAX's persistent compilation cache at ``cache_dir``, or turn it off (None, False).
+
+    Takes effect only before the first compilation of the process (the CLI's own default
+    is replaced, since nothing has been compiled when a command starts).
+    """
+    import jax
+
+    if cache_dir is None or cache_dir is False:
+        jax.config.update("jax_compilation_cache_dir", None)
+        return None
+    got = enable_compilation_cache(cache_dir)
+    return None if got is None else str(got)
+
+
 def configure_xla_cpu(threshold: int = SMALL_LOOP_BYTES) -> bool:
     """Add ``xla_cpu_small_while_loop_byte_threshold`` to ``XLA_FLAGS`` (unless the user
     set it already), so XLA:CPU compiles each ehra loop into one kernel.

@@ -9,6 +9,11 @@
   the running tasks (``shutdown(cancel_futures=True)`` alone waits for them).
 * :func:`install_sigterm`: SIGTERM in the driver raises :class:`Terminated`, so the same
   clean-up as for Ctrl-C runs; the CLI prints a message and exits with 143.
+* :func:`process_pool`: the one task executor of the studies (sweeps, Monte Carlo, the
+  reproduction): ``spawn`` worker processes that run :func:`worker_setup` and then the
+  caller's initializer (typically :func:`ehra._cache.set_compilation_cache`); a Dask
+  cluster is the alternative of the sweeps (:mod:`ehra.studies.sweep.execute`).
+* :func:`progress_bar`: the one progress bar (tqdm) of the long commands.
 
 Exit codes of the ``ehra`` commands: 0 done, 1 done but runs failed (or every run of a
 study failed), 2 bad input or an output that cannot be written, 130 interrupted (SIGINT,
@@ -22,7 +27,10 @@ import os
 import signal
 import sys
 
-__all__ = ["Terminated", "worker_setup", "stop_pool", "install_sigterm", "EXIT_INTERRUPTED", "EXIT_TERMINATED"]
+__all__ = [
+    "Terminated", "worker_setup", "stop_pool", "install_sigterm", "process_pool", "progress_bar",
+    "EXIT_INTERRUPTED", "EXIT_TERMINATED",
+]
 
 EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143
@@ -75,3 +83,34 @@ def install_sigterm() -> None:
     """Make SIGTERM raise :class:`Terminated` in the main thread (no-op elsewhere)."""
     with contextlib.suppress(ValueError, OSError):  # not the main thread
         signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def _pool_worker_init(parent_pid, initializer, initargs):
+    worker_setup(parent_pid)  # dies with the driver (SIGKILL included), leaves Ctrl-C to it
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def process_pool(jobs: int, initializer=None, initargs: tuple = ()):
+    """A :class:`concurrent.futures.ProcessPoolExecutor` of ``jobs`` ``spawn`` workers that
+    die with this process; each runs ``initializer(*initargs)`` (a module-level function)
+    once. Stop it with :func:`stop_pool` on Ctrl-C or an error."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(
+        max_workers=jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_pool_worker_init,
+        initargs=(os.getpid(), initializer, tuple(initargs)),
+    )
+
+
+def progress_bar(total: int, desc: str, *, unit: str = "run", initial: int = 0, enabled: bool = True,
+                 terminal_only: bool = False):
+    """A tqdm progress bar on stderr (runs done, rate, time left), or None when not
+    ``enabled``. ``terminal_only``: hidden when stderr is not a terminal."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True,
+                disable=None if terminal_only else False, smoothing=0.1 if terminal_only else 0.3)

@@ -34,6 +34,9 @@ Gymnasium environments). The registries :data:`REFERENCES`, :data:`DISTURBANCES`
 :func:`plant_names` and :func:`controller_names` give the choices and the help of the
 command line.
 
+One module by design (about 560 lines): the vocabulary, its one parser, its shortcuts and
+its registries are one concept, the description of a run, and are read together.
+
 The paper's numbers live in one place each: the references of its four cases in
 :func:`ehra.references.paper_case`, its disturbance in
 :func:`ehra.disturbances.paper_disturbance` (registered here as ``"paper"``; the
@@ -135,53 +138,9 @@ def _reference_classes() -> dict:
     return {"Sine": R.Sine, "Chirp": R.Chirp, "MultiStep": R.MultiStep, "Sawtooth": R.Sawtooth}
 
 
-class _Registry(dict):
-    """A name -> object table filled on first use (keeps ``import ehra.scenario`` light)."""
-
-    def __init__(self, fill):
-        super().__init__()
-        self._fill = fill
-
-    def _ensure(self):
-        if not super().__len__():
-            super().update(self._fill())
-
-    def __getitem__(self, k):
-        self._ensure()
-        return super().__getitem__(k)
-
-    def __contains__(self, k):
-        self._ensure()
-        return super().__contains__(k)
-
-    def __iter__(self):
-        self._ensure()
-        return super().__iter__()
-
-    def __len__(self):
-        self._ensure()
-        return super().__len__()
-
-    def keys(self):
-        self._ensure()
-        return super().keys()
-
-    def items(self):
-        self._ensure()
-        return super().items()
-
-    def values(self):
-        self._ensure()
-        return super().values()
-
-    def get(self, k, default=None):
-        self._ensure()
-        return super().get(k, default)
-
-
 #: ``[reference] kind`` -> reference class of :mod:`ehra.references` (``"csv"``, a
 #: user's samples, is read by :func:`ehra.references.load_csv`).
-REFERENCES = _Registry(_reference_classes)
+REFERENCES = _reference_classes()
 
 
 def _paper(rig, duration):

@@ -5,6 +5,10 @@ Simscape, Hopsan and OpenModelica all export FMI 2.0 FMUs. :func:`simulate_fmu` 
 ehra's loop around such an FMU: the controller, the reference, the load torque and the
 sensors stay ehra's own (pure JAX, one jit-compiled step called from a Python loop),
 the plant is the FMU, connected through a map file (:mod:`ehra.interop.fmu_map`).
+The setup is :func:`ehra.sim.prepare`'s and the controller side of the step is
+:func:`ehra.sim.step.controller_side`, as in the scan loop. One module (about 730 lines)
+for one concept: the FMU wrapper (both interfaces, event iteration, error reporting) and
+the loop that drives it are read together.
 
 At every control step ``k`` (``t_k = k dt``), as in :mod:`ehra.sim.loop`:
 

@@ -26,6 +26,12 @@ four references are different pytree classes and the learning controllers size t
 memory by the reference period, so cases cannot share one ``vmap``. Independent runs
 go to ``--jobs`` worker processes (``spawn``); the JAX persistent compilation cache
 makes a second invocation skip compilation. Results do not depend on ``--jobs``.
+
+Layout: the analyses of a run's signals live in :mod:`ehra.analysis` (below this module
+and :mod:`ehra.report`), the study file in :mod:`ehra.studies.study`, the worker pool,
+progress bar and compilation cache in :mod:`ehra._pool` / :mod:`ehra._cache`. What stays
+here (about 700 lines) is the one job of running the study and writing its folder: the
+cells, the tables, the claims and the notes they need, the provenance and the CLI.
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ import platform
 import subprocess
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 from typing import Any
 
@@ -182,29 +188,7 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
     return out
 
 
-def _init_worker(cache_dir, parent_pid=None):
-    from .._pool import worker_setup
-
-    worker_setup(parent_pid)  # dies with the driver, leaves Ctrl-C to it
-    set_compilation_cache(cache_dir)
-
-
-def set_compilation_cache(cache_dir) -> str | None:
-    """Point JAX's persistent compilation cache at ``cache_dir``, or turn it off (None, False).
-
-    Uses :func:`ehra._cache.enable_compilation_cache`. Takes effect only before the first
-    compilation of the process (the CLI's own default is replaced, since nothing has been
-    compiled when a command starts).
-    """
-    import jax
-
-    if cache_dir is None or cache_dir is False:
-        jax.config.update("jax_compilation_cache_dir", None)
-        return None
-    from .._cache import enable_compilation_cache
-
-    got = enable_compilation_cache(cache_dir)
-    return None if got is None else str(got)
+from .._cache import set_compilation_cache  # noqa: E402,F401  (public here since issue 4)
 
 
 def default_cache_dir() -> Path:
@@ -233,13 +217,9 @@ def check_controllers(study: Study) -> None:
 
 
 def _progress(total, enabled):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        tqdm = None
-    if tqdm is None or not enabled:
-        return None
-    return tqdm(total=total, unit="run", desc="ehra reproduce", file=sys.stderr, dynamic_ncols=True)
+    from .._pool import progress_bar
+
+    return progress_bar(total, "ehra reproduce", enabled=enabled)
 
 
 def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None) -> list:
@@ -266,13 +246,9 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
             if bar is not None:
                 bar.update(1)
     else:
-        import multiprocessing as mp
+        from .._pool import process_pool, stop_pool
 
-        ctx = mp.get_context("spawn")
-        from .._pool import stop_pool
-
-        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                   initargs=(cache_dir, os.getpid()))
+        pool = process_pool(jobs, set_compilation_cache, (cache_dir,))
         try:
             futs = {pool.submit(run_cell, study, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
 

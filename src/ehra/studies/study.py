@@ -24,7 +24,8 @@ spelling of ``ehra run --config``)::
     [claims]               thresholds and windows of the paper's two claims
     [paper_table1.<case>]  <controller> = [rmse_rad, are_pct]
 
-Schema 1 (``rig = "<preset>"``, ``[rig_overrides]``, ``kind = "sine"`` in a case, a
+(About 530 lines: the file layout, its validation with named errors and the derived
+objects of one study.) Schema 1 (``rig = "<preset>"``, ``[rig_overrides]``, ``kind = "sine"`` in a case, a
 top-level ``[disturbance]``) is an error that names the new spelling.
 """
 

@@ -1,0 +1,435 @@
+"""Running a study: one chunk as one vmapped program, the local process pool or a
+Dask cluster, resume, retries.
+
+Part of :mod:`ehra.studies.sweep` (see its docstring for the study layout).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from ...errors import ConfigError, EhraError, short
+from .spec import STATUS_FAILED, STATUS_OK, Study
+from .scenarios import Chunk, build_scenario, plan_chunks, scenario_table
+from .store import (
+    _chunk_file,
+    _columns,
+    _prepare_out,
+    _results_dir,
+    _write_chunk,
+    chunk_problem,
+    read_results,
+    study_lock,
+)
+
+
+def _enable_compile_cache():
+    from ..._cache import ensure_compilation_cache
+
+    ensure_compilation_cache()
+
+
+def _clean(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    return v
+
+
+def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
+    """Run one chunk and return its result rows (one per scenario).
+
+    Runs whose state became non-finite, whose scores are not finite, or whose max |e|
+    exceeds ``study.fail_error_rad`` get ``status = 'failed'`` and a ``reason``;
+    scenarios whose parameters are invalid are failed without being simulated.
+
+    Returns
+    -------
+    list of dict
+        Scenario columns, ``controller``, ``chunk``, ``status``, ``reason``,
+        ``first_bad_step`` and every score of :data:`ehra.metrics.METRIC_NAMES`.
+    """
+    import ehra  # noqa: F401  (float64 in a fresh worker)
+
+    from ...metrics import METRIC_NAMES
+    from ...sim import simulate_batch
+
+    from ...controllers import get_controller, make_gains
+
+    _enable_compile_cache()
+    spec = get_controller(chunk.controller)
+    ctrl = chunk.controller
+    built, bad = [], {}
+    for i, row in enumerate(chunk.rows):
+        try:
+            sc = build_scenario(study, row)
+        except EhraError as exc:
+            bad[i] = f"invalid parameters: {exc}"
+            continue
+        gains = sc["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl))
+        try:  # the controller design of this scenario (a drawn bound above its upper bound, ...)
+            g = gains if dataclasses.is_dataclass(gains) else make_gains(spec, gains)
+            period = getattr(sc["reference"], "period", None)
+            spec.make_params(sc["design_rig"], g, None if period is None else float(period))
+        except (MemoryError, RecursionError):
+            raise
+        except Exception as exc:
+            bad[i] = f"controller design failed: {type(exc).__name__}: {exc}"
+            continue
+        built.append((i, sc))
+    out_rows = []
+    metrics = {}
+    fbs = {}
+    sim_error = None
+    if built:
+        members = list(built) + [built[-1]] * (chunk.shape - len(built))
+        scen = [b for _, b in members]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = simulate_batch(
+                    [s["rig"] for s in scen],
+                    ctrl,
+                    [s["reference"] for s in scen],
+                    [s["disturbance"] for s in scen],
+                    seeds=[int(chunk.rows[i]["seed"]) for i, _ in members],
+                    plant=study.plant,
+                    gains=[s["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl)) for s in scen],
+                    duration=study.duration,
+                    signals=(),  # scores and final states only: memory independent of the horizon
+                    delay_steps=chunk.delay_steps,
+                    allow_infeasible=True,
+                    design_rigs=[s["design_rig"] for s in scen],
+                )
+            dt = float(res.meta["sample_time"])
+            for j, (i, _) in enumerate(built):
+                metrics[i] = {k: float(np.asarray(res.metrics[k])[j]) for k in METRIC_NAMES}
+                fbs[i] = (int(np.asarray(res.first_bad_step)[j]), dt, res.verdict[j])
+        except (MemoryError, RecursionError):
+            raise
+        except Exception as exc:  # deterministic for these inputs: every member is a failed row
+            sim_error = f"simulation failed: {type(exc).__name__}: {exc}"
+    for i, row in enumerate(chunk.rows):
+        rec = {k: _clean(v) for k, v in row.items()}
+        rec["controller"] = chunk.controller
+        rec["chunk"] = chunk.id
+        reason = bad.get(i) or (sim_error if i not in metrics else None)
+        if reason is None:
+            try:
+                m = metrics[i]
+                k_bad, dt, verdict = fbs[i]
+                reason = ""
+                if k_bad >= 0:
+                    reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
+                elif not verdict.ok:
+                    reason = verdict.message
+                elif not all(math.isfinite(v) for v in m.values()):
+                    reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
+                elif m["max_abs_err_rad"] > study.fail_error_rad:
+                    reason = (
+                        f"max |e| = {m['max_abs_err_rad']:.4g} rad exceeds fail_error_rad = "
+                        f"{study.fail_error_rad:.4g} rad (ran away)"
+                    )
+                rec.update(status=STATUS_FAILED if reason else STATUS_OK, reason=reason, first_bad_step=k_bad)
+                rec.update(m)
+            except Exception as exc:  # scoring: still one failed row
+                reason = f"scoring failed: {type(exc).__name__}: {exc}"
+        if rec.get("status") is None:
+            rec.update(status=STATUS_FAILED, reason=reason, first_bad_step=-1)
+            rec.update({k: float("nan") for k in METRIC_NAMES})
+        out_rows.append(rec)
+    return out_rows
+
+
+def _worker_init():
+    import ehra  # noqa: F401  (float64 in a fresh worker)
+
+    _enable_compile_cache()
+
+
+class _Progress:
+    def __init__(self, total, initial, desc, enabled):
+        self.bar = None
+        if enabled:
+            from ..._pool import progress_bar
+
+            self.bar = progress_bar(total, desc, initial=initial, terminal_only=True)
+        self.failed = 0
+
+    def update(self, rows):
+        self.failed += sum(r["status"] != STATUS_OK for r in rows)
+        if self.bar is not None:
+            self.bar.update(len(rows))
+            self.bar.set_postfix(failed=self.failed)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _local_executor(jobs):
+    from ..._pool import process_pool
+
+    return process_pool(jobs, _worker_init)
+
+
+DASK_CONNECT_TIMEOUT_S = 10
+
+
+def _check_scheduler_address(address: str) -> None:
+    from urllib.parse import urlsplit
+
+    if not isinstance(address, str) or "://" not in address:
+        raise ConfigError(
+            f"--scheduler {short(address)}: expected a Dask scheduler address such as tcp://HOST:PORT, "
+            "tls://HOST:PORT (or inproc://...)"
+        )
+    parts = urlsplit(address)
+    if parts.scheme not in ("tcp", "tls", "ucx", "ws", "wss", "inproc"):
+        raise ConfigError(f"--scheduler {short(address)}: unknown protocol {parts.scheme!r}: expected tcp:// or tls://")
+    if parts.scheme != "inproc":
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if not parts.hostname or port is None:
+            raise ConfigError(f"--scheduler {short(address)}: expected HOST:PORT after {parts.scheme}://")
+
+
+def _dask_client(address: str):
+    """A Dask client of ``address``, with a bounded connection time and a clear error for
+    an unreachable address or a service that is not a Dask scheduler. ``tls://`` uses
+    the Dask security configuration (``distributed.comm.tls.*``, see docs/security.md)."""
+    _check_scheduler_address(address)
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ConfigError(
+            f"--scheduler {address}: Dask is not installed; install the optional extra: pip install 'ehra[dask]'"
+        ) from None
+    import dask
+    from distributed.security import Security
+
+    security = Security()  # from the Dask configuration (distributed.comm.tls.*, docs/security.md)
+    if address.startswith("tls://") and security.get_connection_args("client").get("ssl_context") is None:
+        raise ConfigError(
+            f"--scheduler {address}: tls:// needs a Dask TLS configuration: set distributed.comm.tls.ca-file, "
+            "distributed.comm.tls.client.cert and .key (e.g. DASK_DISTRIBUTED__COMM__TLS__CA_FILE=...; docs/security.md)"
+        )
+    with dask.config.set({"distributed.comm.timeouts.connect": f"{DASK_CONNECT_TIMEOUT_S}s"}):
+        try:
+            return Client(address, timeout=f"{DASK_CONNECT_TIMEOUT_S}s", security=security)
+        except (OSError, TimeoutError) as exc:
+            raise ConfigError(f"--scheduler {address}: cannot connect to a Dask scheduler ({short(str(exc), 300)})") from None
+        except (MemoryError, ValueError, TypeError, EOFError) as exc:
+            raise ConfigError(
+                f"--scheduler {address}: the service there does not speak the Dask protocol "
+                f"({type(exc).__name__}): expected a Dask distributed scheduler"
+            ) from None
+        except Exception as exc:  # distributed raises its own comm errors
+            raise ConfigError(
+                f"--scheduler {address}: cannot use it as a Dask scheduler ({type(exc).__name__}: {short(str(exc), 300)})"
+            ) from None
+
+
+def run_study(
+    study: Study,
+    out,
+    *,
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    retries: int = 1,
+    log=None,
+):
+    """Run (or resume) ``study`` into directory ``out`` and return the results table.
+
+    Parameters
+    ----------
+    study : Study
+    out : path
+        Output directory: ``study.json``, ``scenarios.parquet``, ``results/`` (one
+        Parquet file per finished chunk, recording the study hash, ehra version and a
+        checksum of its rows), ``.lock`` (one writer at a time).
+    jobs : int, optional
+        Worker processes (default: the number of CPUs; 1 runs in this process).
+    scheduler : str, optional
+        Address of a Dask distributed scheduler (``tcp://HOST:PORT`` or
+        ``tls://HOST:PORT``); overrides ``jobs``.
+    progress : bool
+        Show a tqdm progress bar (runs done, rate, time left) on a terminal.
+    retries : int
+        How often to restart a broken worker pool (a killed worker) before giving up.
+    log : callable, optional
+        Where to print messages (default: stderr).
+
+    Returns
+    -------
+    pandas.DataFrame
+        :func:`read_results` of ``out`` (one row per scenario x controller). A scenario
+        that fails anywhere (parameters, controller design, simulation, scoring) is a
+        ``failed`` row with its reason.
+
+    Raises
+    ------
+    ConfigError
+        ``out`` holds another study's results, is locked by another writer, or the
+        scheduler is unreachable.
+    SimulationError
+        Some chunks could not be run at all (a worker died repeatedly, or a Dask task
+        was lost); the others are kept; rerun to retry them.
+    KeyboardInterrupt, ehra._pool.Terminated
+        After saving every finished chunk and stopping the workers (rerun to resume).
+    """
+    from ...errors import SimulationError
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a file: expected a study folder")
+    table = scenario_table(study)
+    chunks = plan_chunks(study, table)
+    client = _dask_client(scheduler) if scheduler else None  # before anything is written
+    try:
+        existed = out.exists()
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            from ..._atomic import OutputError, describe_os_error
+
+            raise OutputError(f"--out {str(out)!r}: cannot create it ({describe_os_error(exc)})") from None
+        try:
+            with study_lock(out):
+                _prepare_out(study, out, table)
+                return _run_locked(study, out, table, chunks, client, jobs, progress, retries, log, SimulationError)
+        except EhraError:
+            if not existed:  # a failed start leaves nothing behind
+                import shutil
+
+                if not any(_results_dir(out).glob("chunk-*")):
+                    shutil.rmtree(out, ignore_errors=True)
+            raise
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_locked(study, out, table, chunks, client, jobs, progress, retries, log, SimulationError):
+    columns = _columns(study)
+    todo, redo = [], {}
+    for c in chunks:
+        f = _chunk_file(out, c.id)
+        if not f.exists():
+            todo.append(c)
+            continue
+        why = chunk_problem(f, c.id, len(c.rows), study.hash)
+        if why is not None:
+            redo.setdefault(why.split(" (")[0], []).append(c.id)
+            todo.append(c)
+    if redo:
+        log("redoing chunks that cannot be reused: " + "; ".join(f"{len(v)} {k}" for k, v in redo.items()))
+    n_runs = len(table) * len(study.controllers)
+    done_runs = sum(len(c.rows) for c in chunks if c not in todo)
+    if done_runs:
+        log(f"resuming {study.name}: {len(chunks) - len(todo)} of {len(chunks)} chunks already done")
+    bar = _Progress(n_runs, done_runs, study.name, progress)
+    errors: dict[str, str] = {}
+    t0 = time.perf_counter()
+
+    def finished(chunk, rows):
+        _write_chunk(out, chunk, rows, columns, study.hash)
+        bar.update(rows)
+
+    from ..._pool import Terminated
+
+    try:
+        if client is not None:
+            _run_dask(study, todo, client, finished, errors)
+        elif (jobs or os.cpu_count() or 1) <= 1 or len(todo) <= 1:
+            _enable_compile_cache()
+            for chunk in todo:
+                finished(chunk, run_chunk(study, chunk))
+        else:
+            _run_pool(study, todo, jobs or os.cpu_count(), finished, errors, retries, log)
+    except (KeyboardInterrupt, Terminated):
+        bar.close()
+        n_done = sum(_chunk_file(out, c.id).exists() for c in chunks)
+        log(f"stopped: {n_done} of {len(chunks)} chunks saved in {out}; run the same command again to resume")
+        raise
+    bar.close()
+    if errors:
+        first = next(iter(errors.items()))
+        raise SimulationError(
+            f"{len(errors)} of {len(chunks)} chunks could not be run (first: {first[0]}: {first[1]}); "
+            f"the other chunks are saved in {out}; rerun to retry"
+        )
+    log(f"{study.name}: {n_runs} runs in {out} ({time.perf_counter() - t0:.1f} s this session)")
+    return read_results(out)
+
+
+def _run_pool(study, todo, jobs, finished, errors, retries, log):
+    from concurrent.futures import as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    from ..._pool import stop_pool
+
+    pending = list(todo)
+    attempt = 0
+    while pending:
+        ex = _local_executor(min(jobs, len(pending)))
+        broken = []
+        try:
+            futures = {ex.submit(run_chunk, study, c): c for c in pending}
+            for fut in as_completed(futures):
+                chunk = futures[fut]
+                try:
+                    rows = fut.result()
+                except BrokenProcessPool:
+                    broken.append(chunk)
+                    continue
+                except Exception as exc:  # not a scenario failure (those are rows): retry on a rerun
+                    errors[chunk.id] = f"{type(exc).__name__}: {exc}"
+                    continue
+                finished(chunk, rows)
+        except BaseException:  # Ctrl-C, SIGTERM, a write error: stop every worker now
+            stop_pool(ex)
+            raise
+        ex.shutdown(wait=True)
+        pending = broken
+        if pending:
+            attempt += 1
+            if attempt > retries:
+                for c in pending:
+                    errors[c.id] = "a worker process died (BrokenProcessPool)"
+                return
+            log(f"a worker process died; restarting the pool for {len(pending)} unfinished chunks")
+
+
+def _run_dask(study, todo, client, finished, errors):
+    from distributed import as_completed
+
+    futures = {}
+    for c in todo:
+        f = client.submit(run_chunk, study, c, pure=False, key=f"ehra-{study.hash}-{c.id}-{time.time_ns()}")
+        futures[f] = c
+    try:
+        for fut in as_completed(list(futures)):
+            chunk = futures[fut]
+            try:
+                rows = fut.result()
+            except Exception as exc:
+                errors[chunk.id] = f"{type(exc).__name__}: {exc}"
+                continue
+            finished(chunk, rows)
+    except BaseException:
+        client.cancel(list(futures))
+        raise
