@@ -49,6 +49,8 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from ..integrators import step_rk4
+
 __all__ = [
     "dob_init",
     "dob_estimate",
@@ -125,13 +127,15 @@ def design_rhs(xh, u, design, kl):
     )
 
 
+def _extended_rhs(t, xh, u, params):
+    design, kl = params
+    return design_rhs(xh, u, design, kl)
+
+
 def rk4_predict(xh, u, design, kl, dt):
-    """One RK4 step of :func:`design_rhs` over ``dt`` with ``u`` held."""
-    k1 = design_rhs(xh, u, design, kl)
-    k2 = design_rhs(xh + 0.5 * dt * k1, u, design, kl)
-    k3 = design_rhs(xh + 0.5 * dt * k2, u, design, kl)
-    k4 = design_rhs(xh + dt * k3, u, design, kl)
-    return xh + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    """One RK4 step of :func:`design_rhs` over ``dt`` with ``u`` held
+    (:func:`ehra.integrators.step_rk4`, the plant's integrator)."""
+    return step_rk4(_extended_rhs, 0.0, xh, u, (design, kl), dt)
 
 
 def linear_model(design, kl, use_pressure: bool):

@@ -29,7 +29,7 @@ from .. import disturbances as dist_mod
 from ..plant.base import PlantInput
 from ..references import evaluate
 from ..sensors import measure, sensor_init
-from .integrators import integrate
+from ..integrators import integrate
 
 __all__ = ["Initial", "keys", "normals", "initial", "exogenous", "controller_side", "delayed", "plant_side", "noise_step"]
 
