@@ -597,3 +597,15 @@ def test_docs_examples_run(tmp_path, monkeypatch, capsys):
     assert (tmp_path / "fmu-run" / "metrics.json").is_file()
     if skipped:
         pytest.skip(f"docs python blocks {skipped} not run: pythonfmu is not installed (the others passed)")
+
+
+def test_scenario_drives_the_fmu_as_the_arguments_do(design_fmu, map_file):
+    """simulate_fmu takes a Scenario (the run description of every entry point)."""
+    from ehra.scenario import Scenario
+
+    sc = Scenario(rig=RIG, reference="chirp", disturbance="paper", gains=None, controller="pid", duration=0.5, seed=3)
+    a = simulate_fmu(design_fmu, map_file, sc)
+    b = simulate_fmu(design_fmu, map_file, "pid", "chirp", "paper", rig=RIG, duration=0.5, seed=3)
+    assert a.meta["seed"] == b.meta["seed"] == 3 and a.meta["duration"] == 0.5
+    for name in ("theta", "u", "load_torque", "meas_p1"):
+        np.testing.assert_array_equal(a.signals[name], b.signals[name])

@@ -238,3 +238,12 @@ def test_paper_disturbance_is_the_one_simulate_builds_ramped_over_the_episode():
     env.close()
     with pytest.raises(ehra.errors.ConfigError, match="paper"):
         eg.PositionTrackingEnv("sinusoidal", disturbance="papr")
+    # the env takes a Scenario (a run description, as ehra run parses it) too
+    from ehra.scenario import parse_scenario
+
+    sc, _ = parse_scenario({"duration": n * 1e-3, "plant": "design", "case": "chirp"})
+    env = eg.PositionTrackingEnv(scenario=sc)
+    assert env.params.max_episode_steps == n and env.plant_name == "design"
+    assert to_dict(env.params.disturbance) == to_dict(sc.disturbance) == run.meta["disturbance"]
+    assert type(env.params.reference).__name__ == "Chirp"
+    env.close()

@@ -144,8 +144,24 @@ ENV_IDS = tuple(env_id(c) for c in CASES)
 
 
 def _stochastic(rig, disturbance) -> bool:
-    noisy_sensor = rig.sensors.noise and np.any(np.asarray(rig.sensors.pressure_noise) > 0)
-    return bool(noisy_sensor or np.any(np.asarray(disturbance.noise_std) > 0))
+    from .sim.prepare import _is_stochastic
+
+    return _is_stochastic(rig, disturbance)
+
+
+def _scenario_args(scenario, rig, plant, disturbance, reference, max_episode_steps):
+    """``(rig, plant, disturbance, reference, max_episode_steps)`` of a
+    :class:`ehra.scenario.Scenario` (the episode is its duration), else the arguments."""
+    if scenario is None:
+        return rig, plant, disturbance, reference, max_episode_steps
+    from .scenario import Scenario, resolve_reference, resolve_rig
+    from .sim.prepare import n_steps_for
+
+    if not isinstance(scenario, Scenario):
+        raise ConfigError(f"scenario = {scenario!r}: expected an ehra.scenario.Scenario")
+    rig = resolve_rig(scenario.rig)
+    steps = n_steps_for(scenario.duration, float(rig.control.sample_time))
+    return rig, scenario.plant, scenario.disturbance, resolve_reference(scenario.reference), steps
 
 
 @lru_cache(maxsize=None)
@@ -297,13 +313,20 @@ class PositionTrackingEnv(gymnasium.Env):
         dtype of the observation and action spaces (default float32).
     render_mode : None
         No rendering.
+    scenario : Scenario, optional
+        Take the rig, plant, reference, disturbance and the episode length (its
+        duration) from an :class:`ehra.scenario.Scenario` (as ``ehra run`` would run it)
+        instead of ``rig``, ``plant``, ``case``/``reference``, ``disturbance`` and
+        ``max_episode_steps``; the agent replaces its controller.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None, e_scale=0.05,
                  effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS, dtype=np.float32,
-                 render_mode=None):
+                 render_mode=None, scenario=None):
+        rig, plant, disturbance, reference, max_episode_steps = _scenario_args(
+            scenario, rig, plant, disturbance, reference, max_episode_steps)
         if render_mode is not None:
             raise ConfigError(f"render_mode = {render_mode!r}: this environment does not render (expected None)")
         self.dtype = _dtype(dtype)
@@ -367,7 +390,9 @@ class PositionTrackingVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int = 1, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None,
                  e_scale=0.05, effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS,
-                 dtype=np.float32, render_mode=None):
+                 dtype=np.float32, render_mode=None, scenario=None):
+        rig, plant, disturbance, reference, max_episode_steps = _scenario_args(
+            scenario, rig, plant, disturbance, reference, max_episode_steps)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError(f"num_envs = {num_envs!r}: expected a positive integer")
         if render_mode is not None:

@@ -39,6 +39,7 @@ initialises "at rest holding the load" (as ehra's plants do) starts like ehra's.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 import tempfile
@@ -525,8 +526,10 @@ def simulate_fmu(
         FMI 2.0 FMU (co-simulation or model exchange) for this platform.
     map_path : path-like, dict or FmuMap
         Map of the FMU's variables (:mod:`ehra.interop.fmu_map`).
-    controller : str or ControllerSpec
-        ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc`` or a registered spec.
+    controller : str, ControllerSpec or Scenario
+        ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc`` or a registered spec; or a whole
+        :class:`ehra.scenario.Scenario` (its rig, controller, gains, reference,
+        disturbance, duration and seed; the arguments below are then ignored).
     reference : reference or str, optional
         Reference (``ehra.references``) or study case name (default sinusoidal).
     disturbance : Disturbance or {'paper', 'none'}, optional
@@ -571,11 +574,13 @@ def simulate_fmu(
 
     # the setup of every run (ehra.sim.prepare); the FMU integrates itself, so ehra's
     # cost guard on integrator steps does not apply
-    prep = prepare(
-        Scenario(rig=rig, reference=reference, disturbance=disturbance, gains=gains, controller=controller,
-                 plant="fmu", duration=duration, seed=seed),
-        allow_large=True, model=False,
-    )
+    if isinstance(controller, Scenario):  # a whole run description; its plant is the FMU
+        scenario = dataclasses.replace(controller, plant="fmu")
+    else:
+        scenario = Scenario(rig=rig, reference=reference, disturbance=disturbance, gains=gains, controller=controller,
+                            plant="fmu", duration=duration, seed=seed)
+    prep = prepare(scenario, allow_large=True, model=False)
+    duration, seed = prep.scenario.duration, prep.scenario.seed
     rig, reference, dist = prep.scenario.rig, prep.scenario.reference, prep.scenario.disturbance
     spec, g, cparams, stats = prep.spec, prep.gains, prep.cparams, prep.stats
     dt, n_steps, stochastic = prep.dt, prep.n_steps, prep.stochastic
