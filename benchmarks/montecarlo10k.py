@@ -40,8 +40,8 @@ TARGET = 10_000
 
 def _study(n: int, chunk: int, duration: float):
     base = load_study("rig-tolerance", check_controllers=True)
-    cfg = {**base.config, "controllers": ["ibsoc"], "chunk_size": chunk, "duration": duration,
-           "name": "montecarlo10k"}
+    cfg = {**base.config, "controllers": ["ibsoc"], "chunk_size": chunk, "name": "montecarlo10k",
+           "base": {**base.config["base"], "duration": duration}}
     cfg["n"] = n
     return parse_study(cfg, "montecarlo10k")
 
