@@ -82,6 +82,9 @@ episode (terminated, or the ``max_episode_steps``-th step), adds ``info["status"
 :mod:`ehra.verdict`) and ``info["verdict"]`` (its message); the vector environment reports
 them with the masks ``_status`` / ``_verdict`` set for the environments whose episode ended.
 
+(About 520 lines, one concept: the environments' specification above, their pure
+reset and step over ehra's step functions, the single and the vector environment.)
+
 Version history: v0 -- first version (within v0, ehra 0.1: bounded reward, terminal
 penalty of the worst remaining return, float32 spaces, Gymnasium vector-info masks).
 """

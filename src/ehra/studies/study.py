@@ -43,7 +43,8 @@ from typing import Any
 from ..disturbances import Disturbance
 from ..errors import ConfigError, EhraError
 from ..params import Rig, from_dict, to_dict
-from ..scenario import REFERENCES, build_disturbance, build_reference
+from ..scenario import DEFAULTS as SCENARIO_DEFAULTS
+from ..scenario import REFERENCES, build_disturbance, build_reference, parse_scenario
 
 __all__ = [
     "Study",
@@ -407,10 +408,8 @@ def _case(entry, i: int) -> CaseSpec:
 
 
 def _base(raw) -> dict:
-    """The [base] scenario table merged over its defaults, validated."""
-    from ..plant import get_plant
-    from ..presets import get_preset, list_presets
-
+    """The [base] scenario table merged over its defaults, validated
+    (:func:`ehra.scenario.parse_scenario`)."""
     if not isinstance(raw, dict):
         raise ConfigError(f"base = {raw!r}: expected a scenario table")
     for k, instead in _NOT_IN_BASE.items():
@@ -418,18 +417,9 @@ def _base(raw) -> dict:
             raise ConfigError(f"base.{k}: a reproduction study's [base] does not take it: write {instead}")
     _unknown(raw, _BASE_KEYS, "base")
     base = {**copy.deepcopy(_BASE_DEFAULTS), **copy.deepcopy(raw)}
-    preset = _string(base["preset"], "base.preset")
-    if preset not in list_presets():
-        raise ConfigError(f"base.preset = {preset!r}: expected one of {list_presets()}")
-    plant = _string(base["plant"], "base.plant")
-    get_plant(plant)
-    base["duration"] = _number(base["duration"], "base.duration", lo=0.0)
-    if not isinstance(base["rig"], dict):
-        raise ConfigError(f"base.rig = {base['rig']!r}: expected nested tables of Rig fields")
-    if base["rig"]:
-        from_dict(Rig, base["rig"], base=get_preset(preset), prefix="base.rig")
-    if not isinstance(base["disturbance"], (str, dict)):
-        raise ConfigError(f"base.disturbance = {base['disturbance']!r}: expected 'paper', 'none' or a table")
+    # the one parser of a run description checks every key, type and value
+    parse_scenario(base, where="base", defaults={**SCENARIO_DEFAULTS, **_BASE_DEFAULTS})
+    base["duration"] = float(base["duration"])
     return base
 
 
