@@ -33,8 +33,8 @@ The physics is ehra's own: the plant's ``rhs`` (:func:`ehra.plant.get_plant`,
 high-fidelity by default) integrated over each control period by
 :func:`ehra.sim.integrators.integrate` (the rig's method and substeps), the load torque
 and leakage drift of :mod:`ehra.disturbances`, the sensors of :func:`ehra.sensors.measure`,
-the reference of :func:`ehra.references.evaluate` -- the same functions as
-:mod:`ehra.sim.loop`, so an episode driven by a controller's commands reproduces
+the reference of :func:`ehra.references.evaluate` -- composed by the same step functions
+(:mod:`ehra.sim.step`) as :mod:`ehra.sim.loop`, so an episode driven by a controller's commands reproduces
 :func:`ehra.sim.simulate` (tested).
 
 Spaces (one control period ``dt`` = ``rig.control.sample_time`` per step)
@@ -82,6 +82,9 @@ episode (terminated, or the ``max_episode_steps``-th step), adds ``info["status"
 :mod:`ehra.verdict`) and ``info["verdict"]`` (its message); the vector environment reports
 them with the masks ``_status`` / ``_verdict`` set for the environments whose episode ended.
 
+(About 520 lines, one concept: the environments' specification above, their pure
+reset and step over ehra's step functions, the single and the vector environment.)
+
 Version history: v0 -- first version (within v0, ehra 0.1: bounded reward, terminal
 penalty of the worst remaining return, float32 spaces, Gymnasium vector-info masks).
 """
@@ -99,15 +102,13 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from . import disturbances as dist_mod
 from . import metrics as met
 from .verdict import judge
 from .errors import ConfigError
 from .plant import PlantInput, get_plant
-from .presets import get_preset
-from .references import CASES, evaluate, paper_case
-from .sensors import measure, sensor_init
-from .sim.integrators import integrate
+from .references import CASES, evaluate
+from .sensors import measure
+from .sim import step as S
 
 __all__ = ["PositionTrackingEnv", "PositionTrackingVectorEnv", "env_id", "ENV_IDS", "OBS_NAMES"]
 
@@ -146,8 +147,24 @@ ENV_IDS = tuple(env_id(c) for c in CASES)
 
 
 def _stochastic(rig, disturbance) -> bool:
-    noisy_sensor = rig.sensors.noise and np.any(np.asarray(rig.sensors.pressure_noise) > 0)
-    return bool(noisy_sensor or np.any(np.asarray(disturbance.noise_std) > 0))
+    from .sim.prepare import _is_stochastic
+
+    return _is_stochastic(rig, disturbance)
+
+
+def _scenario_args(scenario, rig, plant, disturbance, reference, max_episode_steps):
+    """``(rig, plant, disturbance, reference, max_episode_steps)`` of a
+    :class:`ehra.scenario.Scenario` (the episode is its duration), else the arguments."""
+    if scenario is None:
+        return rig, plant, disturbance, reference, max_episode_steps
+    from .scenario import Scenario, resolve_reference, resolve_rig
+    from .sim.prepare import n_steps_for
+
+    if not isinstance(scenario, Scenario):
+        raise ConfigError(f"scenario = {scenario!r}: expected an ehra.scenario.Scenario")
+    rig = resolve_rig(scenario.rig)
+    steps = n_steps_for(scenario.duration, float(rig.control.sample_time))
+    return rig, scenario.plant, scenario.disturbance, resolve_reference(scenario.reference), steps
 
 
 @lru_cache(maxsize=None)
@@ -159,7 +176,7 @@ def _functions(plant_name: str, stochastic: bool):
         rig = p.rig
         t = k * rig.control.sample_time
         ref = evaluate(p.reference, t)
-        z = jax.random.normal(jax.random.fold_in(key, k), (3,)) if stochastic else jnp.zeros(3)
+        z = S.normals(key, k, stochastic)
         true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
         obs, sensor = measure(t, true, sensor, z[:2], rig)
         vec = jnp.stack([obs.theta, obs.omega, obs.p1, obs.p2, ref.r, ref.r1]).astype(float)
@@ -167,18 +184,11 @@ def _functions(plant_name: str, stochastic: bool):
 
     def reset(p: EnvParams, key, theta0):
         rig = p.rig
-        key_init, key_steps = jax.random.split(key)
-        tl0 = dist_mod.torque(p.disturbance, 0.0, rig.load.torque, 0.0)
-        x0 = plant.initial_state(rig, theta0, tl0)
-        noise0 = (
-            dist_mod.noise_initial(jax.random.normal(key_init, ()), p.disturbance) if stochastic else jnp.asarray(0.0)
-        )
-        s0 = sensor_init(jnp.asarray(theta0, float), rig)
+        ini = S.initial(plant, rig, p.disturbance, key, theta0, None, stochastic)
         k0 = jnp.asarray(0)
-        tl = dist_mod.torque(p.disturbance, 0.0, rig.load.torque, noise0)
-        lf = dist_mod.leakage_factor(p.disturbance, 0.0)
-        obs, s0, _, _, _ = observe(p, x0, s0, k0, key_steps, jnp.asarray(0.0), tl, lf)
-        return EnvState(x0, s0, noise0, k0, key_steps, met.health_init()), jnp.nan_to_num(obs)
+        tl, lf = S.exogenous(p.disturbance, rig, 0.0, ini.noise)
+        obs, s0, _, _, _ = observe(p, ini.x, ini.sensor, k0, ini.key_steps, jnp.asarray(0.0), tl, lf)
+        return EnvState(ini.x, s0, ini.noise, k0, ini.key_steps, met.health_init()), jnp.nan_to_num(obs)
 
     def step(p: EnvParams, state: EnvState, action):
         rig = p.rig
@@ -187,9 +197,8 @@ def _functions(plant_name: str, stochastic: bool):
         u = a * rig.drive.speed_limit
         k = state.k
         t = k * dt
-        z = jax.random.normal(jax.random.fold_in(state.key, k), (3,)) if stochastic else jnp.zeros(3)
-        tl = dist_mod.torque(p.disturbance, t, rig.load.torque, state.noise)
-        lf = dist_mod.leakage_factor(p.disturbance, t)
+        z = S.normals(state.key, k, stochastic)
+        tl, lf = S.exogenous(p.disturbance, rig, t, state.noise)
         # the sample of step k for the verdict, as in the simulation loop: true signals at
         # t_k and the command computed there
         true_k = plant.outputs(state.x, PlantInput(u, tl, lf), rig)
@@ -198,11 +207,9 @@ def _functions(plant_name: str, stochastic: bool):
             state.health, t, ref_k.r - true_k["theta"], ref_k.r, ref_k.r1, true_k["theta"], u,
             true_k["p1"], true_k["p2"], rig, p.max_episode_steps * dt,
         )
-        x = integrate(plant.rhs, t, state.x, PlantInput(u, tl, lf), rig, dt, rig.control.substeps, rig.control.method)
-        noise = dist_mod.noise_update(state.noise, z[2], p.disturbance, dt) if stochastic else state.noise
+        x, noise = S.plant_side(plant, rig, t, state.x, u, tl, lf, state.noise, z, p.disturbance, stochastic)
         k1 = k + 1
-        tl1 = dist_mod.torque(p.disturbance, k1 * dt, rig.load.torque, noise)
-        lf1 = dist_mod.leakage_factor(p.disturbance, k1 * dt)
+        tl1, lf1 = S.exogenous(p.disturbance, rig, k1 * dt, noise)
         obs, sensor, true, ref, _ = observe(p, x, state.sensor, k1, state.key, u, tl1, lf1)
         err = ref.r - true["theta"]
         reward = -(1.0 - jnp.exp(-((err / p.e_scale) ** 2))) - p.effort_weight * a * a
@@ -227,23 +234,22 @@ def _episode_verdict(state: EnvState, rig, terminated: bool):
 
 
 def _make_params(case, rig, disturbance, e_scale, effort_weight, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS):
-    if isinstance(rig, str) or rig is None:
-        rig = get_preset(rig or "ehra-rig-v1")
+    from .scenario import resolve_disturbance, resolve_reference, resolve_rig
+
+    rig = resolve_rig(rig)
     if reference is None:
         if case not in CASES:
             raise ConfigError(f"case = {case!r}: expected one of {list(CASES)}")
-        reference = paper_case(case)
-    if disturbance is None:
-        disturbance = dist_mod.Disturbance()
-    elif disturbance == "paper":
-        disturbance = dist_mod.paper_disturbance(float(rig.load.torque), 100.0)
-    elif not isinstance(disturbance, dist_mod.Disturbance):
-        raise ConfigError(f"disturbance = {disturbance!r}: expected None, 'paper' or a Disturbance")
+        reference = resolve_reference(case)
     for name, value in (("e_scale", e_scale), ("effort_weight", effort_weight)):
         if not (isinstance(value, (int, float)) and np.isfinite(value)) or value < 0 or (name == "e_scale" and value == 0):
             raise ConfigError(f"{name} = {value!r}: expected a {'positive' if name == 'e_scale' else 'non-negative'} number")
     if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
         raise ConfigError(f"max_episode_steps = {max_episode_steps!r}: expected a positive integer")
+    # a named disturbance ("paper") is built over the episode, as simulate builds it over
+    # the run: the leakage ramp spans max_episode_steps control periods
+    episode_s = int(max_episode_steps) * float(rig.control.sample_time)
+    disturbance = resolve_disturbance(disturbance, rig, episode_s)
     return EnvParams(rig, reference, disturbance, float(e_scale), float(effort_weight), int(max_episode_steps))
 
 
@@ -293,8 +299,11 @@ class PositionTrackingEnv(gymnasium.Env):
         Rig or preset (default ``ehra-rig-v1``).
     plant : {'hifi', 'design'}
         Plant model integrated between steps.
-    disturbance : None, 'paper' or Disturbance
-        Load torque and leakage drift (default: the nominal load only).
+    disturbance : None, 'paper', 'none' or Disturbance
+        Load torque and leakage drift (default: the nominal load only). A name is
+        built as :func:`ehra.simulate` builds it (:data:`ehra.scenario.DISTURBANCES`):
+        ``'paper'``'s leakage ramp spans the episode (``max_episode_steps`` control
+        periods), as it spans the run of a simulation.
     e_scale : float
         Error scale of the reward [rad]: an error of ``e_scale`` costs ``1 - 1/e`` per step.
     effort_weight : float
@@ -307,13 +316,20 @@ class PositionTrackingEnv(gymnasium.Env):
         dtype of the observation and action spaces (default float32).
     render_mode : None
         No rendering.
+    scenario : Scenario, optional
+        Take the rig, plant, reference, disturbance and the episode length (its
+        duration) from an :class:`ehra.scenario.Scenario` (as ``ehra run`` would run it)
+        instead of ``rig``, ``plant``, ``case``/``reference``, ``disturbance`` and
+        ``max_episode_steps``; the agent replaces its controller.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None, e_scale=0.05,
                  effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS, dtype=np.float32,
-                 render_mode=None):
+                 render_mode=None, scenario=None):
+        rig, plant, disturbance, reference, max_episode_steps = _scenario_args(
+            scenario, rig, plant, disturbance, reference, max_episode_steps)
         if render_mode is not None:
             raise ConfigError(f"render_mode = {render_mode!r}: this environment does not render (expected None)")
         self.dtype = _dtype(dtype)
@@ -377,7 +393,9 @@ class PositionTrackingVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int = 1, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None,
                  e_scale=0.05, effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS,
-                 dtype=np.float32, render_mode=None):
+                 dtype=np.float32, render_mode=None, scenario=None):
+        rig, plant, disturbance, reference, max_episode_steps = _scenario_args(
+            scenario, rig, plant, disturbance, reference, max_episode_steps)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError(f"num_envs = {num_envs!r}: expected a positive integer")
         if render_mode is not None:
