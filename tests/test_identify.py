@@ -249,13 +249,13 @@ def test_cli_identify_rig_toml_round_trip(tmp_path, base, small_record):
     assert resolved["plant"] == "design"
     assert resolved["rig"]["actuator"]["inertia"] == pytest.approx(est["actuator.inertia"], rel=1e-12)
     assert resolved["rig"]["fluid"]["bulk_modulus_design"] == pytest.approx(est["fluid.bulk_modulus_design"], rel=1e-12)
-    # a sweep / Monte Carlo study takes the same preset, plant and [rig.*] tables
+    # a sweep / Monte Carlo study's [base] is a scenario table: rig.toml is one
     from importlib import resources
 
     from ehra.studies.sweep import parse_study
 
     study = tomllib.loads((resources.files("ehra") / "data" / "studies" / "rig-tolerance.toml").read_text())
-    study.update(preset=table["preset"], plant=table["plant"], rig=table["rig"])
+    study["base"].update(table)
     st = parse_study(study, "rig-tolerance + rig.toml")
     assert float(st.base_rig.actuator.inertia) == pytest.approx(est["actuator.inertia"], rel=1e-12)
 
