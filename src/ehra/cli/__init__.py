@@ -5,7 +5,7 @@ Every subcommand is a module of this package, ``ehra.cli.<name>``, with
 :mod:`ehra.scenario`) and ``main(args) -> int``; :data:`COMMANDS` lists them and this
 file only dispatches. Subcommands map one-to-one onto library functions.
 
-A module outside the package may be listed too (``ehra.cli_tune``): it provides
+A module outside the package may be listed too: it provides
 ``configure_parser(parser)`` or ``configure_<name>(parser)`` and ``main(args)`` or
 ``main_<name>(args)``.
 """
@@ -20,14 +20,14 @@ import sys
 COMMANDS = {
     "run": ("ehra.cli.run", "simulate one closed-loop run and write CSV, metrics, config and plots"),
     "reproduce": ("ehra.cli.reproduce", "redo the paper's study: Table 1, figures, claims, HTML report"),
-    "tune": ("ehra.cli_tune", "tune a controller's gains: equal-budget CMA-ES, held-out check, gains.toml"),
+    "tune": ("ehra.cli.tune", "tune a controller's gains: equal-budget CMA-ES, held-out check, gains.toml"),
     "sweep": ("ehra.cli.sweep", "run a grid sweep study (resumable, parallel or on Dask)"),
     "montecarlo": ("ehra.cli.montecarlo", "run a Monte Carlo study over perturbed plants"),
     "export-fmu": ("ehra.cli.export_fmu", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),
     "presets": ("ehra.cli.presets", "list the rig presets"),
     "margins": ("ehra.cli.margins", "gain, phase and delay margins of the linearised loop of each controller"),
-    "excite": ("ehra.cli_identify", "excitation signals (multisine, PRBS, chirp, steps) within the rig's limits"),
-    "identify": ("ehra.cli_identify", "fit rig parameters to logged data (grey-box output error): rig.toml, report"),
+    "excite": ("ehra.cli.excite", "excitation signals (multisine, PRBS, chirp, steps) within the rig's limits"),
+    "identify": ("ehra.cli.identify", "fit rig parameters to logged data (grey-box output error): rig.toml, report"),
 }
 
 

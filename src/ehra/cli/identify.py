@@ -29,7 +29,7 @@ def _base_args(p):
 
 
 def _base_table(args) -> dict:
-    from .config import apply_override, load_toml, parse_override
+    from ..config import apply_override, load_toml, parse_override
 
     table = load_toml(args.config) if args.config else {}
     if args.preset:
@@ -41,15 +41,15 @@ def _base_table(args) -> dict:
 
 
 def _base_rig(table: dict):
-    from .params import Rig, from_dict
-    from .presets import get_preset
+    from ..params import Rig, from_dict
+    from ..presets import get_preset
 
     rig = get_preset(table.get("preset", "ehra-rig-v1"))
     return from_dict(Rig, table.get("rig", {}), base=rig, prefix="rig")
 
 
 def configure_excite(p):
-    from .identify.excite import KINDS
+    from ..identify.excite import KINDS
 
     _base_args(p)
     p.add_argument("--out", required=True, help="output folder")
@@ -73,9 +73,9 @@ def configure_excite(p):
 
 
 def main_excite(args) -> int:
-    from ._atomic import check_out_dir
-    from .identify.excite import ExciteSpec, excite
-    from .identify.report import EXCITE_FILES, write_excite
+    from .._atomic import check_out_dir
+    from ..identify.excite import ExciteSpec, excite
+    from ..identify.report import EXCITE_FILES, write_excite
 
     out = check_out_dir(args.out, "--out", owned=EXCITE_FILES)
     table = _base_table(args)
@@ -123,10 +123,10 @@ def configure_identify(p):
 
 
 def main_identify(args) -> int:
-    from ._atomic import check_out_dir
-    from .errors import ConfigError
-    from .identify import identify, load_record, parse_columns
-    from .identify.report import IDENTIFY_FILES, write_identify
+    from .._atomic import check_out_dir
+    from ..errors import ConfigError
+    from ..identify import identify, load_record, parse_columns
+    from ..identify.report import IDENTIFY_FILES, write_identify
 
     out = check_out_dir(args.out, "--out", owned=IDENTIFY_FILES)
     table = _base_table(args)

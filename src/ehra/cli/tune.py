@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 
-def configure_parser(p):
+def configure(p):
     p.add_argument("--controller", required=True, help="controller to tune (pid, fpid, fsmc, ibsc, ibsoc or a registered one)")
     p.add_argument("--config", help="run configuration TOML: the rig (preset + [rig.*]), plant and start [gains]")
     p.add_argument("--budget", type=int, default=160, help="closed-loop evaluations (candidate gain sets; default 160)")
@@ -34,13 +34,13 @@ def configure_parser(p):
 
 
 def main(args) -> int:
-    from . import __version__
-    from .config import load_toml, resolve
-    from .errors import ConfigError
-    from .references import CASES
-    from .tune import TuneSettings, evaluate_heldout, evaluation_set, training_set, check_disjoint, tune, write_gains
-    from .tune.figure import plot_convergence
-    from .tune.space import parse_bound
+    from .. import __version__
+    from ..config import load_toml, resolve
+    from ..errors import ConfigError
+    from ..references import CASES
+    from ..tune import TuneSettings, evaluate_heldout, evaluation_set, training_set, check_disjoint, tune, write_gains
+    from ..tune.figure import plot_convergence
+    from ..tune.space import parse_bound
 
     table = load_toml(args.config) if args.config else {}
     if table.get("controller", args.controller) != args.controller:
@@ -64,7 +64,7 @@ def main(args) -> int:
     res = tune(rc.controller, rc.rig, settings, base_gains=rc.gains, out=out, progress=not args.no_progress)
     gains, refine_info = res.gains, None
     if args.refine_steps > 0:
-        from .tune.gradient import refine
+        from ..tune.gradient import refine
 
         ref = refine(rc.controller, rc.rig, settings, res.fields, res.gains, steps=args.refine_steps)
         refine_info = ref.summary()
