@@ -87,7 +87,7 @@ class IBSOCGains:
     u_max: float = param(0.0, "rad/s", 0.0, lo_open=False, doc="command limit (0: the drive speed limit)")
     state_source: str = static("observer", doc="'observer' (ESO) or 'measured'", choices=("observer", "measured"))
     use_pressure: bool = static(True, doc="ESO uses the measured pressures for x3")
-    dob: bool = static(True, doc="disturbance observer with measured states (observer mode: the ESO's d)")
+    dob: bool = static(True, doc="compensate the estimated disturbance d (measured mode: the step-2 DOB; observer mode: the ESO's d)")
     adapt: bool = static(True, doc="projection adaptation of k_l")
     ilc: str = static("robust", doc="learning law", choices=ilc_mod.MODES)
     include_pump_leakage: bool = static(True, doc="nominal k_l includes the pump's cross-port leakage")
@@ -255,7 +255,10 @@ def step(state: BSState, obs, ref, params: BSParams):
 
     if g.state_source == "observer":
         xh = obs_mod.eso_step(state.eso, obs.theta, x3_m, dp, kl_hat, params.eso_gain, g.h_p, dt, g.use_pressure)
-        x1, x2, x3, d_hat = xh[0], xh[1], xh[2], xh[3]
+        x1, x2, x3 = xh[0], xh[1], xh[2]
+        # the ESO always estimates d (its model needs it); ``dob`` says whether the law
+        # compensates it (dob=False: d_hat = 0 in the law, as in measured mode)
+        d_hat = xh[3] if g.dob else jnp.zeros_like(xh[3])
         p = state.p
     else:
         xh = None

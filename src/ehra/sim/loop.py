@@ -283,9 +283,39 @@ def varying_leaves(args) -> tuple:
     return tuple(flags)
 
 
+def _node_types(td):
+    nd = td.node_data()
+    return (None if nd is None else nd[0], tuple(_node_types(c) for c in td.children()))
+
+
+class _Structure:
+    """A treedef as a static ``jax.jit`` argument that also compares its node types.
+
+    JAX 0.10's ``PyTreeDef.__eq__`` holds two ``register_dataclass`` nodes of different
+    classes with the same number of fields equal (``Sine`` and ``Sawtooth``), so a
+    compiled batch segment of one reference kind was reused for the other (a sine run
+    after a sawtooth one in the same process came out non-finite)."""
+
+    __slots__ = ("treedef", "_key")
+
+    def __init__(self, treedef):
+        self.treedef = treedef
+        self._key = (treedef, _node_types(treedef))
+
+    def __hash__(self):
+        return hash(self._key[1])
+
+    def __eq__(self, other):
+        return isinstance(other, _Structure) and self._key[1] == other._key[1] and self.treedef == other.treedef
+
+    def unflatten(self, leaves):
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
 def _split(args: _Args, batched: tuple | None):
     """(mapped leaves, shared leaves, treedef); shared leaves lose their batch axis."""
     leaves, treedef = jax.tree.flatten(args)
+    treedef = _Structure(treedef)
     if batched is None:
         return leaves, [], treedef
     if len(batched) != len(leaves):
@@ -297,9 +327,9 @@ def _split(args: _Args, batched: tuple | None):
 
 def _join(mapped, shared, treedef, batched):
     if batched is None:
-        return jax.tree.unflatten(treedef, list(mapped))
+        return treedef.unflatten(list(mapped))
     it_m, it_s = iter(mapped), iter(shared)
-    return jax.tree.unflatten(treedef, [next(it_m) if b else next(it_s) for b in batched])
+    return treedef.unflatten([next(it_m) if b else next(it_s) for b in batched])
 
 
 def _mapped(fn, batched, treedef):
