@@ -299,6 +299,15 @@ def test_reproduce_writes_every_file_with_a_complete_finite_table(runs):
     md = (out / "table1.md").read_text()
     for case in CASES:
         assert f"| {case} | ours |" in md and f"| {case} | paper |" in md
+    # the equal-budget table beside it: the same cells, run with the shipped tuned gains
+    tuned = _read_table(out / "table1_tuned.csv")
+    assert [(r["case"], r["controller"]) for r in tuned] == [(r["case"], r["controller"]) for r in rows]
+    assert all(float(t["rmse_rad"]) != float(r["rmse_rad"]) for t, r in zip(tuned, rows))
+    both = (out / "table1_tuned.md").read_text()
+    for case in CASES:
+        assert f"| {case} | defaults |" in both and f"| {case} | tuned |" in both
+    assert man["provenance"]["tuned_gains"] == "tuned"
+    assert "Table 1 with equal-budget tuned gains" in (out / "report.html").read_text(encoding="utf-8")
     if missing:
         pytest.skip(f"ran with {list(study.controllers)}; not written yet: {missing}")
 
@@ -392,4 +401,5 @@ def test_claims_match_table_and_signals(runs):
 def test_same_seed_reproduces_table_exactly(runs):
     a, b, _ = runs
     assert (a / "table1.csv").read_bytes() == (b / "table1.csv").read_bytes()
+    assert (a / "table1_tuned.csv").read_bytes() == (b / "table1_tuned.csv").read_bytes()
     assert json.loads((a / "claims.json").read_text()) == json.loads((b / "claims.json").read_text())

@@ -21,6 +21,7 @@ COMMANDS = {
     "export-fmu": ("ehra.interop.fmu_export", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),
     "presets": ("ehra.cli_run", "list the rig presets"),
     "margins": ("ehra.cli_margins", "gain, phase and delay margins of the linearised loop of each controller"),
+    "ablation": ("ehra.studies.ablation", "IBSOC ablation: each part removed and added alone, equally tuned, over seeds"),
 }
 
 

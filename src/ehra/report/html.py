@@ -176,7 +176,7 @@ def _kv(d: dict) -> str:
     return "".join(h)
 
 
-def render(*, study, rows, claims, figures, notes, provenance, out, table_md="") -> str:
+def render(*, study, rows, claims, figures, notes, provenance, out, table_md="", tuned=None, stats_md="") -> str:
     """The report page as a string.
 
     Parameters
@@ -193,6 +193,10 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="")
     provenance : dict
     out : path
         Folder holding the figure files.
+    tuned : dict, optional
+        The equal-budget table (:func:`ehra.studies.fair.write_tuned`): shown beside Table 1.
+    stats_md : str
+        ``stats.md`` (statistics over seeds), shown when given.
     """
     out = Path(out)
     resolved = study.resolved()
@@ -234,9 +238,24 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="")
         "ranks do). ARE (eq. 45) excludes samples where |r| is below 1 % of the peak; see the fraction excluded "
         "in the full score table.</p>",
         _table1(study, rows),
-        "<h2>Who wins, and why</h2><ul>",
     ]
+    if tuned is not None:
+        parts += [
+            "<h2>Table 1 with equal-budget tuned gains</h2>",
+            f"<p>Every controller with its gains tuned by <code>ehra tune</code> (same budget, same training "
+            f"scenarios, disjoint from these cases; source <code>{escape(tuned['source'])}</code>). Defaults beside "
+            "tuned (RMSE mrad / nARE %):</p>",
+            f"<pre>{escape(tuned['md'].split(chr(10) + chr(10) + '# Table 1 with')[0])}</pre>",
+            _table1(tuned["study"], tuned["rows"]),
+            "<h3>Claims with the tuned gains</h3>",
+            _claims(tuned["claims"]),
+        ]
+    if stats_md:
+        parts += ["<h2>Over seeds: means with bootstrap CIs, paired win rates</h2>", f"<pre>{escape(stats_md)}</pre>"]
+    parts += ["<h2>Who wins, and why</h2><ul>"]
     parts += [f"<li>{escape(n)}</li>" for n in notes]
+    if tuned is not None:
+        parts += [f"<li>(tuned gains) {escape(n)}</li>" for n in tuned["notes"]]
     parts += [
         "</ul>",
         "<h2>The paper's claims</h2>",

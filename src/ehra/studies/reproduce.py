@@ -388,14 +388,24 @@ def _progress(total, enabled):
     return tqdm(total=total, unit="run", desc="ehra reproduce", file=sys.stderr, dynamic_ncols=True)
 
 
-def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None) -> list:
+def run_cells(studies, case: str, controller: str, keep_signals: bool = False) -> list:
+    """:func:`run_cell` of (case, controller) for each study, in one process: studies that
+    differ only in traced values (gains) reuse the first one's compiled loop."""
+    return [run_cell(s, case, controller, keep_signals) for s in studies]
+
+
+def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None,
+              also: Study | None = None):
     """Run every (case, controller) of ``study``; results in study order.
 
     ``jobs > 1`` runs the cells in that many ``spawn`` worker processes. ``cache_dir``:
     persistent compilation cache folder, ``False`` for none, ``None`` to keep the
-    setting of this process.
+    setting of this process. ``also``: a second study with the same cases and
+    controllers (other gains), each of its cells run in the same task as its twin;
+    then ``(cells, cells_also)`` is returned.
     """
     check_controllers(study)
+    studies = [study] if also is None else [study, also]
     if cache_dir is None:  # keep this process's setting, and hand it to the workers
         import jax
 
@@ -408,7 +418,7 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
         for case, ctrl in tasks:
             if bar is not None:
                 bar.set_postfix_str(f"running {case}/{ctrl}")
-            results[(case, ctrl)] = run_cell(study, case, ctrl, keep_signals)
+            results[(case, ctrl)] = run_cells(studies, case, ctrl, keep_signals)
             if bar is not None:
                 bar.update(1)
     else:
@@ -420,7 +430,7 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
                                    initargs=(cache_dir, os.getpid()))
         try:
-            futs = {pool.submit(run_cell, study, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
+            futs = {pool.submit(run_cells, studies, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
 
             def running():
                 # the pool starts tasks in submission order: the first `jobs` unfinished ones run
@@ -441,7 +451,9 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
         pool.shutdown(wait=True)
     if bar is not None:
         bar.close()
-    return [results[t] for t in tasks]
+    if also is not None:
+        return [results[t][0] for t in tasks], [results[t][1] for t in tasks]
+    return [results[t][0] for t in tasks]
 
 
 def _ranks(values: list[float]) -> list[int]:
@@ -590,8 +602,9 @@ def build_claims(study: Study, cells: list, rows: list[dict]) -> dict:
     }
 
 
-def honesty_notes(study: Study, rows: list[dict], cells: list | None = None) -> list[str]:
-    """Sentences on who wins each case, with the figures that bear on why."""
+def honesty_notes(study: Study, rows: list[dict], cells: list | None = None, gains_note: str | None = None) -> list[str]:
+    """Sentences on who wins each case, with the figures that bear on why (``gains_note``
+    replaces the sentence on which gains ran)."""
     feat = study.featured
     share = {(c["case"], c["controller"]): c.get("err_share_disturbance_freq") for c in (cells or [])}
     fdist = float(study.disturbance_obj().sine_frequency)
@@ -655,9 +668,10 @@ def honesty_notes(study: Study, rows: list[dict], cells: list | None = None) -> 
                 f"{win['chatter_p99_rad_s']:.3g} rad/s per step): sensor noise reaches it through the observer"
             )
         why.append(
-            "Measured facts: " + "; ".join(facts) + ". Every controller runs with its documented default gains, "
-            "the same for every case, on a rig with sensor noise, quantisation, friction, valves and a motor lag "
-            "that the paper's models do not share; the study was not tuned to reproduce the paper's ranking."
+            "Measured facts: " + "; ".join(facts) + ". " + (gains_note or "Every controller runs with its documented "
+            "default gains, the same for every case,") + " on a rig with sensor noise, quantisation, friction, valves "
+            "and a motor lag that the paper's models do not share; the study was not tuned to reproduce the paper's "
+            "ranking."
         )
         notes.append(" ".join(why))
     return notes
@@ -727,7 +741,8 @@ def _write_json(path: Path, data) -> None:
 
 
 # what `ehra reproduce` writes into its folder (a folder holding other files is refused)
-REPRODUCE_FILES = ("table1.csv", "table1.md", "claims.json", "report.html", "manifest.json", "signals", "*.png", "*.svg")
+REPRODUCE_FILES = ("table1.csv", "table1.md", "claims.json", "report.html", "manifest.json", "signals", "*.png", "*.svg",
+                   "table1_tuned.csv", "table1_tuned.md", "claims_tuned.json", "seeds.csv", "stats.csv", "stats.md")
 
 
 def reproduce(
@@ -738,6 +753,8 @@ def reproduce(
     progress: bool = True,
     save_signals: bool = False,
     cache_dir=None,
+    gains="tuned",
+    seeds: int = 1,
 ) -> dict:
     """Run ``study`` and write table, figures, claims, report and manifest into ``out``.
 
@@ -756,6 +773,14 @@ def reproduce(
     cache_dir : path or False, optional
         JAX persistent compilation cache folder; ``False``: none (a cold run); ``None``:
         the setting of this process.
+    gains : str, path or None
+        Gain sets of the second, equal-budget table (``table1_tuned.*``): ``"tuned"``
+        (the shipped tuned gains of the study's rig, :mod:`ehra.tune.shipped`), a folder
+        of gains files, or ``None`` / ``"none"`` (only the defaults table).
+    seeds : int
+        ``>= 2``: also every (case, controller, gain set) over that many seeds, with
+        bootstrap CIs and paired win rates (``seeds.csv``, ``stats.csv``, ``stats.md``;
+        :mod:`ehra.studies.fair`).
 
     Returns
     -------
@@ -772,11 +797,22 @@ def reproduce(
         raise ConfigError(f"jobs = {jobs!r}: expected a positive integer")
     from .._atomic import atomic_dir, check_out_dir
 
+    if not isinstance(seeds, int) or seeds < 1:
+        raise ConfigError(f"seeds = {seeds!r}: expected a positive integer")
+    from . import fair
+
+    tuned_sets, study_t = fair.tuned_study(study, gains)  # before any simulation: a missing file fails now
     out = check_out_dir(out, "out", owned=REPRODUCE_FILES)  # before any simulation
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     t0 = time.perf_counter()
-    cells = run_study(study, jobs=jobs, progress=progress, keep_signals=save_signals, cache_dir=cache_dir)
+    cells = run_study(study, jobs=jobs, progress=progress, keep_signals=save_signals, cache_dir=cache_dir,
+                      also=study_t)
+    cells, cells_t = cells if study_t is not None else (cells, None)
     sim_s = time.perf_counter() - t0
+    seed_df = None
+    if seeds >= 2:
+        sets = {"default": {}} if study_t is None else {"default": {}, "tuned": tuned_sets}
+        seed_df = fair.run_seeds(study, sets, seeds, progress=progress)
     bad = [f"{c['case']}/{c['controller']}: {c['message']}" for c in cells if not c["success"]]
     rows = table_rows(study, cells)
     files: list[str] = []
@@ -804,14 +840,27 @@ def reproduce(
         for f in figures:
             wrote(f["file"])
         notes = honesty_notes(study, rows, cells)
+        tuned = None
+        if study_t is not None:
+            tuned = fair.write_tuned(tmp, study, study_t, cells, cells_t, gains)
+            files.extend(tuned["files"])
+        stats_md = ""
+        if seed_df is not None:
+            files.extend(fair.write_seed_stats(tmp, study, seed_df, seeds))
+            stats_md = (tmp / "stats.md").read_text()
         wall = time.perf_counter() - t0
         prov = provenance(study, jobs, wall, started)
         prov["simulation_s"] = round(sim_s, 3)
         prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
-        prov["failed_runs"] = bad
+        prov["failed_runs"] = bad + ([] if cells_t is None else
+                                     [f"tuned {c['case']}/{c['controller']}: {c['message']}" for c in cells_t
+                                      if not c["success"]])
+        if tuned is not None:
+            prov["tuned_gains"] = tuned["source"]
+        prov["seeds"] = seeds
         html = html_report.render(
             study=study, rows=rows, claims=claims, figures=figures, notes=notes, provenance=prov, out=tmp,
-            table_md=(tmp / "table1.md").read_text(),
+            table_md=(tmp / "table1.md").read_text(), tuned=tuned, stats_md=stats_md,
         )
         (tmp / "report.html").write_text(html, encoding="utf-8")
         wrote("report.html")
@@ -822,7 +871,8 @@ def reproduce(
             "files": [{"path": f, "bytes": (tmp / f).stat().st_size, "sha256": _sha256(tmp / f)} for f in files],
         }
         _write_json(tmp / "manifest.json", manifest)
-    return {"rows": rows, "claims": claims, "files": files + ["manifest.json"], "provenance": prov, "notes": notes}
+    return {"rows": rows, "claims": claims, "files": files + ["manifest.json"], "provenance": prov, "notes": notes,
+            "tuned": tuned, "seeds": seed_df}
 
 
 # ---------------------------------------------------------------------------
@@ -844,6 +894,17 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
         help="worker processes for independent runs (default: number of CPUs, at most 4; 1 = in-process)",
     )
     p.add_argument("--save-signals", action="store_true", help="also write every run's signals (npz, full rate)")
+    p.add_argument(
+        "--gains", default="tuned", metavar="tuned|DIR|none",
+        help="gain sets of the equal-budget table beside the defaults one (table1_tuned.*): 'tuned' = the shipped "
+             "tuned gains of the study's rig (default), DIR = a folder of <controller>.toml gains files, 'none' = "
+             "defaults table only",
+    )
+    p.add_argument(
+        "--seeds", type=int, default=1,
+        help="also run every (case, controller, gain set) over N seeds: bootstrap CIs and paired win rates in "
+             "stats.md (default 1: off; N = 10 adds about 20 min on 2 cores)",
+    )
     p.add_argument("--cache-dir", default=None, help="JAX compilation cache (default: $EHRA_CACHE_DIR or ~/.cache/ehra/jax)")
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache (cold run)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
@@ -862,9 +923,12 @@ def main(args) -> int:
     jobs = args.jobs if args.jobs is not None else max(1, min(os.cpu_count() or 1, 4))
     cache = False if args.no_cache else (args.cache_dir or default_cache_dir())
     t0 = time.perf_counter()
-    summary = reproduce(study, args.out, jobs=jobs, progress=not args.quiet, save_signals=args.save_signals, cache_dir=cache)
+    summary = reproduce(study, args.out, jobs=jobs, progress=not args.quiet, save_signals=args.save_signals, cache_dir=cache,
+                        gains=None if args.gains == "none" else args.gains, seeds=args.seeds)
     if not args.quiet:
         print((Path(args.out) / "table1.md").read_text())
+        if summary["tuned"] is not None:
+            print((Path(args.out) / "table1_tuned.md").read_text())
         for n in summary["notes"]:
             print("-", n)
         c = summary["claims"]
