@@ -36,6 +36,15 @@ __all__ = ["PIDFFGains", "PIDFFParams", "make_params", "init", "step"]
 class PIDFFGains:
     """PID gains (pump-speed units, rig rule when ``None``) and the feed-forward weights."""
 
+    # tunable gains for ``ehra tune``: the PID part over the PID's own ranges (an equal
+    # search space: the fallback's x0.1-10 kept ki below 330, where the PID's tuning went
+    # to 6e4), and the feed-forward weights
+    TUNABLE = {
+        "kp": (0.1, 50.0, "log", "relative"), "ki": (0.03, 3000.0, "log", "relative"),
+        "kd": (0.0, 2.0, "linear"), "tf": (2.0e-4, 2.0e-2, "log"),
+        "kff": (0.1, 10.0, "log"), "kleak": (0.1, 10.0, "log"),
+    }
+
     kp: float | None = param(None, "(rad/s)/rad", 0.0, lo_open=False, doc="None: the rig rule (design.pid_defaults)")
     ki: float | None = param(None, "(rad/s)/(rad s)", 0.0, lo_open=False, doc="None: the rig rule")
     kd: float | None = param(None, "(rad/s)/(rad/s)", 0.0, lo_open=False, doc="None: the rig rule (0)")
