@@ -903,7 +903,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seeds", type=int, default=1,
         help="also run every (case, controller, gain set) over N seeds: bootstrap CIs and paired win rates in "
-             "stats.md (default 1: off; N = 10 adds about 20 min on 2 cores)",
+             "stats.md (default 1: off; N = 10 adds 480 runs of 100 s: 19 min on 2 shared cores at load 5-6)",
     )
     p.add_argument("--cache-dir", default=None, help="JAX compilation cache (default: $EHRA_CACHE_DIR or ~/.cache/ehra/jax)")
     p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache (cold run)")
