@@ -28,6 +28,7 @@ COMMANDS = {
     "margins": ("ehra.cli.margins", "gain, phase and delay margins of the linearised loop of each controller"),
     "excite": ("ehra.cli.excite", "excitation signals (multisine, PRBS, chirp, steps) within the rig's limits"),
     "identify": ("ehra.cli.identify", "fit rig parameters to logged data (grey-box output error): rig.toml, report"),
+    "ablation": ("ehra.cli.ablation", "IBSOC ablation: each part removed and added alone, equally tuned, over seeds"),
 }
 
 

@@ -59,6 +59,7 @@ from .. import metrics as met
 from ..errors import ConfigError, SimulationError
 from ..sensors import sensor_init
 from ..sim import step as S
+from ..sim.loop import TreeStructure
 from .fmu_map import FmuMap, load_map, parse_map, resolve_units
 
 __all__ = ["simulate_fmu", "inspect_fmu", "FmuError", "FmuInfo"]
@@ -258,6 +259,15 @@ _STEP_CACHE: dict = {}
 _STEP_CACHE_SIZE = 16
 
 
+def _step_key(spec, stochastic: bool, constants) -> tuple:
+    """The cache key of a compiled step: the structure of the constants with their node
+    types (:class:`ehra.sim.loop.TreeStructure`: a ``Sine`` and a ``Sawtooth`` with equal
+    leaves are different runs) and the exact bytes of every leaf."""
+    leaves, treedef = jax.tree.flatten(constants)
+    return (spec, stochastic, TreeStructure(treedef),
+            tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in leaves))
+
+
 def _closed_step(spec, stochastic: bool, constants):
     """The step jit-compiled with the run's constants closed over (compiled in).
 
@@ -265,8 +275,7 @@ def _closed_step(spec, stochastic: bool, constants):
     overhead per control step low. Compiled steps are cached by the exact values of
     the constants (their bytes), so repeated runs of one configuration compile once.
     """
-    leaves, treedef = jax.tree.flatten(constants)
-    key = (spec, stochastic, treedef, tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in leaves))
+    key = _step_key(spec, stochastic, constants)
     fn = _STEP_CACHE.get(key)
     if fn is None:
         raw = _step_function(spec, stochastic)
