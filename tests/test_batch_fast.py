@@ -98,3 +98,22 @@ def test_varying_leaves_and_signal_names():
     assert varying_leaves(a) == (False, True, True)
     with pytest.raises(ConfigError, match="unknown signal"):
         simulate_batch(None, "pid", duration=0.01, n=2, signals=("thetaa",))
+
+
+def test_float32_batch_stays_near_float64():
+    """The optional float32 batch is the same program in 32 bits: on a deterministic run
+    (sensor and load noise off) it stays within 1e-4 rad and 2 kPa of float64 (measured
+    over 100 s for every controller: <= 1.5e-5 rad, <= 330 Pa; docs/performance.md), yet
+    is not the float64 run (it really computes in 32 bits)."""
+    base = get_preset("ehra-rig-v1")
+    rig = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, noise=False, quantise=False))
+    kw = dict(n=2, duration=DUR, signals=("theta", "p1", "p2"))
+    r64 = simulate_batch(rig, "pid", REF, "none", **kw)
+    r32 = simulate_batch(rig, "pid", REF, "none", dtype="float32", **kw)
+    assert r32.signals["theta"].dtype == np.float64  # returned as float64 arrays
+    err_th = np.max(np.abs(r32.signals["theta"] - r64.signals["theta"]))
+    err_p = max(np.max(np.abs(r32.signals[k] - r64.signals[k])) for k in ("p1", "p2"))
+    assert 0.0 < err_th < 1e-4 and err_p < 2e3, (err_th, err_p)
+    assert abs(r32.metrics["rmse_rad"][0] / r64.metrics["rmse_rad"][0] - 1.0) < 1e-3
+    with pytest.raises(ConfigError, match="dtype"):
+        simulate_batch(rig, "pid", REF, "none", dtype="float16", **kw)

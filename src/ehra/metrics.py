@@ -356,7 +356,12 @@ def health_update(h: HealthState, t, e, r, r1, theta, u, p1, p2, rig, duration) 
     fu, bu = _band(h.filt_u, u, u_prev, a_hp, a_lp)
     fr, br = _band(h.filt_r, u_r, r_prev, a_hp, a_lp)
     seg = jnp.clip(jnp.floor(t / duration * N_SEGMENTS).astype(int), 0, N_SEGMENTS - 1)
-    one = jax.nn.one_hot(seg, N_SEGMENTS)
+    # only the current segment's entry is updated (a dynamic slice at an index that
+    # depends on t alone, unbatched in a batch); a one-hot product over all segments
+    # cost ~4 % of a P0 batch step (docs/performance.md)
+    def seg_add(arr, x, op=jnp.add):
+        return jax.lax.dynamic_update_index_in_dim(arr, op(jax.lax.dynamic_index_in_dim(arr, seg, keepdims=False), x), seg, 0)
+
     return HealthState(
         n=h.n + 1.0,
         p_max=jnp.where(p_new, p, h.p_max),
@@ -376,11 +381,11 @@ def health_update(h: HealthState, t, e, r, r1, theta, u, p1, p2, rig, duration) 
         filt_u=fu,
         filt_r=fr,
         prev=jnp.stack([jnp.asarray(u, float), jnp.asarray(u_r, float)]),
-        seg_n=h.seg_n + one,
-        seg_bu2=h.seg_bu2 + one * bu * bu,
-        seg_br2=h.seg_br2 + one * br * br,
-        seg_e2=h.seg_e2 + one * e * e,
-        seg_bu_max=jnp.maximum(h.seg_bu_max, one * jnp.abs(bu)),
+        seg_n=seg_add(h.seg_n, 1.0),
+        seg_bu2=seg_add(h.seg_bu2, bu * bu),
+        seg_br2=seg_add(h.seg_br2, br * br),
+        seg_e2=seg_add(h.seg_e2, e * e),
+        seg_bu_max=seg_add(h.seg_bu_max, jnp.abs(bu), jnp.maximum),
     )
 
 

@@ -174,6 +174,7 @@ def simulate_batch(
     signals: Sequence[str] | None = None,
     segment_steps: int | None = None,
     allow_large: bool = False,
+    dtype: str = "float64",
 ) -> Result:
     """Simulate a batch of scenarios in one vmapped, compiled program.
 
@@ -202,12 +203,22 @@ def simulate_batch(
         Control steps per compiled segment (default: about
         :data:`ehra.sim.loop.SEGMENT_WORK` scenario-steps per segment; 0: one
         segment). Ctrl-C stops between two segments.
+    dtype : {"float64", "float32"}, optional
+        Floating-point type of the compiled batch (default ``"float64"``, the type every
+        model is written and tested for). ``"float32"`` traces the same program with
+        JAX's 64-bit mode off (every float and integer of the run in 32 bits; the
+        results are returned as float64 arrays): for accelerators with slow float64.
+        Its error against float64 is measured in ``docs/performance.md`` (a few 1e-5
+        rad of angle and ~1 kPa of pressure over 100 s on the default rig); the default
+        stays float64.
 
     Returns
     -------
     Result
         Signals of shape ``(batch, n_store)``, metrics of shape ``(batch,)``.
     """
+    if dtype not in ("float64", "float32"):
+        raise ConfigError(f"dtype = {dtype!r}: expected 'float64' (default) or 'float32'")
     spec = get_controller(controller)
     model = get_plant(plant)
     size = None
@@ -283,7 +294,12 @@ def simulate_batch(
     batched = list(varying_leaves(args))
     if not any(batched):  # nothing varies: map the keys, so that the batch axis exists
         batched[len(jax.tree.leaves(args[:4]))] = True
-    out = run_batch(cfg, *args, batched=tuple(batched), segment_steps=segment_steps)
+    if dtype == "float32":
+        with jax.enable_x64(False):  # the same program traced in 32 bits
+            out = run_batch(cfg, *jax.tree.map(_to_32, args), batched=tuple(batched), segment_steps=segment_steps)
+        out = jax.tree.map(lambda v: np.asarray(v, np.float64) if np.asarray(v).dtype.kind == "f" else np.asarray(v), out)
+    else:
+        out = run_batch(cfg, *args, batched=tuple(batched), segment_steps=segment_steps)
     g0 = jax.tree.map(lambda a: np.asarray(a)[0], cparams.gains) if hasattr(cparams, "gains") else gain_list[0]
     meta = _meta(rig_list[0], spec, g0, model, ref_list[0], dist_list[0], duration, dt, store_every, delay_steps)
     if design_rigs is not None and "design" in meta:
@@ -300,6 +316,16 @@ def simulate_batch(
         final_state=np.asarray(out["final_state"]),
         health={k: np.asarray(v) for k, v in out["health"].items()},
     )
+
+
+def _to_32(leaf):
+    """A float64 / int64 leaf as float32 / int32 (the float32 batch); others unchanged."""
+    arr = np.asarray(leaf)
+    if arr.dtype == np.float64:
+        return arr.astype(np.float32)
+    if arr.dtype == np.int64:
+        return arr.astype(np.int32)
+    return arr
 
 
 def _check_signals(signals, spec):
