@@ -107,12 +107,14 @@ def batch_torques(n: int = 1000, seed: int = 0) -> np.ndarray:
     return tl
 
 
-def run_batch(load_torques, duration: float = DURATION, store_every: int | None = None, rigs=None):
+def run_batch(load_torques, duration: float = DURATION, store_every: int | None = None, rigs=None,
+              dtype: str = "float64"):
     """P0 for every load torque, one vmapped program (:func:`ehra.sim.simulate_batch`).
 
     ``store_every`` defaults to storing nothing (scores and final states only: a sweep
     of 1000 runs needs no full-rate time series). ``rigs`` (the rigs of the load
     torques, :func:`rig`) may be passed to keep their construction out of a timing.
+    ``dtype``: as :func:`ehra.sim.simulate_batch` (``"float32"``: the optional 32-bit batch).
     """
     if rigs is None:
         rigs = [rig(t) for t in np.asarray(load_torques, float)]
@@ -127,6 +129,7 @@ def run_batch(load_torques, duration: float = DURATION, store_every: int | None 
         x0s=x0(),
         store_every=1 if store_every is None else store_every,
         signals=() if store_every is None else None,
+        dtype=dtype,
     )
 
 

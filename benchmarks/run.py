@@ -25,6 +25,8 @@ p0_batch_vs_jax_minimal
                        states only) over ``../shared/bench-reference/p0_jax_vmap.py``
                        (plain JAX, vmap over the load torque, XLA's default flags, its
                        own process), same horizon and batch, timed interleaved
+                       (``p0_batch_float32_vs_jax_minimal``: the same with
+                       ``dtype="float32"``, no target)
 p0_batch1000_peak_rss_gb
                        peak resident memory of a child process that runs the P0 batch
                        of 1000 (scores and final states only) once, compile included
@@ -275,10 +277,13 @@ def fig_p0_jax(n: int, horizon: float, reps: int, out: dict, notes: dict):
     tl = p0.batch_torques(n)
     rigs = [p0.rig(t) for t in tl]
     p0.run_batch(tl, horizon, rigs=rigs)  # compile
+    p0.run_batch(tl, horizon, rigs=rigs, dtype="float32")
     env = _default_xla_env()
-    e_med, j_med, ratios = [], [], []
+    e_med, j_med, ratios, r32 = [], [], [], []
     for _ in range(reps):
         e = statistics.median(_timed(lambda: p0.run_batch(tl, horizon, rigs=rigs))[0] for _ in range(3))
+        e32 = statistics.median(
+            _timed(lambda: p0.run_batch(tl, horizon, rigs=rigs, dtype="float32"))[0] for _ in range(3))
         proc = subprocess.run([sys.executable, str(script), repr(horizon), str(n)], env=env,
                               capture_output=True, text=True, check=True)
         line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
@@ -286,7 +291,11 @@ def fig_p0_jax(n: int, horizon: float, reps: int, out: dict, notes: dict):
         e_med.append(e)
         j_med.append(j)
         ratios.append(e / j)
+        r32.append(e32 / j)
     out["p0_batch_jax_ehra_s"] = statistics.median(e_med)
+    # the optional float32 batch (simulate_batch(dtype="float32")) against the same
+    # float64 yardstick: informational, no target
+    out["p0_batch_float32_vs_jax_minimal"] = statistics.median(r32)
     out["p0_batch_jax_minimal_s"] = statistics.median(j_med)
     out["p0_batch_vs_jax_minimal"] = statistics.median(ratios)
     notes["p0_jax"] = (
