@@ -207,9 +207,11 @@ def simulate_batch(
         Floating-point type of the compiled batch (default ``"float64"``, the type every
         model is written and tested for). ``"float32"`` traces the same program with
         JAX's 64-bit mode off (every float and integer of the run in 32 bits; the
-        results are returned as float64 arrays): for accelerators with slow float64.
-        Its error against float64 is measured in ``docs/performance.md`` (a few 1e-5
-        rad of angle and ~1 kPa of pressure over 100 s on the default rig); the default
+        results are returned as float64 arrays): for accelerators with slow float64
+        (on the project's CPU it takes ~0.6x the float64 time).
+        Its error against float64 is measured in ``docs/performance.md`` (at most
+        1.5e-5 rad of angle and 330 Pa of pressure over 100 s on the default rig, every
+        controller, noise off; with noise on, the normals drawn differ); the default
         stays float64.
 
     Returns
