@@ -87,7 +87,8 @@ def test_shipped_gains_cover_the_study_and_load():
 
 def test_shipped_gains_command_is_deterministic(tmp_path):
     # the generator of the shipped files on a tiny budget: same seed -> same bytes
-    s = dataclasses.replace(SHIPPED_SETTINGS, budget=8, popsize=4, train_scenarios=1, train_duration=0.3)
+    s = dataclasses.replace(SHIPPED_SETTINGS, budget=8, popsize=4, train_scenarios=1, train_duration=0.3,
+                            accept_duration=0.6)
     a = generate(["pid"], settings=s, dest=tmp_path / "a", progress=False, log=lambda *_: None)
     b = generate(["pid"], settings=s, dest=tmp_path / "b", progress=False, log=lambda *_: None)
     assert a["pid"]["file"].read_bytes() == b["pid"]["file"].read_bytes()

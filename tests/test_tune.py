@@ -126,7 +126,8 @@ def test_the_documented_custom_controller_tunes_for_free(rig):
     exec(compile(re.findall(r"```python\n(.*?)```", text, flags=re.S)[0], "docs/controllers.md", "exec"), {})
     spec = get_controller("pff")
     assert tunable_fields(spec.gains_cls) == [TunableField("kp", 20.0, 2000.0, "log"), TunableField("kff", 0.1, 10.0, "log")]
-    res = tune("pff", rig, TuneSettings(budget=4, popsize=4, train_scenarios=1, train_duration=0.5), progress=False)
+    res = tune("pff", rig, TuneSettings(budget=4, popsize=4, train_scenarios=1, train_duration=0.5, accept_duration=1.0),
+               progress=False)
     assert res.evaluations == 4 and len(res.history) == 5
     assert res.objective <= res.default_objective
 
@@ -202,10 +203,10 @@ def test_gains_file_round_trip_and_errors(tmp_path):
 
 # --- one real tuning (Done when) ---------------------------------------------
 
-_SETTINGS = dict(budget=16, popsize=8, train_scenarios=3, train_duration=2.0, seed=0)
+_SETTINGS = dict(budget=16, popsize=8, train_scenarios=3, train_duration=2.0, seed=0, accept_duration=4.0)
 _CLI = [
     "tune", "--controller", "pid", "--budget", "16", "--popsize", "8", "--train-scenarios", "3",
-    "--train-duration", "2", "--eval-seeds", "2", "--eval-duration", "2", "--eval-cases", "sinusoidal",
+    "--train-duration", "2", "--accept-duration", "4", "--eval-seeds", "2", "--eval-duration", "2", "--eval-cases", "sinusoidal",
     "--no-progress",
 ]
 
@@ -230,7 +231,11 @@ def test_tuning_beats_the_default_on_held_out_seeds(tuned, rig):
     controller, gains = read_gains(tuned / "gains.toml")
     row = hist[hist.kp == gains["kp"]]
     assert controller == "pid" and len(row) == 1 and bool(row.feasible.iloc[0])
-    assert float(row.objective.iloc[0]) == hist[hist.feasible].objective.min()
+    acc = pd.read_parquet(tuned / "acceptance.parquet")  # the long-horizon check: the first that passes
+    assert acc.passes.iloc[-1] and not acc.passes.iloc[:-1].any() and summary["accept_tried"] == len(acc)
+    assert int(acc.evaluation.iloc[-1]) == int(row.evaluation.iloc[0])
+    best = hist[hist.feasible].sort_values(["objective", "evaluation"], kind="stable")
+    assert list(acc.evaluation) == list(best.evaluation.iloc[: len(acc)])
     assert (tuned / "convergence.png").stat().st_size > 1000
 
 
@@ -297,3 +302,67 @@ def test_defaults_outside_the_bounds_are_scored_as_given(tmp_path):
     default = res.history[res.history.generation < 0].iloc[0]
     assert default.tf == 0.05 and res.default_gains.tf == 0.05
     assert (res.history[res.history.generation >= 0].tf <= 0.02).all()
+
+
+# --- long-horizon acceptance check ---------------------------------------------
+
+
+_ACCEPT = dict(budget=8, popsize=4, train_scenarios=2, train_duration=0.5, seed=0, accept_duration=1.0)
+
+
+def _failing_acceptance(monkeypatch, n_fail):
+    """Make the acceptance runs (duration = accept_duration) of the first ``n_fail``
+    candidates tried fail, as a long-horizon instability would."""
+    import ehra.tune.objective as obj
+    import ehra.tune.optimise as opt
+
+    real, tried = obj.evaluate_population, []
+
+    def fake(spec, candidates, scenarios, rig, **kw):
+        ev = real(spec, candidates, scenarios, rig, **kw)
+        if kw["duration"] != _ACCEPT["accept_duration"]:
+            return ev
+        feasible, reason = ev.feasible.copy(), list(ev.reason)
+        for j in range(len(candidates)):
+            if len(tried) < n_fail:
+                feasible[j], reason[j] = False, "status unstable (forced)"
+            tried.append(j)
+        return ev._replace(feasible=feasible, reason=reason)
+
+    monkeypatch.setattr(opt, "evaluate_population", fake)
+
+
+def test_acceptance_returns_the_next_candidate_when_the_best_fails(rig, monkeypatch):
+    settings = TuneSettings(**_ACCEPT)
+    plain = tune("pid", rig, settings, progress=False)
+    off = tune("pid", rig, dataclasses.replace(settings, accept_duration=0.0), progress=False)
+    assert off.acceptance is None and off.accept_rank is None
+    feas = plain.history[plain.history.feasible].sort_values(["objective", "evaluation"], kind="stable")
+    assert len(feas) >= 2 and plain.accept_rank == 1  # nothing forced: the training best passes
+    assert dataclasses.asdict(plain.gains) == dataclasses.asdict(off.gains)
+    _failing_acceptance(monkeypatch, 1)
+    res = tune("pid", rig, settings, progress=False)
+    assert res.accept_rank == 2 and list(res.acceptance.passes) == [False, True]
+    assert res.acceptance.reason.iloc[0] == "status unstable (forced)"
+    second = feas.iloc[1]
+    assert int(res.acceptance.evaluation.iloc[1]) == int(second.evaluation)
+    assert res.objective == float(second.objective) and res.gains.kp == float(second.kp)
+    # deterministic: the same tuning again gives the same gains and acceptance table
+    _failing_acceptance(monkeypatch, 1)
+    again = tune("pid", rig, settings, progress=False)
+    assert dataclasses.asdict(again.gains) == dataclasses.asdict(res.gains)
+    pd.testing.assert_frame_equal(again.acceptance, res.acceptance)
+
+
+def test_acceptance_says_so_when_no_candidate_passes(rig, monkeypatch):
+    from ehra.tune import TuningRejected, acceptance_scenarios
+
+    settings = TuneSettings(**_ACCEPT)
+    check_disjoint(acceptance_scenarios(rig, settings), evaluation_set(rig, 5, 10.0, seed=0))
+    _failing_acceptance(monkeypatch, 10**6)
+    with pytest.raises(TuningRejected, match="none of the .* feasible candidates passes the acceptance check") as exc:
+        tune("pid", rig, settings, progress=False)
+    acc = exc.value.result.acceptance
+    assert len(acc) == int(exc.value.result.history.feasible.sum()) and not acc.passes.any()
+    with pytest.raises(ConfigError, match="accept_duration"):
+        TuneSettings(accept_duration=-1.0)

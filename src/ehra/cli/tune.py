@@ -1,7 +1,8 @@
 """``ehra tune``: equal-budget tuning of a controller's gains (see docs/tuning.md).
 
 Writes into ``--out DIR``: ``gains.toml`` (accepted by ``ehra run --gains``),
-``history.parquet`` (every evaluated gain set), ``tune.json`` (the settings, used to
+``history.parquet`` (every evaluated gain set), ``acceptance.parquet`` (the candidates
+re-run on the long acceptance scenario), ``tune.json`` (the settings, used to
 resume), ``convergence.png``, ``heldout.csv`` (default vs tuned on the held-out
 scenarios) and ``summary.json``. Running the same command again on an unfinished
 ``DIR`` resumes it.
@@ -24,6 +25,8 @@ def configure(p):
     p.add_argument("--popsize", type=int, default=8, help="CMA-ES population per generation (default 8)")
     p.add_argument("--train-scenarios", type=int, default=6, help="training scenarios (default 6)")
     p.add_argument("--train-duration", type=float, default=5.0, help="length of a training run [s] (default 5)")
+    p.add_argument("--accept-duration", type=float, default=100.0,
+                   help="length of the long-horizon acceptance run of the best candidates [s] (default 100; 0: off)")
     p.add_argument("--eval-seeds", type=int, default=3, help="held-out seeds per study case (default 3; 0: skip)")
     p.add_argument("--eval-cases", default="sinusoidal,chirp,multistep,sawtooth", help="held-out study cases (comma-separated; default all four)")
     p.add_argument("--eval-duration", type=float, default=10.0, help="length of a held-out run [s] (default 10)")
@@ -40,6 +43,7 @@ def main(args) -> int:
     from ..references import CASES
     from ..tune import TuneSettings, evaluate_heldout, evaluation_set, training_set, check_disjoint, tune, write_gains
     from ..tune.figure import plot_convergence
+    from ..tune.optimise import acceptance_scenarios
     from ..tune.space import parse_bound
 
     table = load_toml(args.config) if args.config else {}
@@ -54,6 +58,7 @@ def main(args) -> int:
         seed=args.seed,
         train_scenarios=args.train_scenarios,
         train_duration=args.train_duration,
+        accept_duration=args.accept_duration,
         plant=rc.plant,
         fields=tuple(s.strip() for s in args.fields.split(",") if s.strip()) if args.fields else None,
         bounds=tuple(parse_bound(b) for b in args.bound),
@@ -83,6 +88,8 @@ def main(args) -> int:
         "train_objective_tuned_rad": res.objective,
         "train_improvement": res.improvement,
         "tune_wall_s": res.wall_s,
+        "accept_duration_s": settings.accept_duration,
+        "accept_tried": res.accept_rank,
         "tuned": {f.name: float(getattr(gains, f.name)) for f in res.fields},
         "default": {f.name: float(getattr(res.default_gains, f.name)) for f in res.fields},
     }
@@ -99,6 +106,8 @@ def main(args) -> int:
         ev = evaluation_set(rc.rig, args.eval_seeds, args.eval_duration, settings.seed, cases)
         check_disjoint(training_set(rc.rig, settings.train_scenarios, settings.train_duration, settings.seed,
                                     settings.train_frequency), ev)
+        if settings.accept_duration > 0:
+            check_disjoint(acceptance_scenarios(rc.rig, settings), ev)
         df = evaluate_heldout(rc.controller, {"default": res.default_gains, "tuned": gains}, ev, rc.rig,
                               plant=rc.plant, duration=args.eval_duration, constraints=settings.constraints)
         df.to_csv(out / "heldout.csv", index=False)

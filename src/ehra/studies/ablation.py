@@ -127,8 +127,12 @@ def tune_variants(variants=None, preset: str = "ehra-rig-v1", settings=None, des
             header=(f"ehra {__version__}: IBSOC ablation variant {name!r} tuned on {preset}\n"
                     f"regenerate: ehra ablation --tune --variants={name} (budget {st.budget}, seed {st.seed})"),
         )
-        out[name] = {"file": path, "wall_s": wall, "objective": res.objective, "default_objective": res.default_objective}
-        log(f"{name}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad, tuning wall {wall:.1f} s")
+        out[name] = {"file": path, "wall_s": wall, "objective": res.objective, "default_objective": res.default_objective,
+                     "accept_rank": res.accept_rank}
+        tried = "" if res.acceptance is None else (
+            f", acceptance: candidate {res.accept_rank} passes "
+            + "".join(f"[{r.rank}: {r.reason}]" for r in res.acceptance.itertuples() if not r.passes))
+        log(f"{name}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad, tuning wall {wall:.1f} s{tried}")
     return out
 
 

@@ -13,7 +13,7 @@ See ``docs/tuning.md``.
 
 from .gainsfile import read_gains, write_gains
 from .objective import Constraints, evaluate_heldout, evaluate_population, run_status, violations
-from .optimise import TuneResult, TuneSettings, tune
+from .optimise import TuneResult, TuneSettings, TuningRejected, acceptance_scenarios, tune
 from .scenarios import Scenario, check_disjoint, evaluation_set, training_set
 from .space import TunableField, decode, encode, tunable_fields
 
@@ -21,6 +21,8 @@ __all__ = [
     "tune",
     "TuneSettings",
     "TuneResult",
+    "TuningRejected",
+    "acceptance_scenarios",
     "Constraints",
     "evaluate_population",
     "evaluate_heldout",

@@ -6,9 +6,20 @@ controller: ``budget / popsize`` generations of CMA-ES (the ``cmaes`` package) i
 normalised box ``[0, 1]^d`` of :mod:`ehra.tune.space`, started at the controller's
 default gains. Each generation is scored as one batch by
 :func:`ehra.tune.objective.evaluate_population`. The default gains are scored too (not
-counted in the budget), and the result is the best feasible gain set seen, the defaults
-included: a tuning never returns gains that score worse on the training set than the
-defaults.
+counted in the budget). The feasible gain sets seen, the defaults included, are then put
+through a **long-horizon acceptance check** (``accept_duration``, default 100 s, the
+study's length): in order of training objective, best first, each is re-run on the
+first ``accept_scenarios`` training scenarios regenerated at that length, under the same
+constraints, and the first that passes is the result. A gain set can pass every 5-s
+training run and go into a sustained oscillation later (IBSOC's ablation variant
+``full`` did, on every 100-s study run); the check makes the tuner's verdict hold over
+the horizon the study runs. The acceptance runs are not counted in the budget (the best
+candidate alone first, then ``popsize`` at a time); which candidates were tried and why
+they failed is ``TuneResult.acceptance`` (``OUT/acceptance.parquet``). When none
+passes, :class:`TuningRejected` is raised. ``accept_duration = 0`` switches the check
+off (the result is then the best feasible gain set). A tuning never returns gains that
+score worse on the training set than the defaults unless the better ones failed the
+acceptance check.
 
 Resume: after every generation the whole history is written to ``OUT/history.parquet``.
 CMA-ES is deterministic given its seed and the fitness values it was told, so a resumed
@@ -33,13 +44,13 @@ import numpy as np
 
 from .. import __version__
 from ..controllers import get_controller, make_gains
-from ..errors import ConfigError
+from ..errors import ConfigError, EhraError
 from ..params import to_dict
 from .objective import Constraints, evaluate_population
 from .scenarios import training_set
 from .space import TunableField, decode, encode, tunable_fields
 
-__all__ = ["TuneSettings", "TuneResult", "tune", "OPTIMISERS"]
+__all__ = ["TuneSettings", "TuneResult", "TuningRejected", "tune", "OPTIMISERS"]
 
 OPTIMISERS = ("cmaes", "random")
 
@@ -73,6 +84,12 @@ class TuneSettings:
         Tune only these gains (default: every declared tunable gain).
     bounds : tuple of (str, (lo, hi, scale)), optional
         Bounds replacing the declared ones.
+    accept_duration : float
+        Length of the long-horizon acceptance runs [s] (see :func:`tune`; default 100 s,
+        the study's protocol length). ``0`` switches the acceptance check off.
+    accept_scenarios : int
+        Acceptance scenarios: the first ``accept_scenarios`` training scenarios (the
+        largest amplitudes) regenerated at ``accept_duration``.
     """
 
     budget: int = 160
@@ -87,6 +104,8 @@ class TuneSettings:
     optimiser: str = "cmaes"
     fields: tuple | None = None
     bounds: tuple = ()
+    accept_duration: float = 100.0
+    accept_scenarios: int = 1
 
     def __post_init__(self):
         if not isinstance(self.popsize, int) or self.popsize < 4:
@@ -101,6 +120,12 @@ class TuneSettings:
             raise ConfigError(f"sigma0 = {self.sigma0!r}: expected a number in (0, 1]")
         if not (isinstance(self.train_duration, (int, float)) and self.train_duration > 0):
             raise ConfigError(f"train_duration = {self.train_duration!r} s: expected a positive number")
+        if not (isinstance(self.accept_duration, (int, float)) and math.isfinite(self.accept_duration)
+                and self.accept_duration >= 0):
+            raise ConfigError(f"accept_duration = {self.accept_duration!r} s: expected a number >= 0 (0: no acceptance check)")
+        if not (isinstance(self.accept_scenarios, int) and 1 <= self.accept_scenarios <= self.train_scenarios):
+            raise ConfigError(f"accept_scenarios = {self.accept_scenarios!r}: expected an integer in "
+                              f"[1, train_scenarios = {self.train_scenarios}]")
 
     @property
     def generations(self) -> int:
@@ -127,6 +152,14 @@ class TuneResult:
     wall_s : float
         Wall time of this call [s] (a resumed tuning counts only its own part).
     out : Path or None
+    acceptance : pandas.DataFrame or None
+        The long-horizon acceptance runs (None when ``accept_duration = 0``): one row per
+        candidate tried, in the order tried (``rank`` 1 = best training objective), with
+        its ``evaluation``, training ``objective``, acceptance ``accept_objective`` [rad]
+        (mean RMSE of the long runs), ``passes`` and ``reason``.
+    accept_rank : int or None
+        Rank (1 = best feasible training objective) of the returned candidate: the
+        number of candidates tried (None when the check is off).
     """
 
     controller: str
@@ -139,6 +172,8 @@ class TuneResult:
     evaluations: int
     wall_s: float
     out: Path | None = None
+    acceptance: object = None
+    accept_rank: int | None = None
 
     @property
     def improvement(self) -> float:
@@ -146,12 +181,30 @@ class TuneResult:
         return 1.0 - self.objective / self.default_objective
 
 
+class TuningRejected(EhraError):
+    """No feasible candidate of a tuning passed the long-horizon acceptance check.
+
+    ``.result`` holds the :class:`TuneResult` (``gains``: the best training candidate,
+    ``acceptance``: every candidate tried and why it failed).
+    """
+
+    def __init__(self, message, result):
+        super().__init__(message)
+        self.result = result
+
+
+#: settings that only act after the optimisation (the acceptance check): left out of the
+#: fingerprint, so a finished history is reused when only they change
+_POST_SETTINGS = ("accept_duration", "accept_scenarios")
+
+
 def _fingerprint(spec, fields, settings, rig, base) -> dict:
+    st = {k: v for k, v in dataclasses.asdict(settings).items() if k not in _POST_SETTINGS}
     body = {
         "ehra_version": __version__,
         "controller": spec.name,
         "fields": [list(f) for f in fields],
-        "settings": json.loads(json.dumps(dataclasses.asdict(settings), default=str)),
+        "settings": json.loads(json.dumps(st, default=str)),
         "base_gains": to_dict(base),
     }
     rig_json = json.dumps(to_dict(rig), sort_keys=True, default=str)
@@ -370,25 +423,91 @@ def tune(
 
     hist = pd.DataFrame(rows)
     default_row = hist[hist.generation < 0].iloc[0]
-    feas = hist[hist.feasible]
-    if len(feas):
-        best_row = feas.loc[feas.objective.idxmin()]
-    else:
+    # feasible candidates, best training objective first (ties: the earlier evaluation)
+    feas = hist[hist.feasible].sort_values(["objective", "evaluation"], kind="stable")
+
+    def gains_of(row):
+        if int(row.generation) < 0:
+            return base
+        return make_gains(spec, {f.name: float(row[f.name]) for f in fields}, base=base)
+
+    acceptance, accept_rank = None, None
+    if not len(feas):
         warnings.warn(f"no feasible gain set for {spec.name} (the defaults included): returning the defaults", stacklevel=2)
         best_row = default_row
-    if int(best_row.generation) < 0:
-        best_gains = base
+    elif settings.accept_duration > 0:
+        best_row, acceptance, accept_rank = _accept(spec, rig, settings, base, fields, feas, progress)
+        if out is not None:
+            _write_parquet(acceptance.to_dict("records"), out / "acceptance.parquet")
     else:
-        best_gains = make_gains(spec, {f.name: float(best_row[f.name]) for f in fields}, base=base)
-    return TuneResult(
+        best_row = feas.iloc[0]
+    result = TuneResult(
         controller=spec.name,
         fields=fields,
-        gains=best_gains,
+        gains=gains_of(best_row if best_row is not None else feas.iloc[0]),
         default_gains=base,
-        objective=float(best_row.objective),
+        objective=float((best_row if best_row is not None else feas.iloc[0]).objective),
         default_objective=float(default_row.objective),
         history=hist,
         evaluations=int((hist.generation >= 0).sum()),
         wall_s=time.perf_counter() - t_start,
         out=out,
+        acceptance=acceptance,
+        accept_rank=accept_rank,
     )
+    if best_row is None:
+        first = acceptance.iloc[0]
+        raise TuningRejected(
+            f"tuning of {spec.name}: none of the {len(acceptance)} feasible candidates passes the acceptance check "
+            f"({settings.accept_scenarios} run(s) of {settings.accept_duration:g} s; the best training candidate: "
+            f"{first.reason}); lengthen the training runs (train_duration) or raise the budget", result)
+    return result
+
+
+def acceptance_scenarios(rig, settings: TuneSettings) -> list:
+    """The long-horizon acceptance scenarios of a tuning: the first ``accept_scenarios``
+    training scenarios regenerated at ``accept_duration`` (same seeds, references and
+    disturbance draws, the load steps and leakage drift stretched over the longer run;
+    disjoint from :func:`ehra.tune.scenarios.evaluation_set` like the training set)."""
+    return training_set(rig, settings.train_scenarios, float(settings.accept_duration), settings.seed,
+                        settings.train_frequency)[: settings.accept_scenarios]
+
+
+def _accept(spec, rig, settings: TuneSettings, base, fields, feas, progress: bool):
+    """Re-run the feasible candidates (``feas``, best first) on the acceptance scenarios.
+
+    The best one is tried alone; if it fails, the next ones follow ``popsize`` at a time
+    (one batch each, padded to the population's size). Returns ``(row of the first that
+    passes or None, acceptance table, its rank or None)``. These runs are not counted in
+    the budget.
+    """
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    scen = acceptance_scenarios(rig, settings)
+    common = dict(base_gains=base, plant=settings.plant, duration=float(settings.accept_duration),
+                  constraints=settings.constraints)
+    records = [r for _, r in feas.iterrows()]
+    out, i = [], 0
+    bar = tqdm(total=len(records), desc=f"accept {spec.name}", unit="cand", disable=not progress)
+    while i < len(records):
+        chunk = records[i:i + (1 if i == 0 else settings.popsize)]
+        values = [{} if int(r.generation) < 0 else {f.name: float(r[f.name]) for f in fields} for r in chunk]
+        n = len(values)
+        if i > 0 and n < settings.popsize:  # pad: one compiled program for every later chunk
+            values = values + [values[-1]] * (settings.popsize - n)
+        ev = evaluate_population(spec, values, scen, rig, **common)
+        for j, r in enumerate(chunk):
+            out.append({"rank": i + j + 1, "generation": int(r.generation), "evaluation": int(r.evaluation),
+                        "objective": float(r.objective), "accept_objective": float(ev.objective[j]),
+                        "passes": bool(ev.feasible[j]), "reason": ev.reason[j],
+                        "accept_duration_s": float(settings.accept_duration)})
+        bar.update(n)
+        for j, r in enumerate(chunk):
+            if ev.feasible[j]:
+                bar.close()
+                k = i + j + 1
+                return r, pd.DataFrame(out[:k]), k
+        i += n
+    bar.close()
+    return None, pd.DataFrame(out), None

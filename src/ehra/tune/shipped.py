@@ -60,6 +60,8 @@ def _tuning_table(res, settings) -> dict:
         "train_objective_default_rad": float(res.default_objective),
         "train_objective_tuned_rad": float(res.objective),
         "tuned_fields": ",".join(f.name for f in res.fields),
+        "accept_duration_s": float(settings.accept_duration),
+        "accept_tried": 0 if res.accept_rank is None else int(res.accept_rank),
     }
 
 
@@ -109,8 +111,10 @@ def generate(controllers=SHIPPED_CONTROLLERS, preset: str = "ehra-rig-v1", setti
                     f"regenerate: python -m ehra.tune.shipped --controllers {c} (budget {settings.budget}, "
                     f"seed {settings.seed})"),
         )
-        out[c] = {"file": path, "wall_s": wall, "objective": res.objective, "default_objective": res.default_objective}
-        log(f"{c}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad, tuning wall {wall:.1f} s -> {path}")
+        out[c] = {"file": path, "wall_s": wall, "objective": res.objective, "default_objective": res.default_objective,
+                  "accept_rank": res.accept_rank}
+        log(f"{c}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad, tuning wall {wall:.1f} s, "
+            f"acceptance candidate {res.accept_rank} -> {path}")
     return out
 
 
