@@ -253,7 +253,9 @@ def contributions(df, score: str = "rmse_rad", n_boot: int = 1000, seed: int = 0
                              "diff_lo": r.diff_lo, "diff_hi": r.diff_hi,
                              "rel_diff": r.mean_diff / base_mean if base_mean else float("nan"),
                              "base_win_rate": r.win_rate, "win_lo": r.win_lo, "win_hi": r.win_hi})
-    return pd.DataFrame(rows)
+    cols = ["case", "part", "how", "score", "n_pairs", "base_mean", "mean_diff", "diff_lo", "diff_hi", "rel_diff",
+            "base_win_rate", "win_lo", "win_hi"]
+    return pd.DataFrame(rows, columns=cols)  # no rows (e.g. --variants full alone): the columns still
 
 
 def ablation_markdown(df, contrib, n_seeds: int, title: str = "IBSOC ablation") -> str:
