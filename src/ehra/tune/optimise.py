@@ -345,6 +345,12 @@ def tune(
     Returns
     -------
     TuneResult
+
+    Raises
+    ------
+    TuningRejected
+        When ``settings.accept_duration > 0`` and no feasible candidate passes the
+        long-horizon acceptance check (the exception's ``result`` says which were tried).
     """
     import pandas as pd
     from tqdm.auto import tqdm
