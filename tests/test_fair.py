@@ -117,7 +117,8 @@ def test_run_seeds_matches_single_runs_and_gives_cis():
     study = base.replace(duration=0.4, controllers=["pid"], featured="pid")
     tuned = {"pid": {"kp": 500.0, "ki": 2000.0}}
     case = "sinusoidal"
-    one = study.replace(cases=[{"name": c.name, "kind": c.kind, **c.params} for c in study.cases if c.name == case])
+    one = study.replace(cases=[{"name": c.name, "case": c.case, "reference": dict(c.table)} for c in study.cases
+                               if c.name == case])
     df = fair.run_seeds(one, {"default": {}, "tuned": tuned}, 3, progress=False)
     assert len(df) == 6 and set(df["gains"]) == {"default", "tuned"}
     # the batch member of seed 0 is the single run of the study's seed
