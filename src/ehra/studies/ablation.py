@@ -127,8 +127,12 @@ def tune_variants(variants=None, preset: str = "ehra-rig-v1", settings=None, des
             header=(f"ehra {__version__}: IBSOC ablation variant {name!r} tuned on {preset}\n"
                     f"regenerate: ehra ablation --tune --variants={name} (budget {st.budget}, seed {st.seed})"),
         )
-        out[name] = {"file": path, "wall_s": wall, "objective": res.objective, "default_objective": res.default_objective}
-        log(f"{name}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad, tuning wall {wall:.1f} s")
+        out[name] = {"file": path, "wall_s": wall, "objective": res.objective, "default_objective": res.default_objective,
+                     "accept_rank": res.accept_rank}
+        tried = "" if res.acceptance is None else (
+            f", acceptance: candidate {res.accept_rank} passes "
+            + "".join(f"[{r.rank}: {r.reason}]" for r in res.acceptance.itertuples() if not r.passes))
+        log(f"{name}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad, tuning wall {wall:.1f} s{tried}")
     return out
 
 
@@ -249,7 +253,9 @@ def contributions(df, score: str = "rmse_rad", n_boot: int = 1000, seed: int = 0
                              "diff_lo": r.diff_lo, "diff_hi": r.diff_hi,
                              "rel_diff": r.mean_diff / base_mean if base_mean else float("nan"),
                              "base_win_rate": r.win_rate, "win_lo": r.win_lo, "win_hi": r.win_hi})
-    return pd.DataFrame(rows)
+    cols = ["case", "part", "how", "score", "n_pairs", "base_mean", "mean_diff", "diff_lo", "diff_hi", "rel_diff",
+            "base_win_rate", "win_lo", "win_hi"]
+    return pd.DataFrame(rows, columns=cols)  # no rows (e.g. --variants full alone): the columns still
 
 
 def ablation_markdown(df, contrib, n_seeds: int, title: str = "IBSOC ablation") -> str:
