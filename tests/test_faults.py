@@ -110,15 +110,23 @@ def test_strict_json_writes_null_for_non_finite_values(tmp_path):
 @pytest.mark.parametrize("point, sig", [("csv", signal.SIGKILL), ("png", signal.SIGINT), ("png", signal.SIGTERM)],
                          ids=["csv-SIGKILL", "png-SIGINT", "png-SIGTERM"])
 def test_run_interrupted_while_writing_leaves_the_previous_output(previous_run, tmp_path, point, sig):
-    out = _copy(previous_run, tmp_path / "run")
-    before = _manifest(out)
-    proc = _popen(["run", "--duration", "2", "--out", out])
-    tmp = out.with_name(f".run.ehra-tmp-{proc.pid}")
     pattern = "timeseries.csv" if point == "csv" else "*.png"
-    hit = _wait_for(lambda: tmp.is_dir() and any(tmp.glob(pattern)), proc)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
-    assert hit, f"the {point} write was not seen: {err}"
+    for attempt in range(5):
+        out = _copy(previous_run, tmp_path / f"try{attempt}" / "run")
+        before = _manifest(out)
+        proc = _popen(["run", "--duration", "2", "--out", out])
+        tmp = out.with_name(f".run.ehra-tmp-{proc.pid}")
+        hit = _wait_for(lambda: tmp.is_dir() and any(tmp.glob(pattern)), proc)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+        assert hit, f"the {point} write was not seen: {err}"
+        if proc.returncode != 0:
+            break
+        # the run wrote its last files and swapped them in before the signal arrived (a
+        # loaded machine): nothing was interrupted, so this attempt tests nothing; again
+        _assert_complete(out)
+    else:
+        pytest.fail("the run finished before the signal in 5 attempts")
     assert proc.returncode == {signal.SIGKILL: -9, signal.SIGINT: 130, signal.SIGTERM: 143}[sig], err
     if sig != signal.SIGKILL:
         assert "interrupted" in err or "terminated" in err
