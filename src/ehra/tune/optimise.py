@@ -353,7 +353,7 @@ def tune(
         long-horizon acceptance check (the exception's ``result`` says which were tried).
     """
     import pandas as pd
-    from tqdm.auto import tqdm
+    from .._pool import progress_bar
 
     from ..sim import _resolve_rig
 
@@ -400,8 +400,7 @@ def tune(
             raise ConfigError(f"{hist_path}: generation {g} does not replay (the optimiser asked other candidates)")
         opt.tell(asked, [float(r["fitness"]) for r in recorded])
 
-    bar = tqdm(total=settings.budget, desc=f"tune {spec.name}", unit="eval", disable=not progress,
-               initial=len(done) * P)
+    bar = progress_bar(settings.budget, f"tune {spec.name}", unit="eval", initial=len(done) * P, enabled=progress)
     if not any(int(r["generation"]) < 0 for r in rows):
         t0 = time.perf_counter()
         # the defaults (as given, even outside the bounds) in a batch of the population's
@@ -421,11 +420,13 @@ def tune(
         if hist_path is not None:
             _write_parquet(rows, hist_path)
         best = min((r["objective"] for r in rows if r["feasible"]), default=math.nan)
-        bar.set_postfix(best_rmse=f"{best:.4g}")
-        bar.update(P)
+        if bar is not None:
+            bar.set_postfix(best_rmse=f"{best:.4g}")
+            bar.update(P)
         if callback is not None:
             callback(g, ev)
-    bar.close()
+    if bar is not None:
+        bar.close()
 
     hist = pd.DataFrame(rows)
     default_row = hist[hist.generation < 0].iloc[0]
@@ -488,14 +489,14 @@ def _accept(spec, rig, settings: TuneSettings, base, fields, feas, progress: boo
     the budget.
     """
     import pandas as pd
-    from tqdm.auto import tqdm
+    from .._pool import progress_bar
 
     scen = acceptance_scenarios(rig, settings)
     common = dict(base_gains=base, plant=settings.plant, duration=float(settings.accept_duration),
                   constraints=settings.constraints)
     records = [r for _, r in feas.iterrows()]
     out, i = [], 0
-    bar = tqdm(total=len(records), desc=f"accept {spec.name}", unit="cand", disable=not progress)
+    bar = progress_bar(len(records), f"accept {spec.name}", unit="cand", enabled=progress)
     while i < len(records):
         chunk = records[i:i + (1 if i == 0 else settings.popsize)]
         values = [{} if int(r.generation) < 0 else {f.name: float(r[f.name]) for f in fields} for r in chunk]
@@ -508,12 +509,15 @@ def _accept(spec, rig, settings: TuneSettings, base, fields, feas, progress: boo
                         "objective": float(r.objective), "accept_objective": float(ev.objective[j]),
                         "passes": bool(ev.feasible[j]), "reason": ev.reason[j],
                         "accept_duration_s": float(settings.accept_duration)})
-        bar.update(n)
+        if bar is not None:
+            bar.update(n)
         for j, r in enumerate(chunk):
             if ev.feasible[j]:
-                bar.close()
+                if bar is not None:
+                    bar.close()
                 k = i + j + 1
                 return r, pd.DataFrame(out[:k]), k
         i += n
-    bar.close()
+    if bar is not None:
+        bar.close()
     return None, pd.DataFrame(out), None
