@@ -118,6 +118,7 @@ def baseline(tmp_path_factory):
         # old spellings name the new one
         ({"duration": 1.0}, "base.duration"),
         ({"preset": "ehra-rig-v1"}, "base.preset"),
+        ({"rig": "ehra-rig-v1"}, "[base] preset = 'ehra-rig-v1'"),
         ({"reference": {"kind": "Sine"}}, "base.reference"),
         ({"base": {**BASE["base"], "reference": {"kind": "sine"}}}, "'Sine'"),
         ({"base": {**BASE["base"], "disturbance": {"preset": "paper"}}}, "base.disturbance.base"),

@@ -169,6 +169,10 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     from ...sim import n_steps_for
 
     if isinstance(data, dict):
+        if isinstance(data.get("rig"), str):
+            raise ConfigError(
+                f"rig = {data['rig']!r} is the old spelling of the rig preset: write [base] preset = {data['rig']!r}"
+            )
         for k in _BASE_KEYS:
             if k in data:
                 raise ConfigError(
