@@ -43,28 +43,13 @@ from typing import Any
 
 from .errors import ConfigError, short
 
-__all__ = ["RunConfig", "load_toml", "parse_override", "apply_override", "dump_toml", "resolve"]
+__all__ = ["RunConfig", "load_toml", "parse_override", "apply_override", "apply_overrides", "command_table",
+           "dump_toml", "resolve"]
 
 MAX_DEPTH = 32  # tables/arrays nested deeper than this are an error
 MAX_ITEMS = 1_000_000  # scalars in one configuration
 
 from .scenario import DEFAULTS, SEED_LIMIT, TOP_KEYS, check_seed  # noqa: E402,F401  (the scenario table's keys)
-
-DEFAULTS: dict[str, Any] = {
-    "preset": "ehra-rig-v1",
-    "plant": "hifi",
-    "controller": "pid",
-    "case": "sinusoidal",
-    "duration": 10.0,
-    "seed": 0,
-    "store_every": 1,
-    "delay_steps": 0,
-    "allow_infeasible": False,
-    "disturbance": "paper",
-    "rig": {},
-    "gains": {},
-}
-
 
 def _loads(text: str, where: str) -> dict:
     try:
@@ -156,6 +141,23 @@ def apply_override(cfg: dict, path: list[str], value) -> dict:
         node = nxt
     node[path[-1]] = value
     return cfg
+
+
+def apply_overrides(cfg: dict, items) -> dict:
+    """Apply ``KEY=VALUE`` strings (``--set``) in order with :func:`apply_override`;
+    returns ``cfg``."""
+    for item in items:
+        apply_override(cfg, *parse_override(item))
+    return cfg
+
+
+def command_table(path=None, *, preset: str | None = None, sets=()) -> dict:
+    """The scenario table a command starts from: the TOML file at ``path`` (or an empty
+    table), then ``preset`` if given, then the ``--set`` items."""
+    table = load_toml(path) if path else {}
+    if preset:
+        table["preset"] = preset
+    return apply_overrides(table, sets)
 
 
 @dataclass

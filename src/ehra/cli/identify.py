@@ -29,15 +29,9 @@ def _base_args(p):
 
 
 def _base_table(args) -> dict:
-    from ..config import apply_override, load_toml, parse_override
+    from ..config import command_table
 
-    table = load_toml(args.config) if args.config else {}
-    if args.preset:
-        table["preset"] = args.preset
-    for item in args.set:
-        path, value = parse_override(item)
-        apply_override(table, path, value)
-    return table
+    return command_table(args.config, preset=args.preset, sets=args.set)
 
 
 def _base_rig(table: dict):

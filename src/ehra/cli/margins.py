@@ -26,16 +26,11 @@ def configure(p):
 
 
 def main(args) -> int:
-    from ..config import apply_override, load_toml, parse_override, resolve
+    from ..config import command_table, resolve
     from ..controllers import list_controllers, make_gains, get_controller
     from ..margins import margins
 
-    table = load_toml(args.config) if args.config else {}
-    if args.preset:
-        table["preset"] = args.preset
-    for item in args.set:
-        path, value = parse_override(item)
-        apply_override(table, path, value)
+    table = command_table(args.config, preset=args.preset, sets=args.set)
     names = args.controller or list_controllers()
     rows = []
     print(f"{'controller':<10} {'GM [dB]':>9} {'PM [deg]':>9} {'DM [ms]':>9} {'w_gc':>8} {'w_pc':>8} {'max|z|':>10}")

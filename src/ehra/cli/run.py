@@ -52,7 +52,7 @@ def configure(p):
 
 def build_table(args) -> dict:
     """The configuration table from ``--config``, the named options and ``--set``."""
-    from ..config import apply_override, load_toml, parse_override
+    from ..config import apply_overrides, load_toml
 
     table = load_toml(args.config) if args.config else {}
     if getattr(args, "gains", None):
@@ -70,10 +70,7 @@ def build_table(args) -> dict:
             table[opt] = val
     if getattr(args, "reference_csv", None):
         table["reference"] = {"kind": "csv", "path": args.reference_csv}
-    for item in args.set:
-        path, value = parse_override(item)
-        apply_override(table, path, value)
-    return table
+    return apply_overrides(table, args.set)
 
 
 RUN_FILES = ("timeseries.csv", "timeseries.units.json", "metrics.json", "config.toml", "meta.json", "manifest.json", "*.png")
