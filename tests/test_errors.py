@@ -104,11 +104,14 @@ def test_infeasible_reference_rejected_or_warned():
 
 
 def test_batch_structure_mismatch():
-    from ehra.references import Chirp
+    from ehra.disturbances import Disturbance
     from ehra.sim import simulate_batch
 
+    # references of different kinds are one batch (ehra.references.Switched); a different
+    # number of load steps is not
+    dists = [Disturbance(step_times=(0.05,), step_values=(5.0,)), Disturbance(step_times=(0.02, 0.05), step_values=(5.0, -5.0))]
     with pytest.raises(ConfigError, match="differ in structure"):
-        simulate_batch(None, "pid", [Sine(), Chirp()], duration=0.1)
+        simulate_batch(None, "pid", Sine(), dists, duration=0.1)
 
 
 def test_store_every_must_divide():

@@ -16,6 +16,10 @@ continuously differentiable (C2), as the paper's backstepping design requires:
 * :class:`Spline` -- a user reference from samples (CSV), smoothed by a penalised
   cubic smoothing spline (:func:`scipy.interpolate.make_smoothing_spline`, C2).
 
+:class:`Switched` holds one reference of each of a few kinds and a kind index that is
+data, so that references of different kinds can be members of one compiled batch
+(:func:`switched` builds them; :func:`ehra.simulate_batch` does so by itself).
+
 All angles in rad, times in s.
 """
 
@@ -23,9 +27,9 @@ from __future__ import annotations
 
 import csv
 import warnings
-from dataclasses import field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +45,10 @@ __all__ = [
     "MultiStep",
     "Sawtooth",
     "Spline",
+    "Switched",
+    "switched",
+    "same_structure",
+    "MAX_KINDS",
     "evaluate",
     "sample",
     "load_csv",
@@ -210,6 +218,127 @@ class Spline:
         for k in range(1, c.shape[0]):
             out = out * dx + c[k, i]
         return out
+
+
+#: most kinds one :class:`Switched` batch may hold (a vmapped switch evaluates every branch)
+MAX_KINDS = 8
+
+
+def _node_types(td):
+    nd = td.node_data()
+    return (None if nd is None else nd[0], tuple(_node_types(c) for c in td.children()))
+
+
+def _structure(reference):
+    """What must agree for two references to be stacked: the pytree structure with its
+    node classes (``PyTreeDef`` equality alone does not compare dataclass types), leaf
+    shapes and dtypes."""
+    leaves, treedef = jax.tree.flatten(reference)
+    return (treedef, _node_types(treedef), tuple((np.shape(v), np.asarray(v).dtype.str) for v in leaves))
+
+
+@dataclass(frozen=True)
+class Switched:
+    """A reference whose kind is data: ``branches[index]``.
+
+    ``branches`` holds one reference of each kind (one instance per stackable
+    structure, :func:`switched`); ``value(t)`` is ``jax.lax.switch(index, ...)`` over
+    their ``value``, so :func:`evaluate` differentiates the chosen branch exactly as
+    the reference alone. In a ``vmap`` with a batched ``index`` the switch becomes a
+    select over every branch (each evaluated; fine for a handful of kinds, at most
+    :data:`MAX_KINDS`). Results equal those of ``branches[index]`` alone.
+
+    Attributes
+    ----------
+    index : int
+        Which branch is the reference (0 .. len(branches) - 1).
+    branches : tuple of references
+        One reference per kind; the others than ``index`` are placeholders (valid
+        references, so that evaluating them yields finite numbers).
+    """
+
+    index: Any
+    branches: tuple
+
+    def __post_init__(self):
+        if not isinstance(self.branches, tuple) or not self.branches:
+            raise ReferenceSpecError(f"Switched.branches = {self.branches!r}: expected a non-empty tuple of references")
+        if len(self.branches) > MAX_KINDS:
+            raise ReferenceSpecError(
+                f"Switched has {len(self.branches)} kinds: expected at most {MAX_KINDS} (a batched switch "
+                "evaluates every branch at every step)"
+            )
+        if isinstance(self.index, (int, np.integer)) and not 0 <= int(self.index) < len(self.branches):
+            raise ReferenceSpecError(
+                f"Switched.index = {self.index!r}: expected 0 .. {len(self.branches) - 1} (one per branch)"
+            )
+
+    @property
+    def chosen(self):
+        """The reference itself (``index`` must be concrete)."""
+        return self.branches[int(np.asarray(self.index))]
+
+    @property
+    def period(self):
+        return getattr(self.chosen, "period", None)
+
+    def value(self, t):
+        return jax.lax.switch(jnp.asarray(self.index, jnp.int32), [b.value for b in self.branches], t)
+
+
+jax.tree_util.register_dataclass(Switched, data_fields=["index", "branches"], meta_fields=[])
+
+
+def same_structure(references) -> bool:
+    """Whether ``references`` stack as they are (one kind, the same array shapes)."""
+    return len({_structure(r) for r in references}) <= 1
+
+
+def switched(references) -> list:
+    """The references of a batch as :class:`Switched` members of one structure.
+
+    References that stack with each other (the same class and the same array shapes:
+    two :class:`MultiStep` of six levels, two :class:`Spline` of as many breakpoints)
+    share a branch; each further structure is one more branch, its first reference
+    the placeholder of the members of other kinds.
+
+    Returns
+    -------
+    list of Switched
+        One per reference, in order; ``switched(refs)[i].chosen is refs[i]``.
+
+    Raises
+    ------
+    ReferenceSpecError
+        If the references have more than :data:`MAX_KINDS` structures, or one is
+        already a :class:`Switched`.
+    """
+    refs = list(references)
+    keys: dict = {}
+    index = []
+    for i, r in enumerate(refs):
+        if isinstance(r, Switched):
+            raise ReferenceSpecError(f"references[{i}] is a Switched reference: expected a plain reference kind")
+        if not hasattr(r, "value"):
+            raise ReferenceSpecError(f"references[{i}] = {r!r}: expected a reference with a value(t) method")
+        index.append(keys.setdefault(_structure(r), len(keys)))
+    if len(keys) > MAX_KINDS:
+        kinds = sorted({type(r).__name__ for r in refs})
+        raise ReferenceSpecError(
+            f"the batch's references have {len(keys)} different structures (kinds {kinds}, or references of one "
+            f"kind with arrays of different shapes, e.g. Spline breakpoints or MultiStep levels): expected at most "
+            f"{MAX_KINDS} in one batch"
+        )
+    first = {}
+    for j, r in zip(index, refs):
+        first.setdefault(j, r)
+    placeholders = [first[j] for j in range(len(keys))]
+    out = []
+    for j, r in zip(index, refs):
+        branches = list(placeholders)
+        branches[j] = r
+        out.append(Switched(index=j, branches=tuple(branches)))
+    return out
 
 
 def evaluate(reference, t) -> Ref:

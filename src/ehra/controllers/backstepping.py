@@ -122,9 +122,11 @@ class BSParams:
     ilc_gain: float
     q_taps: jax.Array
     ilc_delay: jax.Array
-    learn: bool = static(False, doc="learning active (periodic reference)")
-    ilc_n: int = static(2, doc="samples per iteration (learning memory length)")
-    ilc_m: int = static(0, doc="half-width of the Q-filter kernel [samples]")
+    ilc_period: jax.Array  # samples per iteration n (data: members of a batch may differ), <= ilc_n
+    ilc_active: jax.Array  # learning on (data: a non-periodic member of a learning batch learns nothing)
+    learn: bool = static(False, doc="learning compiled in (a periodic reference, or a learning batch)")
+    ilc_n: int = static(2, doc="learning memory length [samples], at least the period's")
+    ilc_m: int = static(0, doc="half-width of the Q-filter kernel [samples] (zero-padded to a batch's largest)")
 
 
 class BSState(NamedTuple):
@@ -145,7 +147,7 @@ def dc_gain(k1, k2, k3, g0):
     return g0 / (k1 + k3 * (1.0 + k1 * k2))
 
 
-def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
+def make_params(rig, gains: IBSOCGains, period=None, memory: int | None = None) -> BSParams:
     """Controller parameters for ``rig``.
 
     Parameters
@@ -155,6 +157,15 @@ def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
     period : float or None
         Reference period [s]; ``None`` switches learning off. Must be a multiple of
         the sample time.
+    memory : int or ilc.Memory, optional
+        Learning memory length [samples] (static), at least ``period / dt``: members
+        of one batch with different periods share it (:func:`ehra.simulate_batch`
+        passes an :class:`ehra.controllers.ilc.Memory`: the longest period's length
+        and every member's period). The period's sample count is then data, the Q
+        kernel is zero-padded to the largest half-width over the batch's periods
+        (and the memory length's), and a member with ``period=None`` compiles the
+        learning in but learns nothing (its feed-forward stays zero). Default: the
+        period's own length.
     """
     if any(getattr(gains, k) is None for k in ("k1", "k2", "k3", "l", "omega_o", "h_p")):
         gains = design_rules.fill(gains, design_rules.backstepping_defaults(rig))
@@ -169,22 +180,43 @@ def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
     rates = (gains.l, gains.omega_o, gains.omega_o) + (() if gains.use_pressure else (gains.omega_o,))
     a_c = obs_mod.linear_model(design, kl_nom, gains.use_pressure)
     eso_gain = obs_mod.observer_gain(a_c, rates, dt)
-    learn = period is not None and gains.ilc != "off"
-    if learn:
+    batch_periods: tuple = ()
+    if isinstance(memory, ilc_mod.Memory):
+        memory, batch_periods = memory.samples, tuple(p for p in memory.periods if p is not None)
+    if memory is not None and (isinstance(memory, bool) or not isinstance(memory, (int, np.integer)) or memory < 2):
+        raise ConfigError(f"memory = {memory!r}: expected an integer number of samples, at least 2")
+    active = period is not None and gains.ilc != "off"  # this member learns
+    learn = gains.ilc != "off" and (period is not None or memory is not None)  # learning compiled in
+    if period is not None:
         nf = float(period) / float(dt)
         n = int(round(nf))
         if n < 2 or abs(nf - n) > 1e-6 * nf:
-            raise ConfigError(f"reference period {period!r} s: expected a multiple of the sample time {float(dt)!r} s")
-    else:
-        n = 2
+            if active:
+                raise ConfigError(
+                    f"reference period {period!r} s: expected a multiple of the sample time {float(dt)!r} s"
+                )
+            n = 2
+    if not active:
+        n = 2 if memory is None else int(memory)
+    size = n if memory is None else int(memory)
+    if size < n:
+        raise ConfigError(
+            f"memory = {memory!r} samples: expected at least the reference period's {n} samples "
+            f"({period!r} s at {float(dt)!r} s)"
+        )
     g0 = design.f(0.0) * design.pump_displacement
     ilc_gain = gains.ilc_rate / dc_gain(gains.k1, gains.k2, gains.k3, g0)
     adv = float(gains.ilc_advance) if float(gains.ilc_advance) > 0 else 2.0 / min(float(gains.k1), float(gains.k2), float(gains.k3))
     delay = int(round(adv / float(dt)))
     if learn and gains.ilc == "robust":
-        q_taps = ilc_mod.q_kernel(n, dt, gains.ilc_cutoff_hz)
+        q_taps = ilc_mod.q_kernel(n, dt, gains.ilc_cutoff_hz) if active else np.zeros(1)
         m_half = (q_taps.shape[0] - 1) // 2
-        if delay + m_half >= n:
+        if memory is not None:  # one ring width for every member of the batch: the widest kernel's
+            widths = [ilc_mod.q_halfwidth(n_p, dt, gains.ilc_cutoff_hz)
+                      for n_p in {size} | {int(round(float(p) / float(dt))) for p in batch_periods}]
+            m_pad = max([m_half] + widths)
+            q_taps, m_half = ilc_mod.pad_taps(q_taps, m_pad), m_pad
+        if active and delay + m_half >= n:
             raise ConfigError(
                 f"gains.ilc_advance = {gains.ilc_advance!r} ({delay} samples) with a Q kernel of half-width "
                 f"{m_half} samples (ilc_cutoff_hz = {gains.ilc_cutoff_hz!r}): expected advance + half-width "
@@ -202,8 +234,10 @@ def make_params(rig, gains: IBSOCGains, period=None) -> BSParams:
         ilc_gain=ilc_gain,
         q_taps=jnp.asarray(q_taps),
         ilc_delay=jnp.asarray(delay, dtype=jnp.int32),
+        ilc_period=jnp.asarray(n, dtype=jnp.int32),
+        ilc_active=jnp.asarray(active),
         learn=learn,
-        ilc_n=n,
+        ilc_n=size,
         ilc_m=m_half,
     )
 
@@ -287,12 +321,13 @@ def step(state: BSState, obs, ref, params: BSParams):
     # --- learning feed-forward
     # the sample index from the loop's time t = k dt (unbatched in a vmapped batch)
     k_ilc = jnp.round(obs.t / params.dt).astype(jnp.int32)
-    u_ff = ilc_mod.ilc_current(state.ilc, params.learn, k_ilc)
+    u_ff = ilc_mod.ilc_current(state.ilc, params.learn, k_ilc, params.ilc_period, params.ilc_active)
     u = jnp.clip(u_fb + u_ff, -params.u_max, params.u_max)
     mode = g.ilc if params.learn else "off"
     rec = (ref.r - obs.theta) if mode == "robust" else u
     ilc_state = ilc_mod.ilc_step(
-        state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_taps, params.ilc_delay, k_ilc
+        state.ilc, rec, mode, params.ilc_gain, g.ilc_gamma, params.q_taps, params.ilc_delay, k_ilc,
+        params.ilc_period, params.ilc_active,
     )
 
     # --- observers and adaptation for the next sample

@@ -42,6 +42,7 @@ is the feed-forward of the next one; ``u*`` is the backstepping feedback. The sl
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -50,10 +51,13 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "Memory",
     "IlcState",
     "ilc_init",
     "q_response",
     "q_kernel",
+    "q_halfwidth",
+    "pad_taps",
     "advance_phasor",
     "robust_update",
     "paper_update",
@@ -65,6 +69,23 @@ MODES = ("robust", "paper", "off")
 
 #: Truncation of the Q kernel: every discarded tap is below this fraction of the central one.
 Q_TAP_TOL = 1e-8
+
+
+class Memory(NamedTuple):
+    """The learning memory shared by the members of a batch (``make_params(...,
+    memory=)`` of a learning controller, built by :func:`ehra.simulate_batch`).
+
+    Attributes
+    ----------
+    samples : int
+        Memory length [samples]: the longest period's ``period / dt``.
+    periods : tuple of float or None
+        Every member's reference period [s] (``None``: not periodic), so that each
+        member can size what must agree across the batch (the Q kernel's half-width).
+    """
+
+    samples: int
+    periods: tuple = ()
 
 
 class IlcState(NamedTuple):
@@ -105,6 +126,16 @@ def q_response(n: int, dt, cutoff_hz):
     return 1.0 / (1.0 + (freqs / cutoff_hz) ** 4)
 
 
+def q_halfwidth(n: int, dt: float, cutoff_hz: float, tol: float = Q_TAP_TOL) -> int:
+    """Half-width ``M`` of :func:`q_kernel` (cached: a batch asks once per period)."""
+    return _q_halfwidth(int(n), float(dt), float(cutoff_hz), float(tol))
+
+
+@functools.lru_cache(maxsize=256)
+def _q_halfwidth(n, dt, cutoff_hz, tol):
+    return (q_kernel(n, dt, cutoff_hz, tol).shape[0] - 1) // 2
+
+
 def q_kernel(n: int, dt: float, cutoff_hz: float, tol: float = Q_TAP_TOL) -> np.ndarray:
     """Symmetric FIR taps of the Q-filter (host-side, concrete arguments).
 
@@ -126,6 +157,16 @@ def q_kernel(n: int, dt: float, cutoff_hz: float, tol: float = Q_TAP_TOL) -> np.
     m_half = int(over[-1])
     taps = q[np.arange(-m_half, m_half + 1) % n]
     return taps / taps.sum()
+
+
+def pad_taps(taps, halfwidth: int) -> np.ndarray:
+    """``taps`` (shape (2 M + 1,)) with zero taps added at both ends to half-width
+    ``halfwidth >= M``: the same filter with a wider ring (see :func:`ilc_step`)."""
+    taps = np.asarray(taps, float)
+    m_half = (taps.shape[0] - 1) // 2
+    if halfwidth < m_half:
+        raise ValueError(f"halfwidth = {halfwidth}: expected at least the kernel's own half-width {m_half}")
+    return np.pad(taps, halfwidth - m_half)
 
 
 def advance_phasor(n: int, advance_samples):
@@ -176,20 +217,25 @@ def _write(a, i, v):
     return jax.lax.dynamic_update_slice(a, jnp.reshape(jnp.asarray(v, a.dtype), (1,)), (i,))
 
 
-def ilc_current(state: IlcState, enabled: bool, k=None):
+def ilc_current(state: IlcState, enabled: bool, k=None, n=None, active=None):
     """Feed-forward at the current sample [rad/s] (0 when learning is off).
 
     ``k``: the sample index (default ``state.k``). The controllers pass the index of the
     loop's time, ``round(t / dt)``, which is the same number; in a vmapped batch it is
-    one unbatched index for every member, so memory reads and writes stay slices."""
+    one unbatched index for every member, so memory reads and writes stay slices.
+    ``n``: samples per iteration, an integer that may be traced (default: the memory
+    length ``state.ff.shape[0]``); a memory longer than ``n`` leaves its slots from
+    ``n`` on unused, so that members of different periods share one memory size.
+    ``active``: learning on as data (default on); when false the feed-forward is 0."""
     if not enabled:
         return jnp.asarray(0.0)
-    n = state.ff.shape[0]
+    n = state.ff.shape[0] if n is None else n
     k = state.k if k is None else k
-    return _read(state.ff, k % n)
+    v = _read(state.ff, k % n)
+    return v if active is None else jnp.where(active, v, jnp.zeros_like(v))
 
 
-def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=None) -> IlcState:
+def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=None, n=None, active=None) -> IlcState:
     """Record ``value`` at the current sample and update the memory (streaming).
 
     Call after :func:`ilc_current` of the same sample.
@@ -205,9 +251,17 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=No
     q_taps : array, shape (2 M + 1,)
         :func:`q_kernel` (robust form; ``M`` must match ``state.rec``).
     delay : int
-        Advance ``delta`` [samples] (robust form), ``delta + M < n``.
+        Advance ``delta`` [samples] (robust form), ``delta + M < n``. A kernel padded
+        with zero taps to a larger ``M`` gives the same memory (each value is written
+        ``M`` - its own half-width samples later), as long as ``delta + M < n``.
     k : int, optional
         The sample index (default ``state.k``, see :func:`ilc_current`).
+    n : int, optional
+        Samples per iteration, may be traced (default ``state.ff.shape[0]``); at most
+        the memory length.
+    active : bool, optional
+        Learning on as data (default on): when false nothing is written and the memory
+        stays as it is (zero from :func:`ilc_init`).
 
     Returns
     -------
@@ -217,9 +271,11 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=No
     k = state.k if k is None else jnp.asarray(k, state.k.dtype)
     if mode == "off":
         return state._replace(k=k_next)
-    n = state.ff.shape[0]
+    n = state.ff.shape[0] if n is None else jnp.asarray(n, dtype=k.dtype)
     if mode == "paper":
-        ff = _write(state.ff, k % n, paper_update(value, gamma))
+        slot = k % n
+        new = paper_update(value, gamma)
+        ff = _write(state.ff, slot, new if active is None else jnp.where(active, new, _read(state.ff, slot)))
         return IlcState(ff, state.rec, k_next)
     w = state.rec.shape[0] // 2
     m_half = (w - 1) // 2
@@ -238,5 +294,6 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=No
     window = jax.lax.dynamic_slice(rec, ((t - m_half) % w,), (w,))
     new = jnp.dot(q_taps, window)
     slot = t % n
-    ff = _write(state.ff, slot, jnp.where(t >= 0, new, _read(state.ff, slot)))
+    write = t >= 0 if active is None else (t >= 0) & active
+    ff = _write(state.ff, slot, jnp.where(write, new, _read(state.ff, slot)))
     return IlcState(ff, rec, k_next)

@@ -23,7 +23,7 @@ from ..config import check_seed
 from ..errors import ConfigError, ReferenceSpecError, SimulationError
 from ..params import Rig, to_dict
 from ..plant import get_plant
-from ..references import evaluate
+from ..references import evaluate, same_structure, switched
 from ..scenario import Scenario
 from ..metrics import final_window
 from .loop import LoopConfig, run, run_batch, varying_leaves
@@ -182,7 +182,11 @@ def simulate_batch(
     either one value (shared) or a list of the batch size (``x0s``, initial plant
     states as in :func:`simulate`, too); the batch size is
     ``len(seeds)``, or ``n``, or the length of the first list given. Members must
-    share their static structure (switches, reference kind, number of load steps).
+    share their static structure (switches, number of load steps); references of
+    different kinds are wrapped into one :class:`ehra.references.Switched` structure
+    (the kind as data, at most :data:`ehra.references.MAX_KINDS` kinds), and the
+    learning controllers of members with different periods get one memory sized for
+    the longest period, the period as data (``make_params(..., memory=)``).
     ``design_rigs`` (one rig or a list, default: ``rigs``) are the rigs the controllers
     are designed on (``spec.make_params``): pass the nominal rig to run controllers tuned
     on nominal values against perturbed plants (Monte Carlo). ``allow_large`` skips the
@@ -264,16 +268,19 @@ def simulate_batch(
     ]
     # one make_params per distinct (design rig, gains, period): the learning controllers'
     # kernels are computed on the host and a Monte Carlo shares them
+    memory = _memory_for(spec, ref_list, dt)
+    mem_kw = {} if memory is None else {"memory": memory}
     param_memo: dict = {}
     cparam_list = []
     for r, g_in, g, ref in zip(design_list, gains_in, gain_list, ref_list):
         key = (id(r), id(g_in), _period(ref))
         if key not in param_memo:
-            param_memo[key] = spec.make_params(r, g, _period(ref))
+            param_memo[key] = spec.make_params(r, g, _period(ref), **mem_kw)
         cparam_list.append(param_memo[key])
     cparams = stack(cparam_list)
     rig_b = stack(rig_list)
-    ref_b = stack(ref_list)
+    # references of different kinds: one Switched structure, the kind as data
+    ref_b = stack(ref_list if same_structure(ref_list) else switched(ref_list))
     dist_b = stack(dist_list)
     ref_shared = not any(varying_leaves(ref_b))
     if ref_shared:
@@ -318,6 +325,32 @@ def simulate_batch(
         final_state=np.asarray(out["final_state"]),
         health={k: np.asarray(v) for k, v in out["health"].items()},
     )
+
+
+def _memory_for(spec, references, dt: float):
+    """The learning memory (:class:`ehra.controllers.ilc.Memory`: the longest period's
+    length in samples, every member's period) of a batch whose members have different
+    reference periods (the period itself is then data), or ``None`` when every member
+    has the same period or the controller does not learn."""
+    periods = {_period(r) for r in references}
+    if len(periods) <= 1 or not spec.learns:
+        return None
+    import inspect
+
+    try:
+        sig = inspect.signature(spec.make_params).parameters
+    except (TypeError, ValueError):  # pragma: no cover - a builtin without a signature
+        sig = {}
+    if "memory" not in sig and not any(p.kind is p.VAR_KEYWORD for p in sig.values()):
+        shown = sorted(periods, key=lambda p: (p is None, p or 0.0))
+        raise ConfigError(
+            f"batch members of controller {spec.name!r} have different reference periods {shown} s, but its "
+            "make_params(rig, gains, period) takes no memory keyword (the learning memory length in samples): "
+            "expected one period per batch, or make_params(rig, gains, period, memory=None)"
+        )
+    from ..controllers.ilc import Memory
+
+    return Memory(max(int(round(p / dt)) for p in periods if p is not None), tuple(_period(r) for r in references))
 
 
 def _to_32(leaf):
