@@ -83,7 +83,10 @@ def test_mixed_kind_mixed_period_batch_equals_single_runs(ctrl):
         single = simulate(None, ctrl, ref, "paper", gains=gains[i], duration=DUR, seed=seed)
         assert batch.status[i] == single.status
         for k, v in single.metrics.items():
-            assert _close(batch.metrics[k][i], v, rtol=1e-12), (ctrl, i, k, float(batch.metrics[k][i]), v)
+            # scores to 5e-12: the zero-padded Q kernel sums in another order, and a ratio
+            # score amplifies the signals' rounding (measured: signals within 1e-13 of their
+            # scale, IBSOC's final-window ARE within 3.2e-12)
+            assert _close(batch.metrics[k][i], v, rtol=5e-12), (ctrl, i, k, float(batch.metrics[k][i]), v)
         for k in batch.signals:
             assert _close(batch.signals[k][i], single.signals[k]), (ctrl, i, k)
     if ctrl == "ibsoc":

@@ -348,6 +348,13 @@ def evaluate(reference, t) -> Ref:
     closed form, so they are exact. Works under ``jit`` and ``vmap``.
     """
     t = jnp.asarray(t, float)
+    if isinstance(reference, Switched):
+        # every branch differentiated on its own, then the chosen one selected: in a
+        # batch (a batched index) a switch is a select over the branches anyway, and the
+        # derivatives of a switch's branches took about twice as long to compile
+        refs = [evaluate(b, t) for b in reference.branches]
+        i = jnp.asarray(reference.index, jnp.int32)
+        return Ref(*(jax.lax.select_n(i, *(jnp.asarray(r[j], float) for r in refs)) for j in range(4)))
     f0 = reference.value
 
     def d1(s):

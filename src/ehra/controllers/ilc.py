@@ -1,8 +1,8 @@
 """Iterative learning laws over the periods of a periodic reference.
 
 One *iteration* is one period of the reference: ``n = period / dt`` samples. The
-feed-forward is controller state, a periodic memory ``ff`` of shape ``(n,)``: at sample
-``k`` the controller adds ``ff[k mod n]`` to its command. Both laws update the memory
+feed-forward is controller state, a memory ``ff`` of ``N >= n`` samples: at sample ``k``
+the controller adds the feed-forward ``ff(k)`` to its command. Both laws update the memory
 *while the iteration runs* (streaming), one sample per control sample, with no
 branch over arrays and no whole-period transform, so that the simulation loop
 stays one native kernel (``docs/performance.md``).
@@ -22,11 +22,19 @@ magnitude-squared of a 2nd-order Butterworth, i.e. what forward-backward
 its taps fall below ``Q_TAP_TOL`` of the central one and scaled to unit DC gain
 (:func:`q_kernel`). At sample ``k`` the newest error ``e(k)`` completes
 ``s(k - delta)``, kept in a ring of the last ``2M + 1`` values (``rec``), and the
-ring then holds every input of ``ff(t + n)`` for ``t = k - delta - M``, which is
-written into the memory slot ``t mod n`` (whose value ``ff(t)`` has been applied and
-used already). The new value is needed ``n - delta - M`` samples later, so
-``n > delta + M`` is required. Before the first sample ``e`` and ``ff`` are zero, and
-the first iteration has no feed-forward.
+ring then holds every input of ``ff(t + n)`` for ``t = k - delta - M``. The new value
+is needed ``n - delta - M`` samples later, so ``n > delta + M`` is required. Before the
+first sample ``e`` and ``ff`` are zero, and the first iteration has no feed-forward.
+
+Layout: every value is stored in the slot of the sample that *writes* it, ``k mod N``
+(``ff(t + n)`` of the robust law, ``Gamma u(k)`` of the paper's), and read back
+``lag`` samples later (``n - delta - M`` robust, ``n`` paper), so that ``N`` may exceed
+``n``: members of one batch with different periods share one memory length ``N`` (the
+longest period's) with ``n`` as data. Writes then go to one slot index for every member
+(a slice, updated in place), and only the reads (a few scalars per member) depend on
+``n``; a write index that depended on ``n`` would be a scatter, which copies the whole
+memory at every step (measured: ~100 us per step for 4 members x 20,000 samples). The
+filter ring is indexed by the writing sample as well.
 
 Inside a period this is exactly the batch law ``ff_{j+1} = Q[ff_j + L e_j(. + delta)]``
 of :func:`robust_update` (a circular FFT filter, kept as the reference); within
@@ -36,8 +44,8 @@ iterations repeat).
 
 ``"paper"`` -- the paper's eq. 43, ``u_j(t) = Gamma u_{j-1}(t) + u*_j(t)``: the total
 command of the previous iteration (the applied, saturated command) scaled by ``Gamma``
-is the feed-forward of the next one; ``u*`` is the backstepping feedback. The slot
-``k mod n`` is overwritten with ``Gamma u(k)`` right after it has been applied.
+is the feed-forward of the next one; ``u*`` is the backstepping feedback.
+``Gamma u(k)`` is stored at sample ``k`` and applied ``n`` samples later.
 """
 
 from __future__ import annotations
@@ -93,25 +101,36 @@ class IlcState(NamedTuple):
 
     Attributes
     ----------
-    ff : array, shape (n,)
-        Periodic feed-forward memory [rad/s]: slot ``i`` holds the value for the next
-        sample ``k`` with ``k mod n = i``.
+    ff : array, shape (N,)
+        Feed-forward memory [rad/s], ``N`` at least the period's ``n`` samples: slot
+        ``j mod N`` holds the value written at sample ``j``, the feed-forward of sample
+        ``j + lag`` (module docstring).
     rec : array, shape (2 (2 M + 1),)
         Ring of the last ``w = 2 M + 1`` filter inputs ``s = ff + L e(. + delta)``
-        [rad/s] (robust form; unused otherwise), ``s(t)`` in slots ``t mod w`` and
-        ``t mod w + w`` (stored twice so that a window is one contiguous slice).
+        [rad/s] (robust form; unused otherwise), ``s(k - delta)`` (completed at sample
+        ``k``) in slots ``k mod w`` and ``k mod w + w`` (stored twice so that a window
+        is one contiguous slice).
     k : int
         Sample counter since the start of the run.
+    cur : float
+        The feed-forward of sample ``k`` [rad/s], read from ``ff`` at the end of the
+        previous sample (after its write).
+    src : float
+        ``ff(k - delta)`` [rad/s], the memory part of the next filter input (robust
+        form), read likewise.
     """
 
     ff: jax.Array
     rec: jax.Array
     k: jax.Array
+    cur: jax.Array = None
+    src: jax.Array = None
 
 
 def ilc_init(n: int, halfwidth: int = 0) -> IlcState:
-    """Empty memory of ``n`` samples per iteration and a Q kernel of half-width ``halfwidth``."""
-    return IlcState(jnp.zeros(n), jnp.zeros(2 * (2 * int(halfwidth) + 1)), jnp.asarray(0, dtype=jnp.int32))
+    """Empty memory of ``n`` samples (at least the period's) and a Q kernel of half-width ``halfwidth``."""
+    z = jnp.asarray(0.0)
+    return IlcState(jnp.zeros(n), jnp.zeros(2 * (2 * int(halfwidth) + 1)), jnp.asarray(0, dtype=jnp.int32), z, z)
 
 
 def q_response(n: int, dt, cutoff_hz):
@@ -220,18 +239,14 @@ def _write(a, i, v):
 def ilc_current(state: IlcState, enabled: bool, k=None, n=None, active=None):
     """Feed-forward at the current sample [rad/s] (0 when learning is off).
 
-    ``k``: the sample index (default ``state.k``). The controllers pass the index of the
-    loop's time, ``round(t / dt)``, which is the same number; in a vmapped batch it is
-    one unbatched index for every member, so memory reads and writes stay slices.
-    ``n``: samples per iteration, an integer that may be traced (default: the memory
-    length ``state.ff.shape[0]``); a memory longer than ``n`` leaves its slots from
-    ``n`` on unused, so that members of different periods share one memory size.
-    ``active``: learning on as data (default on); when false the feed-forward is 0."""
+    The value was read from the memory at the end of the previous sample
+    (:func:`ilc_step`, after its write: a read before the write of the same sample would
+    make XLA copy the whole memory at every step). ``k`` and ``n`` are accepted for
+    symmetry with :func:`ilc_step` and unused. ``active``: learning on as data (default
+    on); when false the feed-forward is 0."""
     if not enabled:
         return jnp.asarray(0.0)
-    n = state.ff.shape[0] if n is None else n
-    k = state.k if k is None else k
-    v = _read(state.ff, k % n)
+    v = state.cur
     return v if active is None else jnp.where(active, v, jnp.zeros_like(v))
 
 
@@ -249,19 +264,19 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=No
     gain, gamma : float
         Robust learning gain ``L`` and the paper's ``Gamma``.
     q_taps : array, shape (2 M + 1,)
-        :func:`q_kernel` (robust form; ``M`` must match ``state.rec``).
+        :func:`q_kernel` (robust form; ``M`` must match ``state.rec``). A kernel padded
+        with zero taps to a larger ``M`` (:func:`pad_taps`) gives the same memory (each
+        value is written ``M`` - its own half-width samples later), as long as
+        ``delta + M < n``.
     delay : int
-        Advance ``delta`` [samples] (robust form), ``delta + M < n``. A kernel padded
-        with zero taps to a larger ``M`` gives the same memory (each value is written
-        ``M`` - its own half-width samples later), as long as ``delta + M < n``.
+        Advance ``delta`` [samples] (robust form), ``delta + M < n``.
     k : int, optional
         The sample index (default ``state.k``, see :func:`ilc_current`).
     n : int, optional
         Samples per iteration, may be traced (default ``state.ff.shape[0]``); at most
         the memory length.
     active : bool, optional
-        Learning on as data (default on): when false nothing is written and the memory
-        stays as it is (zero from :func:`ilc_init`).
+        Learning on as data (default on): when false only zeros are written.
 
     Returns
     -------
@@ -271,29 +286,36 @@ def ilc_step(state: IlcState, value, mode: str, gain, gamma, q_taps, delay, k=No
     k = state.k if k is None else jnp.asarray(k, state.k.dtype)
     if mode == "off":
         return state._replace(k=k_next)
-    n = state.ff.shape[0] if n is None else jnp.asarray(n, dtype=k.dtype)
+    size = state.ff.shape[0]
+    n = size if n is None else jnp.asarray(n, dtype=k.dtype)
+    slot = k % size  # the same slice for every member of a batch
     if mode == "paper":
-        slot = k % n
         new = paper_update(value, gamma)
-        ff = _write(state.ff, slot, new if active is None else jnp.where(active, new, _read(state.ff, slot)))
-        return IlcState(ff, state.rec, k_next)
+        ff = _write(state.ff, slot, new if active is None else jnp.where(active, new, jnp.zeros_like(new)))
+        # the next sample's feed-forward, Gamma u(k + 1 - n), read after the write
+        return IlcState(ff, state.rec, k_next, _read(ff, (k + 1 - n) % size), state.src)
     w = state.rec.shape[0] // 2
     m_half = (w - 1) // 2
     if q_taps.shape[-1] != w:
         raise ValueError(f"q_taps has {q_taps.shape[-1]} taps: expected {w} (the ring of the state)")
     delay = jnp.asarray(delay, dtype=k.dtype)
-    # s(k - delta) = ff(k - delta) + L e(k); ff(k - delta) is still in its slot
-    tau = k - delay
-    s_new = _read(state.ff, tau % n) + gain * value
+    # s(k - delta) = ff(k - delta) + L e(k) (ff(k - delta) read at the end of the last sample)
+    s_new = state.src + gain * value
     # the ring is stored twice (slots j and j + w) so that any w consecutive samples
     # are one contiguous slice
-    rec = jax.lax.dynamic_update_slice(state.rec, jnp.stack([s_new]), (tau % w,))
-    rec = jax.lax.dynamic_update_slice(rec, jnp.stack([s_new]), (tau % w + w,))
-    # ff(t + n) = sum_m q_m s(t + m) for t = k - delta - M (the ring holds s(t - M .. t + M))
-    t = tau - m_half
-    window = jax.lax.dynamic_slice(rec, ((t - m_half) % w,), (w,))
+    r = k % w
+    rec = jax.lax.dynamic_update_slice(state.rec, jnp.stack([s_new]), (r,))
+    rec = jax.lax.dynamic_update_slice(rec, jnp.stack([s_new]), (r + w,))
+    # ff(t + n) = sum_m q_m s(t + m) for t = k - delta - M: s(t - M .. t + M) are the
+    # values completed at samples k - 2M .. k, slots (k + 1) mod w onwards
+    window = jax.lax.dynamic_slice(rec, ((k + 1) % w,), (w,))
     new = jnp.dot(q_taps, window)
-    slot = t % n
+    t = k - delay - m_half
     write = t >= 0 if active is None else (t >= 0) & active
-    ff = _write(state.ff, slot, jnp.where(write, new, _read(state.ff, slot)))
-    return IlcState(ff, rec, k_next)
+    ff = _write(state.ff, slot, jnp.where(write, new, jnp.zeros_like(new)))
+    # for the next sample, read after the write: its feed-forward ff(k + 1), written at
+    # sample k + 1 - (n - delta - M), and ff(k + 1 - delta), written at k + 1 - n + M
+    # (both at most n <= N samples ago: still in the memory)
+    cur = _read(ff, (k + 1 - n + delay + m_half) % size)
+    src = _read(ff, (k + 1 - n + m_half) % size)
+    return IlcState(ff, rec, k_next, cur, src)

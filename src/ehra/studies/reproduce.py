@@ -61,6 +61,8 @@ __all__ = [
     "main",
     "reproduce",
     "run_cell",
+    "run_controller",
+    "analyse_cell",
     "claim_position",
     "claim_estimation",
     "rmse_per_iteration",
@@ -109,7 +111,38 @@ def _decimate(x, stride):
 
 
 def run_cell(study: Study, case: str, controller: str, keep_signals: bool = False) -> dict:
-    """Simulate one (case, controller) of ``study`` and analyse it.
+    """Simulate one (case, controller) of ``study`` alone and analyse it (:func:`analyse_cell`).
+
+    ``ehra reproduce`` runs every case of a controller as one batch
+    (:func:`run_controller`); this single run gives the same cell.
+
+    Returns
+    -------
+    dict
+        As :func:`analyse_cell`.
+    """
+    from ..sim import simulate
+
+    t0 = time.perf_counter()
+    res = simulate(
+        study.rig(),
+        controller,
+        study.case(case).reference(),
+        study.disturbance_obj(),
+        plant=study.plant,
+        gains=study.gains.get(controller) or None,
+        duration=float(study.duration),
+        seed=study.case_seeds()[case],
+    )
+    return analyse_cell(study, case, controller, res, keep_signals, t0)
+
+
+def analyse_cell(study: Study, case: str, controller: str, res, keep_signals: bool = False, t0=None,
+                 sim_s: float = 0.0) -> dict:
+    """Analyse the run ``res`` (a single-run :class:`ehra.sim.Result`) of one (case, controller).
+
+    ``t0``: :func:`time.perf_counter` at the start of the run (``wall_s`` is counted from
+    it), else ``sim_s`` [s] (the run's share of a batch) plus the time of this analysis.
 
     Returns
     -------
@@ -121,25 +154,13 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
         ``keep_signals``.
     """
     from ..controllers import get_controller
-    from ..sim import simulate
 
-    t0 = time.perf_counter()
+    t_a = time.perf_counter()
     spec = get_controller(controller)
     rig = study.rig()
-    cs = study.case(case)
-    reference = cs.reference()
+    reference = study.case(case).reference()
     dist = study.disturbance_obj()
     seed = study.case_seeds()[case]
-    res = simulate(
-        rig,
-        controller,
-        reference,
-        dist,
-        plant=study.plant,
-        gains=study.gains.get(controller) or None,
-        duration=float(study.duration),
-        seed=seed,
-    )
     sig = res.signals
     cl = study.claims
     claim1 = claim_position(
@@ -181,10 +202,51 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
         "err_share_disturbance_freq": share,
         "plot": plot,
         "plot_stride": stride,
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": (time.perf_counter() - t0) if t0 is not None else sim_s + time.perf_counter() - t_a,
     }
     if keep_signals:
-        out["signals"] = {k: np.asarray(v) for k, v in sig.items()}
+        out["signals"] = {k: np.array(v) for k, v in sig.items()}  # a copy: not a view of the whole batch
+    return out
+
+
+def run_controller(studies, controller: str, keep_signals: bool = False) -> dict:
+    """Every case of every study in ``studies`` for one controller, as one batch.
+
+    One :func:`ehra.sim.simulate_batch` (one compiled program) holds every (study,
+    case): the references of the cases are of different kinds (the kind is data,
+    :class:`ehra.references.Switched`), the learning controllers' memory is sized for
+    the longest period (the period is data), the studies differ only in gains (data).
+    Each member is then analysed by :func:`analyse_cell`; each member equals its single
+    run (:func:`run_cell`) to rounding.
+
+    Returns
+    -------
+    dict
+        ``{case: [cell of studies[0], cell of studies[1], ...]}``.
+    """
+    from ..sim import simulate_batch
+
+    t0 = time.perf_counter()
+    base = studies[0]
+    cases = list(base.case_names)
+    members = [(i, c) for i in range(len(studies)) for c in cases]
+    res = simulate_batch(
+        base.rig(),
+        controller,
+        [base.case(c).reference() for _, c in members],
+        base.disturbance_obj(),
+        seeds=[base.case_seeds()[c] for _, c in members],
+        plant=base.plant,
+        gains=[studies[i].gains.get(controller) or None for i, _ in members],
+        duration=float(base.duration),
+        # one segment: one compiled program (segments of 25,000 steps compiled the
+        # segment program twice, 5.4 + 5.7 s for IBSOC; the batch runs ~4 s)
+        segment_steps=0,
+    )
+    share = (time.perf_counter() - t0) / len(members)  # each member's share of the batch
+    out: dict = {c: [None] * len(studies) for c in cases}
+    for j, (i, c) in enumerate(members):
+        out[c][i] = analyse_cell(studies[i], c, controller, res[j], keep_signals, sim_s=share)
     return out
 
 
@@ -222,68 +284,87 @@ def _progress(total, enabled):
     return progress_bar(total, "ehra reproduce", enabled=enabled)
 
 
-def run_cells(studies, case: str, controller: str, keep_signals: bool = False) -> list:
-    """:func:`run_cell` of (case, controller) for each study, in one process: studies that
-    differ only in traced values (gains) reuse the first one's compiled loop."""
-    return [run_cell(s, case, controller, keep_signals) for s in studies]
+def _check_twins(studies) -> None:
+    """The studies of one batch differ only in gains (the same rig, plant, cases, seeds,
+    disturbance and duration): they are members of one compiled program."""
+    keep = ("seed", "base", "cases")
+    base = {k: studies[0].to_dict()[k] for k in keep}
+    for other in studies[1:]:
+        if {k: other.to_dict()[k] for k in keep} != base:
+            raise ConfigError(
+                f"study {other.id!r} differs from {studies[0].id!r} in more than its gains: expected the same "
+                "rig, plant, cases, seed, disturbance and duration for the tuned-gains table"
+            )
+
+
+def _heaviest_first(controllers) -> list:
+    """Controllers in the order their batches go to the workers: the learning ones (the
+    longest runs) first, then the others in study order."""
+    from ..controllers import get_controller
+
+    return sorted(controllers, key=lambda k: not get_controller(k).learns)
 
 
 def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None,
               also: Study | None = None):
     """Run every (case, controller) of ``study``; results in study order.
 
-    ``jobs > 1`` runs the cells in that many ``spawn`` worker processes. ``cache_dir``:
-    persistent compilation cache folder, ``False`` for none, ``None`` to keep the
-    setting of this process. ``also``: a second study with the same cases and
-    controllers (other gains), each of its cells run in the same task as its twin;
-    then ``(cells, cells_also)`` is returned.
+    Every controller is one task: one batch of all its cases (:func:`run_controller`).
+    ``jobs > 1`` runs the tasks in that many ``spawn`` worker processes (the learning
+    controllers first). ``cache_dir``: persistent compilation cache folder, ``False``
+    for none, ``None`` to keep the setting of this process. ``also``: a second study
+    with the same cases and controllers (other gains), its cells members of the same
+    batches; then ``(cells, cells_also)`` is returned.
     """
     check_controllers(study)
     studies = [study] if also is None else [study, also]
+    _check_twins(studies)
     if cache_dir is None:  # keep this process's setting, and hand it to the workers
         import jax
 
         cache_dir = jax.config.jax_compilation_cache_dir or False
-    tasks = [(c.name, k) for c in study.cases for k in study.controllers]
-    bar = _progress(len(tasks), progress)
+    tasks = _heaviest_first(study.controllers)
+    n_cases = len(study.cases)
+    bar = _progress(len(tasks) * n_cases, progress)
     results: dict = {}
     if jobs <= 1:
         set_compilation_cache(cache_dir)
-        for case, ctrl in tasks:
+        for ctrl in tasks:
             if bar is not None:
-                bar.set_postfix_str(f"running {case}/{ctrl}")
-            results[(case, ctrl)] = run_cells(studies, case, ctrl, keep_signals)
+                bar.set_postfix_str(f"running {ctrl}")
+            results[ctrl] = run_controller(studies, ctrl, keep_signals)
             if bar is not None:
-                bar.update(1)
+                bar.update(n_cases)
     else:
         from .._pool import process_pool, stop_pool
 
         pool = process_pool(jobs, set_compilation_cache, (cache_dir,))
         try:
-            futs = {pool.submit(run_cells, studies, case, ctrl, keep_signals): (case, ctrl) for case, ctrl in tasks}
+            futs = {pool.submit(run_controller, studies, ctrl, keep_signals): ctrl for ctrl in tasks}
 
             def running():
                 # the pool starts tasks in submission order: the first `jobs` unfinished ones run
-                pending = [f"{c}/{k}" for c, k in tasks if (c, k) not in results][:jobs]
+                pending = [k for k in tasks if k not in results][:jobs]
                 return "running " + ", ".join(pending) if pending else "writing report"
 
             if bar is not None:
                 bar.set_postfix_str(running())
             for fut in as_completed(futs):
-                case, ctrl = futs[fut]
-                results[(case, ctrl)] = fut.result()
+                ctrl = futs[fut]
+                results[ctrl] = fut.result()
                 if bar is not None:
                     bar.set_postfix_str(running())
-                    bar.update(1)
+                    bar.update(n_cases)
         except BaseException:  # Ctrl-C, SIGTERM, a failed run: stop every worker now
             stop_pool(pool)
             raise
         pool.shutdown(wait=True)
     if bar is not None:
         bar.close()
+    order = [(c.name, k) for c in study.cases for k in study.controllers]
     if also is not None:
-        return [results[t][0] for t in tasks], [results[t][1] for t in tasks]
-    return [results[t][0] for t in tasks]
+        return [results[k][c][0] for c, k in order], [results[k][c][1] for c, k in order]
+    return [results[k][c][0] for c, k in order]
 
 
 def _ranks(values: list[float]) -> list[int]:
