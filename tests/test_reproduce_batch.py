@@ -46,7 +46,15 @@ SEEDS = [1, 2, 3, 4, 5, 6]
 
 def _close(a, b, rtol=1e-12):
     a, b = np.asarray(a, float), np.asarray(b, float)
-    return a.shape == b.shape and np.all(np.abs(a - b) <= rtol * max(np.max(np.abs(b)), 1e-300))
+    if a.shape != b.shape:
+        return False
+    if b.size == 0:
+        return True
+    finite = np.isfinite(b)
+    scale = np.max(np.abs(b[finite])) if finite.any() else 0.0
+    with np.errstate(invalid="ignore"):  # inf - inf: equal non-finite values (and NaN, NaN) pass
+        same = (a == b) | (np.isnan(a) & np.isnan(b))
+        return bool(np.all(same | (np.abs(a - b) <= rtol * max(scale, 1e-300))))
 
 
 def test_switched_evaluates_as_each_reference():
@@ -135,3 +143,29 @@ def test_third_party_learning_controller_without_memory_keyword():
             simulate_batch(None, spec, [same[0], Sine(amplitude=0.3, frequency=2.5)], duration=0.4, signals=())
     finally:
         _REGISTRY.pop("ibsoc_3arg", None)
+
+
+def test_reproduce_batch_gives_the_cells_of_single_runs():
+    """``ehra reproduce``'s batch of one controller (every case, default and tuned gains)
+    gives the cells of the single runs, the analyses included."""
+    from ehra.studies import fair, load_study
+    from ehra.studies.reproduce import _check_twins, run_cell, run_controller
+
+    study = load_study("ehra-paper-v1").replace(duration=0.5)
+    _, tuned = fair.tuned_study(study, "tuned")
+    cells = run_controller([study, tuned], "pid")
+    assert list(cells) == list(study.case_names)
+    for case, (c_def, c_tun) in cells.items():
+        for st, got in ((study, c_def), (tuned, c_tun)):
+            want = run_cell(st, case, "pid")
+            assert set(got) == set(want) and got["case"] == case and got["seed"] == want["seed"]
+            assert (got["status"], got["success"], got["message"]) == (want["status"], want["success"], want["message"])
+            for k, v in want["metrics"].items():
+                assert _close(got["metrics"][k], v, rtol=1e-12), (case, k)
+            for k, v in want["plot"].items():
+                assert _close(got["plot"][k], v, rtol=1e-12), (case, k)
+            assert got["convergence"]["period_s"] == want["convergence"]["period_s"]
+            assert _close(got["convergence"]["rmse_rad"], want["convergence"]["rmse_rad"], rtol=1e-12)
+        assert c_def["metrics"]["rmse_rad"] != c_tun["metrics"]["rmse_rad"]  # the gains did reach the batch
+    with pytest.raises(ConfigError, match="differs from .* in more than its gains"):
+        _check_twins([study, study.replace(seed=study.seed + 1)])

@@ -21,11 +21,18 @@ seeded disturbances and sensor noise for every controller) and writes into ``--o
 ``manifest.json``
     every file written (size, SHA-256) and the resolved study.
 
-Each (case, controller) is one compiled closed loop (:func:`ehra.sim.simulate`): the
-four references are different pytree classes and the learning controllers size their
-memory by the reference period, so cases cannot share one ``vmap``. Independent runs
-go to ``--jobs`` worker processes (``spawn``); the JAX persistent compilation cache
-makes a second invocation skip compilation. Results do not depend on ``--jobs``.
+Each controller is one compiled closed loop (:func:`run_controller`): one
+:func:`ehra.sim.simulate_batch` over all its cases and, with the tuned-gains table,
+their twins with the tuned gains (8 members for the paper's study). The four references
+are of different kinds, so the batch holds them as one
+:class:`ehra.references.Switched` structure (the kind is data); the learning
+controllers (IBSC, IBSOC) get one memory sized for the longest period (20 s of the
+chirp) with each member's period as data; gains are data. Each member's signals are
+then analysed as a single run's (:func:`analyse_cell`); a member equals its single run
+(:func:`run_cell`) to rounding (``tests/test_reproduce_batch.py``). The controllers go
+to ``--jobs`` worker processes (``spawn``), the learning ones (the longest) first; the
+JAX persistent compilation cache makes a second invocation skip compilation. Results do
+not depend on ``--jobs`` (every controller is the same batch wherever it runs).
 
 Layout: the analyses of a run's signals live in :mod:`ehra.analysis` (below this module
 and :mod:`ehra.report`), the study file in :mod:`ehra.studies.study`, the worker pool,
