@@ -147,7 +147,7 @@ def dc_gain(k1, k2, k3, g0):
     return g0 / (k1 + k3 * (1.0 + k1 * k2))
 
 
-def make_params(rig, gains: IBSOCGains, period=None, memory: int | None = None) -> BSParams:
+def make_params(rig, gains: IBSOCGains, period=None, memory=None) -> BSParams:
     """Controller parameters for ``rig``.
 
     Parameters
@@ -219,8 +219,9 @@ def make_params(rig, gains: IBSOCGains, period=None, memory: int | None = None) 
         if active and delay + m_half >= n:
             raise ConfigError(
                 f"gains.ilc_advance = {gains.ilc_advance!r} ({delay} samples) with a Q kernel of half-width "
-                f"{m_half} samples (ilc_cutoff_hz = {gains.ilc_cutoff_hz!r}): expected advance + half-width "
-                f"below the period, {n} samples"
+                f"{m_half} samples (ilc_cutoff_hz = {gains.ilc_cutoff_hz!r}"
+                + ("; the widest kernel of the batch's periods" if memory is not None else "")
+                + f"): expected advance + half-width below the period, {n} samples"
             )
     else:
         q_taps, m_half = np.ones(1), 0

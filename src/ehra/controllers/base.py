@@ -12,6 +12,15 @@ Gains are a frozen, validated dataclass per controller (``spec.gains_cls``); unk
 gain names are errors. ``period`` is the reference period in s (``None`` if not
 periodic), used by controllers that learn across iterations.
 
+A learning controller (``learns=True``) may also accept ``memory=``, an
+:class:`ehra.controllers.ilc.Memory` (the memory length in samples, the longest period's,
+and every member's period): :func:`ehra.simulate_batch` passes it when the members of a
+batch have different periods, so that one compiled program holds them all (the period
+then is data; a member with ``period=None`` must learn nothing). A ``make_params``
+without the keyword keeps working for batches of one period; a batch of several periods
+is then refused with a :class:`ehra.errors.ConfigError`. Non-learning controllers are
+always called with the three arguments.
+
 A new controller is one module that builds a ``ControllerSpec`` and calls
 :func:`register`; see ``docs/controllers.md`` for a 50-line example.
 """
@@ -43,7 +52,8 @@ class ControllerSpec:
     gains_cls : type
         Frozen dataclass of the gains and options, with documented defaults.
     make_params : callable
-        ``make_params(rig, gains, period) -> params`` pytree.
+        ``make_params(rig, gains, period) -> params`` pytree (a learning controller may
+        take ``memory=`` too, see the module docstring).
     init : callable
         ``init(params) -> state``.
     step : callable

@@ -31,10 +31,13 @@ Layout: every value is stored in the slot of the sample that *writes* it, ``k mo
 ``lag`` samples later (``n - delta - M`` robust, ``n`` paper), so that ``N`` may exceed
 ``n``: members of one batch with different periods share one memory length ``N`` (the
 longest period's) with ``n`` as data. Writes then go to one slot index for every member
-(a slice, updated in place), and only the reads (a few scalars per member) depend on
-``n``; a write index that depended on ``n`` would be a scatter, which copies the whole
-memory at every step (measured: ~100 us per step for 4 members x 20,000 samples). The
-filter ring is indexed by the writing sample as well.
+(a slice, updated in place), and only the reads (two scalars per member and sample)
+depend on ``n``; a write index that depended on ``n`` would be a scatter, which copied
+the whole memory at every step (measured: ~120 us per step for 4 members x 20,000
+samples). The values of the next sample are read right after the write (``IlcState.cur``,
+``src``): a read before the write of the same sample, its value recorded, also made XLA
+copy the memory at every step (single run, 20,000 samples: ~7 us per step). The filter
+ring is indexed by the writing sample as well.
 
 Inside a period this is exactly the batch law ``ff_{j+1} = Q[ff_j + L e_j(. + delta)]``
 of :func:`robust_update` (a circular FFT filter, kept as the reference); within
