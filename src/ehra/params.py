@@ -241,8 +241,10 @@ class Fluid:
         import jax.numpy as jnp
 
         p_abs = jnp.maximum(p + self.atmospheric_pressure, 1.0e3)
-        ratio = self.air_fraction / (1.0 - self.air_fraction) * (self.atmospheric_pressure / p_abs) ** (
-            1.0 / self.polytropic_index
+        # (p_atm / p_abs)^(1/n) as exp(log(.) / n): the same value within 1e-15 relative,
+        # half the cost of a general power in the vectorised plant step (docs/performance.md)
+        ratio = self.air_fraction / (1.0 - self.air_fraction) * jnp.exp(
+            jnp.log(self.atmospheric_pressure / p_abs) * (1.0 / self.polytropic_index)
         )
         return (1.0 + ratio) / (1.0 / self.bulk_modulus_liquid + ratio / (self.polytropic_index * p_abs))
 

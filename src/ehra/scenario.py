@@ -45,6 +45,8 @@ leakage ramp spans the run, whatever its length, for every entry point).
 
 from __future__ import annotations
 
+import functools
+
 import copy
 import dataclasses
 import math
@@ -149,10 +151,17 @@ def _paper(rig, duration):
     return paper_disturbance(float(rig.load.torque), duration)
 
 
-def _none(rig, duration):
+@functools.lru_cache(maxsize=1)
+def _no_disturbance():
+    """The one ``Disturbance()`` (frozen): built and validated once, shared by every run
+    that names none (a batch of 1000 members built 1000 before)."""
     from .disturbances import Disturbance
 
     return Disturbance()
+
+
+def _none(rig, duration):
+    return _no_disturbance()
 
 
 #: Named disturbances: name -> ``f(rig, duration) -> Disturbance``. ``"paper"``: the
@@ -325,7 +334,7 @@ def resolve_disturbance(disturbance, rig, duration: float):
     from .disturbances import Disturbance
 
     if disturbance is None:
-        return Disturbance()
+        return _no_disturbance()
     if isinstance(disturbance, str):
         if disturbance not in DISTURBANCES:
             raise ConfigError(

@@ -69,6 +69,9 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
     spec = get_controller(chunk.controller)
     ctrl = chunk.controller
     built, bad = [], {}
+    # (design rig, gains, period) -> (the objects, None or the failure): one design per
+    # distinct design (the objects are held so that their ids stay theirs)
+    designed: dict = {}
     for i, row in enumerate(chunk.rows):
         try:
             sc = build_scenario(study, row)
@@ -76,14 +79,20 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
             bad[i] = f"invalid parameters: {exc}"
             continue
         gains = sc["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl))
-        try:  # the controller design of this scenario (a drawn bound above its upper bound, ...)
-            g = gains if dataclasses.is_dataclass(gains) else make_gains(spec, gains)
-            period = getattr(sc["reference"], "period", None)
-            spec.make_params(sc["design_rig"], g, None if period is None else float(period))
-        except (MemoryError, RecursionError):
-            raise
-        except Exception as exc:
-            bad[i] = f"controller design failed: {type(exc).__name__}: {exc}"
+        period = getattr(sc["reference"], "period", None)
+        key = (id(sc["design_rig"]), id(gains), None if period is None else float(period))
+        if key not in designed:
+            try:  # the controller design of this scenario (a drawn bound above its upper bound, ...)
+                g = gains if dataclasses.is_dataclass(gains) else make_gains(spec, gains)
+                spec.make_params(sc["design_rig"], g, None if period is None else float(period))
+                failure = None
+            except (MemoryError, RecursionError):
+                raise
+            except Exception as exc:
+                failure = f"controller design failed: {type(exc).__name__}: {exc}"
+            designed[key] = ((sc["design_rig"], gains), failure)
+        if designed[key][1] is not None:
+            bad[i] = designed[key][1]
             continue
         built.append((i, sc))
     out_rows = []
