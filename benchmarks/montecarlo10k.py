@@ -17,7 +17,12 @@ more jobs, the time until every worker has finished its first chunk plus the rem
 scenarios at the steady rate after it. ``linear_upper_s`` is the plain
 ``t_n * 10000 / n``. The CPU seconds of the run (this process and its workers) are
 reported too, with ``idle_estimate_10k_s = cpu_s / n * 10000 / jobs``: on a machine
-shared with other work the wall time overstates what an idle machine needs.
+shared with other work the wall time overstates what an idle machine needs. That
+estimate scales each worker's start-up and compilations with the scenarios too, so a
+CPU-time model is given beside it (``idle_model_10k_s``): one chunk of each program run
+twice in this process after the study (the first compiles or loads from the persistent
+cache, the second gives the steady CPU seconds per scenario), the import of ehra timed in
+a child process, ``idle_model_10k_s = start-up + compilations + 10000 x steady / jobs``.
 """
 
 from __future__ import annotations
@@ -68,6 +73,48 @@ def _timed_run(study, jobs):
         shutil.rmtree(out, ignore_errors=True)
     n_failed = int((df["status"] != "ok").sum())
     return elapsed, len(df), n_failed, finish, cpu
+
+
+def _cpu_model(study, jobs: int) -> dict:
+    """CPU-time model of the 10,000-scenario run: per worker, its start-up (the import of
+    ehra, measured in a child process) and one compilation per program (the first chunk of
+    each program run here minus its steady time), then every scenario at the steady CPU cost
+    of a warm chunk; ``idle_model_10k_s = setup + 10000 x steady / jobs``."""
+    import subprocess
+    import sys
+
+    from ehra.studies.sweep import plan_chunks, run_chunk, scenario_table
+
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import ehra, ehra.sim, ehra.studies.sweep"], check=True)
+    startup = time.perf_counter() - t0
+    chunks = plan_chunks(study, scenario_table(study))
+    programs: dict = {}
+    for ch in chunks:  # the first two chunks of each program (delay group)
+        programs.setdefault((ch.controller, ch.delay_steps), []).append(ch)
+    compile_cpu, steady = 0.0, []
+    for chs in programs.values():
+        c0 = time.process_time()
+        run_chunk(study, chs[0])
+        first = time.process_time() - c0
+        if len(chs) < 2:
+            continue
+        c0 = time.process_time()
+        run_chunk(study, chs[1])
+        second = time.process_time() - c0
+        steady.append(second / len(chs[1].rows))
+        compile_cpu += max(first - second * len(chs[0].rows) / len(chs[1].rows), 0.0)
+    if not steady:
+        return {}
+    per = sum(steady) / len(steady)
+    setup = startup + compile_cpu
+    return {
+        "steady_cpu_s_per_scenario": round(per, 4),
+        "setup_cpu_s_per_worker": round(setup, 1),
+        "idle_model_10k_s": round(setup + TARGET * per / max(1, min(jobs, os.cpu_count() or 1)), 1),
+        "idle_model_how": (f"per worker: start-up {startup:.1f} s + {len(programs)} compilations {compile_cpu:.1f} CPU s; "
+                           f"then {per:.4f} CPU s per scenario (a warm chunk of {len(chunks[1].rows)}) x {TARGET} / {jobs} jobs"),
+    }
 
 
 def main(argv=None) -> int:
@@ -131,6 +178,10 @@ def main(argv=None) -> int:
     # same run needs on an otherwise idle machine with `jobs` free cores
     res["cpu_s_per_scenario"] = round(cpu / args.n, 4)
     res["idle_estimate_10k_s"] = round(cpu / args.n * TARGET / max(1, min(args.jobs, os.cpu_count() or 1)), 1)
+    # ... but it scales each worker's start-up and compilations with the scenarios. The
+    # model below separates them: one chunk of each program run twice in this process
+    # (CPU seconds: the first compiles, the second is the steady cost per scenario)
+    res.update(_cpu_model(_study(args.n, chunk, args.duration), args.jobs))
     res.update({
         "failed_runs": failed,
         "rows": rows,

@@ -339,10 +339,14 @@ def fig_montecarlo(quick: bool, jobs: int, out: dict, notes: dict):
     res = json.loads(proc.stdout[proc.stdout.index("{"):])
     out["montecarlo10k_s"] = res["montecarlo10k_s"]
     out["montecarlo10k_cpu_s_per_scenario"] = res["cpu_s_per_scenario"]
+    # the CPU-time model (start-up and compilations once per worker, then the steady cost
+    # per scenario): what an otherwise idle machine needs; no target of its own
+    out["montecarlo10k_idle_model_s"] = res.get("idle_model_10k_s")
     notes["montecarlo"] = (
         f"`montecarlo10k.py --n {n} --jobs {jobs}`: {res['how']}; measured {res['measured_s']} s for {n}, "
         f"{res['failed_runs']} failed runs, chunk size {res['chunk_size']}"
         + (" (QUICK: extrapolated from 500 scenarios)" if quick else "")
+        + (f"; idle model: {res['idle_model_how']}" if res.get("idle_model_how") else "")
     )
 
 
