@@ -175,6 +175,17 @@ def test_shipped_studies_parse_and_name_all_five_controllers():
     assert rt.kind == "montecarlo" and any(p.path == "delay_steps" for p in rt.params)
 
 
+
+def test_documented_studies_parse():
+    """The controlled sweeps of docs/robustness.md stay valid study files (they differ in the design only)."""
+    docs = Path(__file__).resolve().parents[1] / "docs" / "studies"
+    nominal = load_study(docs / "ibsoc-stiffness-delay.toml", check_controllers=False)
+    perturbed = load_study(docs / "ibsoc-stiffness-delay-perturbed-design.toml", check_controllers=False)
+    assert (nominal.design, perturbed.design) == ("nominal", "perturbed")
+    assert nominal.n_grid == perturbed.n_grid == 48
+    assert [a.path for a in nominal.axes] == [a.path for a in perturbed.axes]
+
+
 # --------------------------------------------------------------------------- scenarios
 
 
