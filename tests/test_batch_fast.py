@@ -83,6 +83,23 @@ def test_segments_do_not_change_the_run():
     assert parts.status == whole.status
 
 
+
+def test_a_segmented_run_compiles_its_segment_once():
+    """The carry built by the loop's init has the types a segment returns (no weak types):
+    every segment of a run is the same compiled program (it was two: the first segment
+    after the init was compiled apart)."""
+    from ehra.sim import loop
+
+    batch, single = loop._segment_batch, loop._segment_single
+    if not hasattr(batch, "_cache_size"):
+        pytest.skip("this jax has no jit cache size")
+    b0, s0 = batch._cache_size(), single._cache_size()
+    # a duration no other test uses: a configuration compiled here for the first time
+    simulate_batch(None, "pid", REF, "none", seeds=[0, 1], duration=0.237, plant="design", segment_steps=79)
+    simulate(None, "pid", REF, "none", duration=0.237, plant="design", segment_steps=79)
+    assert batch._cache_size() - b0 == 1
+    assert single._cache_size() - s0 == 1
+
 def test_segment_length_choice():
     assert segment_steps_for(100_000, 1, 1) == 100_000
     n = segment_steps_for(20_000, 1, 1000, work=400_000)

@@ -137,8 +137,17 @@ def _init(cfg: LoopConfig, a: _Args) -> LoopState:
     ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
     z = jnp.asarray(0.0)
     xs0 = tuple(x0[i] for i in range(x0.shape[0])) if cfg.batch else x0
-    return LoopState(xs0, ctrl.init(a.cparams), ini.sensor, ini.noise, ubuf0, z, z, met.init(), jnp.asarray(-1),
-                     met.health_init())
+    state = LoopState(xs0, ctrl.init(a.cparams), ini.sensor, ini.noise, ubuf0, z, z, met.init(), jnp.asarray(-1),
+                      met.health_init())
+    # every leaf strongly typed, as a segment returns them: with the weak types of the
+    # literals above the first segment after `_init_batch` was a second compiled program
+    return jax.tree.map(_strong, state)
+
+
+def _strong(v):
+    """``v`` with its dtype made explicit (no weak type; the same value)."""
+    v = jnp.asarray(v)
+    return jnp.asarray(v, dtype=v.dtype)
 
 
 def _wanted(cfg: LoopConfig, name: str) -> bool:
