@@ -246,8 +246,8 @@ def run_controller(studies, controller: str, keep_signals: bool = False) -> dict
         plant=base.plant,
         gains=[studies[i].gains.get(controller) or None for i, _ in members],
         duration=float(base.duration),
-        # one segment: one compiled program (segments of 25,000 steps compiled the
-        # segment program twice, 5.4 + 5.7 s for IBSOC; the batch runs ~4 s)
+        # one segment: one compiled program, init included (segments add the init's
+        # program; the batch runs ~4 s, so Ctrl-C still stops within seconds)
         segment_steps=0,
     )
     share = (time.perf_counter() - t0) / len(members)  # each member's share of the batch
