@@ -52,8 +52,8 @@ def stack(items: Sequence[Any]):
         return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)
     except ValueError as exc:
         raise ConfigError(
-            "batch members differ in structure (a static option, a reference kind, the number "
-            f"of load steps or a switch): {exc}"
+            "batch members differ in structure (a static option, the number of load steps, a switch, "
+            f"the shape of a parameter array): {exc}"
         ) from None
 
 
