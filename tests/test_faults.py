@@ -107,14 +107,34 @@ def test_strict_json_writes_null_for_non_finite_values(tmp_path):
                                                                                    "a": [1.0, None]}
 
 
+def _slow_savefig_env(folder: Path) -> dict:
+    """The CLI's environment with every ``Figure.savefig`` followed by a 1-s pause (a
+    ``sitecustomize`` on the child's path): the PNG phase then lasts seconds, so a signal
+    sent once the first PNG is seen arrives while the others are written (on an idle
+    machine the whole phase took less than the test's polling and signalling)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "sitecustomize.py").write_text(
+        "import time\n"
+        "import matplotlib.figure as _f\n"
+        "_save = _f.Figure.savefig\n"
+        "def _slow(self, *a, **k):\n"
+        "    out = _save(self, *a, **k)\n"
+        "    time.sleep(1.0)\n"
+        "    return out\n"
+        "_f.Figure.savefig = _slow\n"
+    )
+    return {**ENV, "PYTHONPATH": os.pathsep.join([str(folder), ENV["PYTHONPATH"]])}
+
+
 @pytest.mark.parametrize("point, sig", [("csv", signal.SIGKILL), ("png", signal.SIGINT), ("png", signal.SIGTERM)],
                          ids=["csv-SIGKILL", "png-SIGINT", "png-SIGTERM"])
 def test_run_interrupted_while_writing_leaves_the_previous_output(previous_run, tmp_path, point, sig):
     pattern = "timeseries.csv" if point == "csv" else "*.png"
+    env = _slow_savefig_env(tmp_path / "slow") if point == "png" else None
     for attempt in range(5):
         out = _copy(previous_run, tmp_path / f"try{attempt}" / "run")
         before = _manifest(out)
-        proc = _popen(["run", "--duration", "2", "--out", out])
+        proc = _popen(["run", "--duration", "2", "--out", out], env=env)
         tmp = out.with_name(f".run.ehra-tmp-{proc.pid}")
         hit = _wait_for(lambda: tmp.is_dir() and any(tmp.glob(pattern)), proc)
         proc.send_signal(sig)
