@@ -45,10 +45,9 @@ leakage ramp spans the run, whatever its length, for every entry point).
 
 from __future__ import annotations
 
-import functools
-
 import copy
 import dataclasses
+import functools
 import math
 import warnings
 from dataclasses import dataclass
