@@ -110,10 +110,15 @@ def test_strict_json_writes_null_for_non_finite_values(tmp_path):
 def _slow_savefig_env(folder: Path) -> dict:
     """The CLI's environment with every ``Figure.savefig`` followed by a 1-s pause (a
     ``sitecustomize`` on the child's path): the PNG phase then lasts seconds, so a signal
-    sent once the first PNG is seen arrives while the others are written (on an idle
-    machine the whole phase took less than the test's polling and signalling)."""
+    sent once the first PNG is seen arrives while the others are written, however fast
+    the machine writes them. The same file gives the child Python's own SIGINT handler:
+    a suite started in the background by a shell without job control inherits SIGINT
+    ignored, and so would the child (measured: under `nohup bash -c '...' &` the child's
+    SIGINT was SIG_IGN and the run finished through the signal)."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "sitecustomize.py").write_text(
+        "import signal\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "import time\n"
         "import matplotlib.figure as _f\n"
         "_save = _f.Figure.savefig\n"
