@@ -53,6 +53,7 @@ __all__ = [
     "sample",
     "load_csv",
     "check_feasible",
+    "report_infeasible",
     "paper_case",
     "CASES",
 ]
@@ -476,6 +477,47 @@ def _store(file: Path, x, c) -> None:
         pass
 
 
+def report_infeasible(max_speed, limit, r_min, r_max, theta_min, theta_max, allow: bool, stacklevel: int = 2):
+    """Raise (or with ``allow`` warn) when a reference is faster than the pump or leaves
+    the stroke: the one decision and message of :func:`check_feasible` and of the batch
+    checks of :func:`ehra.simulate_batch`.
+
+    Parameters
+    ----------
+    max_speed, limit : float or array, shape (batch,)
+        Peak reference speed and the pump's ideal limit ``D_p w_max / D_a`` [rad/s].
+    r_min, r_max, theta_min, theta_max : float or array, shape (batch,)
+        Reference angle range and the stroke's ends [rad].
+    allow : bool
+        Warn instead of raising.
+    stacklevel : int
+        Of the warning, as if the caller warned with it.
+
+    Raises
+    ------
+    ReferenceSpecError
+        If a limit is exceeded by any member and ``allow`` is false.
+    """
+    v, lim = np.broadcast_arrays(np.atleast_1d(np.asarray(max_speed, float)), np.asarray(limit, float))
+    lo, hi = np.asarray(theta_min, float), np.asarray(theta_max, float)
+    problems = []
+    if np.any(v > lim):
+        i = int(np.argmax(v - lim))
+        problems.append(
+            f"reference speed {float(v[i]):.4g} rad/s exceeds the pump limit D_p*w_max/D_a = {float(lim[i]):.4g} rad/s"
+        )
+    if np.any(np.asarray(r_max) > hi) or np.any(np.asarray(r_min) < lo):
+        problems.append(
+            f"reference angle range [{float(np.min(r_min)):.4g}, {float(np.max(r_max)):.4g}] rad leaves the stroke "
+            f"[{float(np.min(lo)):.4g}, {float(np.max(hi)):.4g}] rad"
+        )
+    if problems:
+        msg = "; ".join(problems)
+        if not allow:
+            raise ReferenceSpecError(msg + " (pass allow_infeasible=True to run it anyway)")
+        warnings.warn(msg, stacklevel=stacklevel + 1)
+
+
 def check_feasible(reference, rig, duration: float, allow: bool = False) -> dict:
     """Check that ``reference`` is realisable by ``rig`` over ``[0, duration]``.
 
@@ -498,23 +540,9 @@ def check_feasible(reference, rig, duration: float, allow: bool = False) -> dict
     max_speed = float(np.max(np.abs(np.asarray(ref.r1))))
     peak = float(np.max(np.abs(np.asarray(ref.r))))
     limit = float(rig.pump.displacement * rig.drive.speed_limit / rig.actuator.displacement)
-    problems = []
-    if max_speed > limit:
-        problems.append(
-            f"reference speed {max_speed:.4g} rad/s exceeds the pump limit "
-            f"D_p*w_max/D_a = {limit:.4g} rad/s"
-        )
     r = np.asarray(ref.r)
-    if r.max() > float(rig.actuator.theta_max) or r.min() < float(rig.actuator.theta_min):
-        problems.append(
-            f"reference angle range [{r.min():.4g}, {r.max():.4g}] rad leaves the stroke "
-            f"[{float(rig.actuator.theta_min)}, {float(rig.actuator.theta_max)}] rad"
-        )
-    if problems:
-        msg = "; ".join(problems)
-        if not allow:
-            raise ReferenceSpecError(msg + " (pass allow_infeasible=True to run it anyway)")
-        warnings.warn(msg, stacklevel=2)
+    report_infeasible(max_speed, limit, r.min(), r.max(), rig.actuator.theta_min, rig.actuator.theta_max, allow,
+                      stacklevel=2)
     return {"max_speed_rad_s": max_speed, "speed_limit_rad_s": limit, "peak_rad": peak}
 
 

@@ -21,10 +21,10 @@ from .._guard import check_cost
 from ..config import check_seed
 from ..controllers import get_controller, make_gains
 from ..disturbances import Disturbance
-from ..errors import ConfigError, ReferenceSpecError
+from ..errors import ConfigError
 from ..params import Rig
 from ..plant import get_plant
-from ..references import evaluate
+from ..references import evaluate, report_infeasible
 from ..scenario import Scenario, resolve_disturbance, resolve_reference, resolve_rig
 from .loop import LoopConfig
 
@@ -101,22 +101,7 @@ def _reference_stats(refs_stacked, duration: float, dt: float):
 def _check_refs(stats, rig: Rig, allow: bool):
     peak, vmax, rmin, rmax, _ = stats
     limit = np.asarray(rig.pump.displacement * rig.drive.speed_limit / rig.actuator.displacement)
-    problems = []
-    if np.any(vmax > limit):
-        i = int(np.argmax(vmax - limit))
-        problems.append(
-            f"reference speed {float(np.atleast_1d(vmax)[i] if np.ndim(vmax) else vmax):.4g} rad/s exceeds the "
-            f"pump limit D_p*w_max/D_a = {float(np.max(limit)):.4g} rad/s"
-        )
-    if np.any(rmax > np.asarray(rig.actuator.theta_max)) or np.any(rmin < np.asarray(rig.actuator.theta_min)):
-        problems.append(
-            f"reference angle range [{float(np.min(rmin)):.4g}, {float(np.max(rmax)):.4g}] rad leaves the stroke"
-        )
-    if problems:
-        msg = "; ".join(problems)
-        if not allow:
-            raise ReferenceSpecError(msg + " (pass allow_infeasible=True to run it anyway)")
-        warnings.warn(msg, stacklevel=3)
+    report_infeasible(vmax, limit, rmin, rmax, rig.actuator.theta_min, rig.actuator.theta_max, allow, stacklevel=3)
 
 
 def _check_x0(x0, model):
