@@ -46,7 +46,7 @@ def _record(rig, seed, ref=None, duration=DURATION, name="syn"):
     offset = float(np.random.default_rng(seed).uniform(0.0, 0.02))
     s = simulate(rig, "pid", ref or R.Sine(amplitude=0.3, frequency=1.5, offset=offset), "none", plant="design",
                  duration=duration, seed=seed).signals
-    return Record(name, s["t"], s["u"], s["meas_theta"], s["meas_p1"], s["meas_p2"])
+    return Record(name, s["t"], s["u"], s["meas_theta"], s["meas_p1"], s["meas_p2"], load_torque=s["load_torque"])
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +163,8 @@ def test_multisine_band_and_crest():
 def _write_csv(path, rec, **cols):
     import pandas as pd
 
-    data = {"time": rec.t, "pump_speed": rec.u, "meas_theta": rec.theta, "meas_p1": rec.p1, "meas_p2": rec.p2}
+    data = {"time": rec.t, "pump_speed": rec.u, "meas_theta": rec.theta, "meas_p1": rec.p1, "meas_p2": rec.p2,
+            "load_torque": rec.load_torque}
     data.update(cols)
     pd.DataFrame(data).to_csv(path, index=False)
     return path
@@ -232,7 +233,8 @@ def test_cli_identify_rig_toml_round_trip(tmp_path, base, small_record):
     csv = _write_csv(tmp_path / "rec.csv", rec)
     out = tmp_path / "id"
     rc = main(["identify", str(csv), "--preset", "ehra-rig-v1-design", "--set", "rig.sensors.noise=true",
-               "--set", "rig.sensors.quantise=true", "--params", ",".join(NAMES), "--out", str(out), "--no-plots"])
+               "--set", "rig.sensors.quantise=true", "--plant", "design", "--params", ",".join(NAMES), "--out", str(out),
+               "--no-plots", "--no-progress"])
     assert rc == 0
     files = {p.name for p in out.iterdir()}
     assert {"rig.toml", "identify.json", "report.html", "manifest.json"} <= files
@@ -296,7 +298,8 @@ def test_no_effect_parameter(base, small_record):
     assert np.isfinite(res.std[0]) and res.ci95[0, 0] < res.estimate[0] < res.ci95[0, 1]
     assert not res.identifiability["identifiable"]
     assert any("drive.time_constant has no effect" in n for n in res.identifiability["notes"])
-    assert json.loads(json.dumps(ehra._atomic.jsonable(res.to_dict())))["parameters"][1]["ci95"] == [None, None]
+    par = json.loads(json.dumps(ehra._atomic.jsonable(res.to_dict())))["parameters"][1]
+    assert par["ci95_if_model_right"] == [None, None]
 
 
 def test_pump_target_open_loop_within_limits():
@@ -356,3 +359,106 @@ def test_robust_loss_outliers(base):
     assert np.all(rob.std < 1.5 * clean.std)
     assert np.all(np.abs(rob.estimate - clean.estimate) < 0.5 * clean.std)
     assert np.all((rob.ci95[:, 0] <= np.array(SETS[0])) & (np.array(SETS[0]) <= rob.ci95[:, 1]))
+
+
+# --------------------------------------------------------------- when not to trust it (issue 24)
+
+
+def test_unconverged_fit_warns_and_exits_3(tmp_path, base, capsys):
+    """A pass stopped at its evaluation cap: every pass's termination reason, evaluations
+    and cap in the console, identify.json and report.html; exit 3 unless
+    --allow-unconverged."""
+    from ehra.cli import main
+    from ehra.cli.identify import EXIT_UNCONVERGED
+
+    csv = _write_csv(tmp_path / "rec.csv", _record(_true(base, SETS[0]), 5, duration=1.5))
+    argv = ["identify", str(csv), "--preset", "ehra-rig-v1-design", "--set", "rig.sensors.noise=true", "--set",
+            "rig.sensors.quantise=true", "--plant", "design", "--params", ",".join(NAMES), "--max-nfev", "2",
+            "--no-plots", "--no-progress"]
+    assert main(argv + ["--out", str(tmp_path / "a")]) == EXIT_UNCONVERGED == 3
+    cap = capsys.readouterr()
+    assert "warning: the fit did not converge: pass 1, pass 2 stopped at the cap of 2 evaluations" in cap.err
+    assert "convergence: pass 1: STOPPED AT ITS CAP after 2 of 2 evaluations" in cap.out
+    assert "intervals withheld" in cap.out and "(withheld)" in cap.out
+    data = json.loads((tmp_path / "a" / "identify.json").read_text())
+    assert data["converged"] is False and data["intervals_valid"] is False
+    assert all(p["ci95"] is None for p in data["parameters"])
+    final = [p for p in data["info"]["passes"] if not p["stage"]]
+    assert [(p["nfev"], p["max_nfev"], p["status"], p["converged"]) for p in final] == [(2, 2, 0, False)] * 2
+    html = (tmp_path / "a" / "report.html").read_text()
+    assert "STOPPED AT ITS CAP" in html and "did not converge" in html
+    assert main(argv + ["--out", str(tmp_path / "b"), "--allow-unconverged"]) == 0
+
+
+@pytest.mark.parametrize("opt, value, match", [("--max-nfev", "0", "max_nfev .*expected an integer >= 1"),
+                                               ("--f-scale", "-1", "f_scale .*expected a finite number > 0"),
+                                               ("--holdout", "1.5", "holdout")])
+def test_options_checked_before_work(tmp_path, small_record, capsys, opt, value, match):
+    from ehra.cli import main
+
+    csv = _write_csv(tmp_path / "rec.csv", small_record)
+    rc = main(["identify", str(csv), "--params", "actuator.inertia", "--out", str(tmp_path / "o"), opt, value])
+    assert rc == 2
+    import re
+
+    assert re.search(match, capsys.readouterr().err)
+    assert not (tmp_path / "o").exists()
+
+
+def test_missing_load_column_is_an_error(base, small_record):
+    rec = dataclasses.replace(small_record, load_torque=None)
+    with pytest.raises(DataError, match=r"no load torque column.*--load-torque VALUE.*--assume-rig-load"):
+        identify(rec, base, ["actuator.inertia"], plant="design")
+    # said out loud: the rig's 40 N m (the record's true load) or a value
+    res = identify(rec, base, NAMES, plant="design", assume_rig_load=True, keep_traces=False)
+    assert any("40 N m" in a and "--assume-rig-load" in a for a in res.info["assumptions"])
+    assert np.all(np.abs(res.estimate / np.array(SETS[0]) - 1) < 0.05)
+    with pytest.raises(ConfigError, match="one source of the load"):
+        identify(small_record, base, ["actuator.inertia"], plant="design", load_torque=40.0)
+
+
+def test_rpm_without_unit_caught_by_the_record(tmp_path, small_record, base):
+    """An input column in rpm declared without unit, under the 1.5 x w_max limit: the
+    flow it implies is 9.55 x what the angle shows."""
+    rec = small_record
+    rpm = rec.u * 60 / (2 * np.pi)
+    assert np.max(np.abs(rpm)) < 1.5 * float(base.drive.speed_limit)
+    with pytest.raises(DataError, match=r"'pump_speed'.*implies a pump flow 9.* x what the angle shows.*input=COLUMN:rpm"):
+        load_record(_write_csv(tmp_path / "rpm.csv", rec, pump_speed=rpm), rig=base)
+
+
+def test_diverging_fit_is_a_clear_error(base, small_record, monkeypatch):
+    """A replay that is not finite (an explicit integrator far beyond its stability limit:
+    inertia 1e-7 kg m^2) and a failing SVD: FitError naming the signal and the parameters."""
+    from ehra.identify import FitError
+
+    tiny = replace_path(base, "actuator.inertia", 1e-7)
+    with pytest.raises(FitError, match=r"not finite .*signal (theta|dp).*actuator.inertia = 1e-07"):
+        identify(small_record, tiny, ["actuator.inertia"], plant="design")
+
+    def bad_svd(*a, **k):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(np.linalg, "svd", bad_svd)
+    with pytest.raises(FitError, match=r"covariance .*SVD did not converge.*actuator.inertia"):
+        identify(small_record, base, ["actuator.inertia"], plant="design", keep_traces=False)
+
+
+def test_mismatched_structure_reported_as_inadequate(base):
+    """The record's rig differs in parameters that are not fitted (bulk modulus and
+    leakage): the fit of the inertia alone leaves a structured residual; the verdict says
+    the model does not explain the data, names the signal, withholds the intervals and
+    suggests parameters to free. The same record with every differing parameter freed
+    passes (white enough, noise = the sensors')."""
+    rec = _record(_true(base, SETS[0]), 2)
+    bad = identify(rec, base, ["actuator.inertia"], plant="design", keep_traces=False)
+    a = bad.adequacy
+    assert not bad.intervals_valid and not a["model_explains_data"]
+    assert "the model does not explain the data" in a["verdict"] and "withheld" in a["verdict"]
+    assert {s["signal"] for s in a["structured"]} & {"theta", "dp"}
+    assert any("noise re-estimated" in p for p in a["problems"])
+    assert "actuator.internal_leakage" in a["verdict"]
+    assert "(withheld)" in bad.table()
+    good = identify(rec, base, NAMES, plant="design", keep_traces=False)
+    assert good.intervals_valid, good.adequacy
+    assert "intervals valid" in good.adequacy["verdict"]

@@ -12,13 +12,13 @@ Docs: ``docs/identification.md``.
 """
 
 from .data import DataError, Record, check_record, load_record, parse_columns
-from .fit import (IdentifyResult, hydraulic_frequency, identify, replay, simulate_command, state_from_measurement,
+from .fit import (FitError, IdentifyResult, hydraulic_frequency, identify, replay, simulate_command, state_from_measurement,
                   validation_scores)
 from .model import SIGNALS, FitModel, ParamSpec, param_specs, rig_with
 
 __all__ = [
     "DataError", "Record", "check_record", "load_record", "parse_columns",
-    "IdentifyResult", "identify", "hydraulic_frequency", "replay", "simulate_command", "state_from_measurement",
+    "FitError", "IdentifyResult", "identify", "hydraulic_frequency", "replay", "simulate_command", "state_from_measurement",
     "validation_scores",
     "SIGNALS", "FitModel", "ParamSpec", "param_specs", "rig_with",
 ]

@@ -12,7 +12,8 @@ file, the column, the row and what was expected: missing columns, non-numeric or
 non-finite values, non-increasing time, gaps (a step more than 1 % off the median
 sample time), saturated pressure channels (the maximum, or a minimum at or below 1 kPa,
 repeated in >= 1 % of the samples: clipping), angles beyond the rig's stroke, and magnitudes that do not fit the
-stated unit (degrees given as rad, bar as Pa, rpm as rad/s, ms as s).
+stated unit (degrees given as rad, bar as Pa, rpm as rad/s, ms as s), and a speed column (input,
+motor speed) whose implied pump flow the angle does not show (:func:`flow_ratio`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ import numpy as np
 
 from ..errors import EhraError
 
-__all__ = ["DataError", "Record", "parse_columns", "load_record", "check_record", "UNITS", "ROLES"]
+__all__ = ["DataError", "Record", "parse_columns", "load_record", "check_record", "flow_ratio", "UNITS", "ROLES",
+           "FLOW_FACTOR"]
 
 
 class DataError(EhraError):
@@ -266,6 +268,9 @@ def check_record(rec: Record, rig=None, columns: dict | None = None) -> None:
             hint = " (rpm? give input=COLUMN:rpm)" if umax * 2 * np.pi / 60 <= 1.5 * w_max else ""
             raise DataError(f"{where}: {name('input')} reaches {umax:.4g}: expected rad/s within 1.5 x the drive's "
                             f"speed limit {w_max:g} rad/s{hint}")
+        for role, v in (("input", rec.u), ("motor_speed", rec.motor_speed)):
+            if v is not None:
+                _check_flow(rec, rig, v, role, name(role), where)
     for role in ("p1", "p2"):
         p = getattr(rec, role)
         if p is None:
@@ -292,3 +297,40 @@ def check_record(rec: Record, rig=None, columns: dict | None = None) -> None:
         if rig is not None and m > 1.5 * float(rig.drive.speed_limit):
             raise DataError(f"{where}: {name('motor_speed')} reaches {m:.4g}: expected rad/s (rpm? give "
                             "motor_speed=COLUMN:rpm)")
+
+
+#: the pump flow a speed column implies and the flow the angle shows may differ by at most
+#: this factor (compressibility, leakage and the hydraulic mode stay well inside it below
+#: 10 Hz; a unit mistake is 9.55 for rpm, 57.3 for deg/s)
+FLOW_FACTOR = 3.0
+
+
+def flow_ratio(rec: Record, rig, speed) -> float | None:
+    """RMS of the actuator speed a pump speed ``speed`` implies (``D_p / D_a x speed``)
+    over the RMS of the speed the angle shows, both after a 50-ms moving mean (below the
+    hydraulic mode) and without their means (the leakage's holding flow); None when the
+    column commands too little motion to judge (RMS below 0.01 rad/s)."""
+    ratio = float(rig.pump.displacement) / float(rig.actuator.displacement)
+    win = max(1, int(round(0.05 / rec.dt)))
+    if rec.n < 4 * win:
+        return None
+    kern = np.ones(win) / win
+    implied = ratio * np.convolve(speed, kern, "valid")
+    shown = np.gradient(np.convolve(rec.theta, kern, "valid"), rec.dt)
+    a, b = np.std(implied), np.std(shown)
+    if a < 0.01:
+        return None
+    return float(a / max(b, 1e-12))
+
+
+def _check_flow(rec, rig, speed, role, label, where):
+    r = flow_ratio(rec, rig, speed)
+    if r is None or 1 / FLOW_FACTOR <= r <= FLOW_FACTOR:
+        return
+    hint = ""
+    for unit, f in (("rpm", 60 / (2 * np.pi)), ("deg/s", 180 / np.pi)):
+        if 0.7 * f <= r <= 1.4 * f:
+            hint = f" (in {unit}? give {role}=COLUMN:{unit})"
+    raise DataError(
+        f"{where}: {label} implies a pump flow {r:.3g} x what the angle shows (the actuator speed D_p/D_a x "
+        f"{role} against d theta/dt, 50-ms means, RMS): expected within a factor {FLOW_FACTOR:g}{hint or ' (a unit, a scale or the wrong column?)'}")

@@ -83,11 +83,19 @@ def _scores_rows(scores):
 
 
 def write_html(result, path, images, command: str = "") -> None:
+    valid = result.intervals_valid
+    bound = set(result.info.get("at_bound", []))
     params = "\n".join(
-        f"<tr><td>{html.escape(n)}</td><td>{i:.5g}</td><td>{e:.5g}</td><td>[{c[0]:.5g}, {c[1]:.5g}]</td>"
-        f"<td>{100 * s / abs(e) if e else float('inf'):.2f} %</td><td>{html.escape(u)}</td></tr>"
+        f"<tr><td>{html.escape(n)}</td><td>{i:.5g}</td><td>{e:.5g}{' (at a bound)' if n in bound else ''}</td>"
+        f"<td>{f'[{c[0]:.5g}, {c[1]:.5g}]' if valid else f'withheld (if the model were right: [{c[0]:.5g}, {c[1]:.5g}])'}"
+        f"</td><td>{100 * s / abs(e) if e else float('inf'):.2f} %</td><td>{html.escape(u)}</td></tr>"
         for n, u, i, e, s, c in zip(result.names, result.units, result.initial, result.estimate, result.std,
                                     result.ci95))
+    adeq = result.adequacy
+    problems = "\n".join(f"<li>{html.escape(t)}</li>" for t in adeq.get("problems", []))
+    assumptions = "\n".join(f"<li>{html.escape(t)}</li>" for t in result.info.get("assumptions", []))
+    passes = "\n".join(f"<li>{html.escape(t)}</li>" for t in result.convergence_lines())
+    conv = "converged" if result.converged else "did not converge (a pass over the whole records stopped at its cap)"
     notes = "\n".join(f"<li>{html.escape(t)}</li>" for t in result.identifiability["notes"])
     head = "<tr><th>record</th><th>signal</th><th>fit %</th><th>NRMSE</th><th>RMS error</th><th>residual white</th>" \
            "<th>independent of input</th></tr>"
@@ -97,6 +105,12 @@ def write_html(result, path, images, command: str = "") -> None:
 table{{border-collapse:collapse}}</style></head><body>
 <h1>ehra identify: {result.plant} plant on base rig {html.escape(result.base_preset)}</h1>
 <p><code>{html.escape(command)}</code></p>
+<h2>Verdict</h2>
+<p><b>{html.escape(adeq.get("verdict", ""))}</b></p>
+<ul>{problems}</ul>
+<h2>Convergence: {conv}</h2>
+<ul>{passes}</ul>
+{"<h2>Assumptions</h2><ul>" + assumptions + "</ul>" if assumptions else ""}
 <h2>Estimates</h2>
 <table><tr><th>parameter</th><th>initial</th><th>estimate</th><th>95 % interval</th><th>rel. sd</th><th>unit</th></tr>
 {params}</table>
