@@ -101,7 +101,7 @@ def coverage(n_seeds: int):
             offset = float(np.random.default_rng(seed).uniform(0.0, 0.02))
             s = simulate(true, "pid", R.Sine(amplitude=0.3, frequency=1.5, offset=offset), "none", plant="design",
                          duration=3.0, seed=seed).signals
-            rec = Record("syn", s["t"], s["u"], s["meas_theta"], s["meas_p1"], s["meas_p2"])
+            rec = Record("syn", s["t"], s["u"], s["meas_theta"], s["meas_p1"], s["meas_p2"], load_torque=s["load_torque"])
             res = identify(rec, base, names, plant="design", keep_traces=False)
             for i, n in enumerate(names):
                 rows.append(dict(set=si, seed=seed, name=n, true=vals[i], est=res.estimate[i], lo=res.ci95[i, 0],

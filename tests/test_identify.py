@@ -462,3 +462,31 @@ def test_mismatched_structure_reported_as_inadequate(base):
     good = identify(rec, base, NAMES, plant="design", keep_traces=False)
     assert good.intervals_valid, good.adequacy
     assert "intervals valid" in good.adequacy["verdict"]
+
+
+@pytest.mark.slow
+def test_readme_identification_sequence(tmp_path, monkeypatch):
+    """README's Identification commands as written (excite -> run -> identify; the tune
+    line is left out), in a fresh folder: the identify run converges and the three true
+    values (the run's --set values) lie inside the 95 % intervals, presented as valid."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from ehra.cli import main
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text[text.index("## Identification\n"):].split("\n## ", 1)[0]
+    lines = [shlex.split(line.strip().removeprefix(".venv/bin/").split(" #")[0])[1:]
+             for line in section.splitlines() if line.startswith("    .venv/bin/ehra ")]
+    assert [a[0] for a in lines] == ["excite", "run", "identify", "tune"]
+    truth = dict(re.findall(r"rig\.([a-z_.]+)=([0-9.e-]+)", " ".join(lines[1])))
+    assert set(truth) == {"actuator.inertia", "actuator.internal_leakage", "fluid.air_fraction"}
+    monkeypatch.chdir(tmp_path)
+    for argv in lines[:3]:
+        assert main(argv + (["--no-progress", "--no-plots"] if argv[0] == "identify" else [])) == 0, argv
+    data = json.loads((tmp_path / "out/id/identify.json").read_text())
+    assert data["converged"] and data["intervals_valid"], data["verdict"]
+    for p in data["parameters"]:
+        lo, hi = p["ci95"]
+        assert lo <= float(truth[p["name"]]) <= hi, p

@@ -222,7 +222,8 @@ def adequacy(scores: list, residuals: list, sigma: dict, sensor_sigma: dict | No
     for st in structured:
         band = ""
         if st["f_low_hz"] is not None:
-            where = (f"below {max(st['f_high_hz'], st['f_resolution_hz']):.3g} Hz (a drift or slow error)"
+            top = max(st["f_high_hz"], st["f_resolution_hz"])
+            where = (f"below {top:.3g} Hz" + (" (a drift or slow error)" if top <= 2.0 else "")
                      if st["f_low_hz"] <= st["f_resolution_hz"] else
                      f"between {st['f_low_hz']:.3g} and {st['f_high_hz']:.3g} Hz")
             band = f", its excess power ({100 * st['excess_share']:.0f} % of the residual's) {where}"

@@ -173,7 +173,7 @@ class Problem:
         k = int(rows.min()) if rows.size else 0
         sig = self.model.signals[int(cols[rows == k][0])] if rows.size else "the state"
         return {"what": what, "signal": sig, "record": b.rec.name, "time_s": float(b.rec.t[min(k, b.rec.n - 1)]),
-                "parameters": self.values(z)}
+                "parameters": self.values(z), "q": np.array(z[: self.n_p], float)}
 
     def residual(self, z):
         q, xs = self.split(z)

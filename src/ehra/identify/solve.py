@@ -126,13 +126,22 @@ def run_pass(prob: Problem, z, specs, method: str, loss: str, f_scale: float, ma
     nfev = 0
     try:
         if method == "lm":
-            sol = least_squares(prob.residual, z, jac=prob.jacobian, method="lm", x_scale="jac", max_nfev=max_nfev)
-            if np.any(sol.x < lo) or np.any(sol.x > hi):  # left the bounds: again, bounded, from the start
-                method = "dogbox"
+            try:
+                sol = least_squares(prob.residual, z, jac=prob.jacobian, method="lm", x_scale="jac",
+                                    max_nfev=max_nfev)
+                left = np.any(sol.x < lo) or np.any(sol.x > hi)
                 nfev += sol.nfev
+            except NonFinite as exc:  # diverged outside the bounds (an unbounded LM step along a
+                q = exc.args[0]["q"]  # weak direction): the bounded method; inside them: an error
+                if not (np.any(q < lo[: q.size]) or np.any(q > hi[: q.size])):
+                    raise
+                left = True
+            if left:  # left the bounds: again, bounded, from the start
+                method = "dogbox"
         if method != "lm":
             sol = least_squares(prob.residual, np.clip(z, lo + 1e-9, hi - 1e-9), jac=prob.jacobian, bounds=(lo, hi),
                                 method=method, loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=max_nfev)
+            nfev += sol.nfev
     except NonFinite as exc:
         raise _diverged(exc.args[0], label) from None
     except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
@@ -142,7 +151,6 @@ def run_pass(prob: Problem, z, specs, method: str, loss: str, f_scale: float, ma
         raise FitError(f"the least-squares solver failed in {label} ({type(exc).__name__}: {exc}){detail} at "
                        f"{_fmt_values(prob.values(z))} (the values it started from): expected a well-posed fit "
                        "(fewer parameters, --bound, or a record that excites them)") from None
-    nfev += sol.nfev
     samples = sum(b.m * b.L for b in prob.blocks)
     rec = PassRecord(label=label, stage=stage, method=method, nfev=int(nfev), max_nfev=int(max_nfev),
                      status=int(sol.status), message=str(sol.message), converged=int(sol.status) in CONVERGED_STATUS,
