@@ -222,7 +222,7 @@ def test_unit_conversion(tmp_path, small_record, base):
         assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
 
 
-def test_cli_identify_rig_toml_round_trip(tmp_path, base, small_record):
+def test_cli_identify_rig_toml_round_trip(tmp_path, base, small_record, capsys):
     """``ehra identify`` on a CSV, then ``ehra run --config rig.toml`` runs the identified
     rig (its resolved config holds the estimates)."""
     import tomllib
@@ -234,8 +234,10 @@ def test_cli_identify_rig_toml_round_trip(tmp_path, base, small_record):
     out = tmp_path / "id"
     rc = main(["identify", str(csv), "--preset", "ehra-rig-v1-design", "--set", "rig.sensors.noise=true",
                "--set", "rig.sensors.quantise=true", "--plant", "design", "--params", ",".join(NAMES), "--out", str(out),
-               "--no-plots", "--no-progress"])
+               "--no-plots"])
     assert rc == 0
+    err = capsys.readouterr().err  # the progress bar: evaluations and the pass with its cost
+    assert "identify" in err and "eval" in err and "pass 2, cost" in err
     files = {p.name for p in out.iterdir()}
     assert {"rig.toml", "identify.json", "report.html", "manifest.json"} <= files
     data = json.loads((out / "identify.json").read_text())
@@ -490,3 +492,15 @@ def test_readme_identification_sequence(tmp_path, monkeypatch):
     for p in data["parameters"]:
         lo, hi = p["ci95"]
         assert lo <= float(truth[p["name"]]) <= hi, p
+
+
+def test_estimate_at_a_bound_is_reported(base):
+    """A bound below the true inertia (0.12): the estimate ends on it, is reported as such
+    and the intervals are withheld."""
+    rec = _record(_true(base, SETS[0]), 4, duration=2.0)
+    res = identify(rec, base, NAMES, plant="design", bounds={"actuator.inertia": (0.05, 0.105)}, keep_traces=False)
+    assert res.info["at_bound"] == ["actuator.inertia"]
+    assert res.estimate[0] == pytest.approx(0.105, rel=1e-5)
+    assert not res.intervals_valid
+    assert any("actuator.inertia sits at a bound" in p for p in res.adequacy["problems"])
+    assert "AT A BOUND" in res.table()
