@@ -105,7 +105,8 @@ def coverage(n_seeds: int):
             res = identify(rec, base, names, plant="design", keep_traces=False)
             for i, n in enumerate(names):
                 rows.append(dict(set=si, seed=seed, name=n, true=vals[i], est=res.estimate[i], lo=res.ci95[i, 0],
-                                 hi=res.ci95[i, 1], sd=res.std[i]))
+                                 hi=res.ci95[i, 1], sd=res.std[i], valid=res.intervals_valid,
+                                 converged=res.converged))
     df = pd.DataFrame(rows)
     df["inside"] = (df.lo <= df.true) & (df.true <= df.hi)
     df["z2"] = ((df.est - df.true) / df.sd) ** 2
@@ -113,6 +114,9 @@ def coverage(n_seeds: int):
         true=("true", "first"), estimate_mean=("est", "mean"), estimate_sd=("est", "std"), reported_sd=("sd", "mean"),
         ci_lo_mean=("lo", "mean"), ci_hi_mean=("hi", "mean"), coverage=("inside", "mean"), mean_z2=("z2", "mean"))
     print(tab.to_string(float_format=lambda v: f"{v:.6g}"))
+    fits = df.groupby(["set", "seed"]).first()
+    print(f"fits converged {int(fits.converged.sum())}/{len(fits)}, intervals valid by the verdict "
+          f"{int(fits.valid.sum())}/{len(fits)}")
     print(f"coverage {df.inside.mean():.3f} ({int(df.inside.sum())}/{len(df)}), mean z^2 {df.z2.mean():.3f}, "
           f"{time.perf_counter() - t0:.1f} s; load {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
