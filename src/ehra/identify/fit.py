@@ -450,41 +450,9 @@ def identify(
     converged = all(h.converged for h in history if not h.stage)
 
     # --- uncertainty
-    cov_z, s2, J, n_data = _covariance(prob, z, loss, f_scale)
-    n_p = len(specs)
-    cov_q = cov_z[:n_p, :n_p]
-    sd_q = np.sqrt(np.clip(np.diag(cov_q), 0, None))
-    # a parameter without effect on the fitted signals (zero Jacobian column) is not
-    # determined at all: infinite sd and no interval (the pseudo-inverse would say 0)
-    colnorm = np.linalg.norm(J[:, :n_p], axis=0)
-    no_effect = colnorm <= 1e-12 * max(colnorm.max(), 1e-300)
-    sd_q = np.where(no_effect, np.inf, sd_q)
-    q = z[:n_p]
-    est = np.array([float(s.to_value(q[i])) for i, s in enumerate(specs)])
+    est, sd, ci, corr, ident, s2, n_data = _uncertainty(prob, z, specs, loss, f_scale, rig, plant)
+    q = z[: len(specs)]
     init = np.array([s.initial for s in specs])
-    sd = np.array([est[i] * sd_q[i] if s.log else s.scale * sd_q[i] for i, s in enumerate(specs)])
-    ci = np.array([[float(s.to_value(q[i] - Z95 * sd_q[i])), float(s.to_value(q[i] + Z95 * sd_q[i]))]
-                   if np.isfinite(sd_q[i]) else [np.nan, np.nan] for i, s in enumerate(specs)])
-    sd_fin = np.where(no_effect, 0.0, sd_q)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov_q / np.outer(sd_fin, sd_fin)
-    corr = np.nan_to_num(corr, nan=0.0, posinf=0.0, neginf=0.0)
-    np.fill_diagonal(corr, 1.0)
-    # information on the parameters with the segment states eliminated (Schur complement)
-    try:
-        F_q = np.linalg.pinv(cov_q / s2, rcond=1e-14)
-    except np.linalg.LinAlgError:  # pragma: no cover
-        F_q = np.zeros((n_p, n_p))
-    with np.errstate(invalid="ignore"):
-        rel_sd = np.where(est != 0, sd / np.abs(np.where(est != 0, est, 1)), np.inf)
-    rel_sd = np.where(no_effect, np.inf, rel_sd)
-    fh = hydraulic_frequency(rig)
-    ident = identifiability([s.name for s in specs], F_q, corr, rel_sd, fh, skip=set(np.nonzero(no_effect)[0]))
-    for i, s in enumerate(specs):
-        if no_effect[i]:
-            ident["notes"].insert(0, f"{s.name} has no effect on the fitted signals with plant {plant!r} (its "
-                                  "Jacobian column is zero): drop it or fit the other plant.")
-            ident["identifiable"] = False
     from ..params import replace_path
 
     fitted = rig
@@ -513,6 +481,46 @@ def identify(
         sigma=dict(prob.sigma), identifiability=ident, fit_scores=fit_scores, validation=val_scores, info=info,
         traces=traces,
     )
+
+
+def _uncertainty(prob, z, specs, loss, f_scale, rig, plant):
+    """Estimates, standard deviations, 95 % intervals, correlations and the
+    identifiability report at the optimum ``z`` (module docstring)."""
+    cov_z, s2, J, n_data = _covariance(prob, z, loss, f_scale)
+    n_p = len(specs)
+    cov_q = cov_z[:n_p, :n_p]
+    sd_q = np.sqrt(np.clip(np.diag(cov_q), 0, None))
+    # a parameter without effect on the fitted signals (zero Jacobian column) is not
+    # determined at all: infinite sd and no interval (the pseudo-inverse would say 0)
+    colnorm = np.linalg.norm(J[:, :n_p], axis=0)
+    no_effect = colnorm <= 1e-12 * max(colnorm.max(), 1e-300)
+    sd_q = np.where(no_effect, np.inf, sd_q)
+    q = z[:n_p]
+    est = np.array([float(s.to_value(q[i])) for i, s in enumerate(specs)])
+    sd = np.array([est[i] * sd_q[i] if s.log else s.scale * sd_q[i] for i, s in enumerate(specs)])
+    ci = np.array([[float(s.to_value(q[i] - Z95 * sd_q[i])), float(s.to_value(q[i] + Z95 * sd_q[i]))]
+                   if np.isfinite(sd_q[i]) else [np.nan, np.nan] for i, s in enumerate(specs)])
+    sd_fin = np.where(no_effect, 0.0, sd_q)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov_q / np.outer(sd_fin, sd_fin)
+    corr = np.nan_to_num(corr, nan=0.0, posinf=0.0, neginf=0.0)
+    np.fill_diagonal(corr, 1.0)
+    # information on the parameters with the segment states eliminated (Schur complement)
+    try:
+        F_q = np.linalg.pinv(cov_q / s2, rcond=1e-14)
+    except np.linalg.LinAlgError:  # pragma: no cover
+        F_q = np.zeros((n_p, n_p))
+    with np.errstate(invalid="ignore"):
+        rel_sd = np.where(est != 0, sd / np.abs(np.where(est != 0, est, 1)), np.inf)
+    rel_sd = np.where(no_effect, np.inf, rel_sd)
+    fh = hydraulic_frequency(rig)
+    ident = identifiability([s.name for s in specs], F_q, corr, rel_sd, fh, skip=set(np.nonzero(no_effect)[0]))
+    for i, s in enumerate(specs):
+        if no_effect[i]:
+            ident["notes"].insert(0, f"{s.name} has no effect on the fitted signals with plant {plant!r} (its "
+                                  "Jacobian column is zero): drop it or fit the other plant.")
+            ident["identifiable"] = False
+    return est, sd, ci, corr, ident, s2, n_data
 
 
 def _split_holdout(records, validate, holdout):

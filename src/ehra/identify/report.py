@@ -5,8 +5,6 @@ from __future__ import annotations
 import html
 from pathlib import Path
 
-import numpy as np
-
 from .model import SIGNAL_UNITS
 
 __all__ = ["write_identify", "write_excite", "plot_traces", "plot_correlation"]
