@@ -24,6 +24,7 @@ COMMANDS = {
     "sweep": ("ehra.cli.sweep", "run a grid sweep study (resumable, parallel or on Dask)"),
     "montecarlo": ("ehra.cli.montecarlo", "run a Monte Carlo study over perturbed plants"),
     "export-fmu": ("ehra.cli.export_fmu", "export the high-fidelity plant as an FMI 2.0 co-simulation FMU"),
+    "export-controller": ("ehra.cli.export_controller", "export a controller as C99 (.c/.h, float64 and float32) or a controller FMU"),
     "presets": ("ehra.cli.presets", "list the rig presets"),
     "margins": ("ehra.cli.margins", "gain, phase and delay margins of the linearised loop of each controller"),
     "excite": ("ehra.cli.excite", "excitation signals (multisine, PRBS, chirp, steps) within the rig's limits"),

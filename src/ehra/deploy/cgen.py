@@ -178,19 +178,29 @@ class _Emitter:
         return " + ".join(terms) if terms else "0"
 
     # -- the jaxpr -------------------------------------------------------------------
-    def run(self, jaxpr, env, consts_env=None, last_use=None):
+    def run(self, jaxpr, env, live_outs=None):
+        """Emit ``jaxpr``; equations none of whose results reach a live output are
+        left out (``live_outs``: one flag per outvar, default all)."""
+        live_outs = [True] * len(jaxpr.outvars) if live_outs is None else live_outs
+        live = {v for v, keep in zip(jaxpr.outvars, live_outs) if keep and not _is_lit(v)}
+        kept = []
+        for eqn in reversed(jaxpr.eqns):
+            if any(o in live for o in eqn.outvars):
+                kept.append(eqn)
+                live.update(v for v in eqn.invars if not _is_lit(v))
+        kept.reverse()
         uses = {}
-        for i, eqn in enumerate(jaxpr.eqns):
+        for i, eqn in enumerate(kept):
             for v in eqn.invars:
                 if not _is_lit(v):
                     uses[v] = i
         for v in jaxpr.outvars:
             if not _is_lit(v):
-                uses[v] = len(jaxpr.eqns)
-        for i, eqn in enumerate(jaxpr.eqns):
-            self.eqn(eqn, env, uses, i)
+                uses[v] = len(kept)
+        for i, eqn in enumerate(kept):
+            self.eqn(eqn, env, uses, i, live)
 
-    def eqn(self, eqn, env, uses, i):
+    def eqn(self, eqn, env, uses, i, live=None):
         name = eqn.primitive.name
         outs = eqn.outvars
         if name in _CALLS:
@@ -221,9 +231,12 @@ class _Emitter:
                     r = s
                 sub_env[v] = r
             # an operand of the call may be updated in place inside only if it dies here
-            self.run(inner, sub_env)
+            live_outs = [live is None or o in live for o in outs]
+            self.run(inner, sub_env, live_outs)
             self.pinned -= pinned
-            for o, io in zip(outs, inner.outvars):
+            for o, io, keep in zip(outs, inner.outvars, live_outs):
+                if not keep:
+                    continue
                 r = self.read(sub_env, io)
                 if isinstance(r, str):
                     s = self.fresh((), o.aval.dtype)

@@ -92,9 +92,9 @@ def generate(tr: Traced, real: str = "double", rig_name: str = "") -> CSource:
             params.append((name, tuple(v.aval.shape), np.dtype(v.aval.dtype), np.asarray(val)))
     state = [(name, tuple(v.aval.shape), np.dtype(v.aval.dtype))
              for name, v in zip(tr.state_names, sj.jaxpr.invars[:n_s])]
-    names = [p[0] for p in params] + [s[0] for s in state] + [i[0] for i in INPUTS]
-    if len(set(names)) != len(names):  # pragma: no cover - key paths are unique
-        raise ValueError("generated field names collide")
+    for fields in ([p[0] for p in params], [s[0] for s in state] + ["params"]):
+        if len(set(fields)) != len(fields):  # pragma: no cover - key paths are unique
+            raise ValueError(f"generated field names collide: {sorted(fields)}")
 
     def pstore(name, v):
         return cgen.Storage(f"p->{name}", v.aval.shape, v.aval.dtype)
