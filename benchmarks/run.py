@@ -38,6 +38,10 @@ ibsoc_hifi_single_s    IBSOC on ``ehra-rig-v1``, hifi plant, 100-s sinusoidal ca
 reproduce_cold_s       ``ehra reproduce`` in a subprocess with an empty compilation cache
 reproduce_warm_s       the same again with the cache the cold run filled
 python_control_vs_ehra P0 in python-control (10 s, x10) over ``p0_single_s``
+ibsoc_c_us_per_step    the exported IBSOC step (``ehra export-controller``, float64 C,
+                       gcc -O2) per call, best of 5 passes over 20,000 steps
+                       (``benchmarks/controller_c.py``: every controller, state and code
+                       size, the JAX step for comparison; ``<name>_c_us_per_step``)
 ====================== ==============================================================
 """
 
@@ -72,6 +76,7 @@ TARGETS = {
     "ibsoc_hifi_single_s": 0.3,
     "p0_compile_s": 3.0,
     "reproduce_cold_s": 30.0,
+    "ibsoc_c_us_per_step": 2.0,
 }
 ANCHORS = {
     "p0_single_s": "C -O2 0.041 s, numba 0.038 s, plain jax scan 0.10 s",
@@ -87,6 +92,7 @@ FIGURES = (
     "ibsoc",
     "python_control",
     "reproduce",
+    "controller_c",
 )
 
 
@@ -389,6 +395,24 @@ def fig_python_control(horizon: float, out: dict, notes: dict):
     notes["python_control"] = f"python-control P0 run for {horizon:g} s, scaled to 100 s"
 
 
+def fig_controller_c(quick: bool, out: dict, notes: dict):
+    import controller_c
+
+    try:
+        figs = controller_c.measure(None, 5000 if quick else 20000, 5, with_jax=not quick)
+    except SystemExit as exc:
+        out["ibsoc_c_us_per_step"] = None
+        notes["controller_c"] = f"missing: {exc}"
+        return
+    for name, f in figs.items():
+        out[f"{name}_c_us_per_step"] = f["c_us_per_step"]
+        out[f"{name}_c_state_bytes"] = f["state_bytes"]
+        if "jax_scan_us" in f:
+            out[f"{name}_jax_scan_us_per_step"] = f["jax_scan_us"]
+    notes["controller_c"] = "benchmarks/controller_c.py: float64 C, gcc -O2, synthetic inputs" + (
+        " (quick: 5,000 steps, no JAX)" if quick else "")
+
+
 def _ehra_cmd() -> list[str]:
     return [sys.executable, "-m", "ehra.cli"]
 
@@ -513,6 +537,8 @@ def main(argv=None) -> int:
             fig_python_control(1.0 if quick else 10.0, figs, notes)
         if "reproduce" in only:
             fig_reproduce(tmp, quick, figs, notes)
+        if "controller_c" in only:
+            fig_controller_c(quick, figs, notes)
     if not quick:
         figs.pop("p0_single_s_100", None)
     meta["loadavg_end"] = list(os.getloadavg())

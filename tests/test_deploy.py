@@ -199,3 +199,17 @@ def test_cli_export_controller_c(tmp_path):
     header = (out / "ehra_pid.h").read_text()
     assert "double ehra_pid_step(ehra_pid_state *s, const ehra_pid_inputs *in);" in header
     assert "float ehra_pid_f32_step(" in (out / "ehra_pid_f32.h").read_text()
+
+
+def test_cli_run_with_controller_fmu(ibsoc_fmu, tmp_path):
+    import json
+
+    path, _ = ibsoc_fmu
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "ehra.cli", "run", "--controller", "ibsoc", "--duration", "0.5",
+                           "--controller-fmu", str(path), "--no-plots", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["controller"] == "fmu:ehra_ibsoc_controller"
+    assert meta["controller_fmu"]["path"] == str(path.resolve())

@@ -43,6 +43,7 @@ def configure(p):
     p.add_argument("--map", help="TOML map of the FMU variables (with --plant-fmu)")
     p.add_argument("--fmu-validation", choices=["strict", "warn"], default="strict",
                    help="strict: a finding of FMPy's validation rejects the FMU (default); warn: warn and run")
+    p.add_argument("--controller-fmu", help="close the loop with a controller FMU of ehra export-controller instead")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
         "--allow-large", action="store_true",
@@ -111,7 +112,13 @@ def main(args) -> int:
         table["plant"] = "fmu"
     rc = resolve(table)
     t0 = time.perf_counter()
-    if fmu is not None:
+    if getattr(args, "controller_fmu", None):
+        if fmu is not None:
+            raise ConfigError("--controller-fmu runs ehra's own plant: it does not combine with --plant-fmu")
+        from ..deploy.loop import simulate_controller_fmu
+
+        res = simulate_controller_fmu(rc.scenario, args.controller_fmu)
+    elif fmu is not None:
         from ..interop.fmu_plant import simulate_fmu
 
         res = simulate_fmu(
