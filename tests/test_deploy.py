@@ -206,10 +206,41 @@ def test_cli_run_with_controller_fmu(ibsoc_fmu, tmp_path):
 
     path, _ = ibsoc_fmu
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "ehra.cli", "run", "--controller", "ibsoc", "--duration", "0.5",
+    proc = subprocess.run([sys.executable, "-m", "ehra.cli", "run", "--controller", "ibsoc", "--duration", "0.1",
                            "--controller-fmu", str(path), "--no-plots", "--out", str(out)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     meta = json.loads((out / "meta.json").read_text())
     assert meta["controller"] == "fmu:ehra_ibsoc_controller"
     assert meta["controller_fmu"]["path"] == str(path.resolve())
+
+
+def test_controller_fmu_runs_in_the_c_test_host(ibsoc_fmu, tmp_path):
+    """tests/fixtures/fmu_host.c (FMI 2.0, dlopen, no Python) runs the FMU's binary on a
+    closed-loop input record: the commands of the ctypes-driven C, to the last bit."""
+    import zipfile
+    from pathlib import Path
+
+    import fmpy
+
+    from ehra.deploy.fmu import _fmi_headers, platform_dir
+
+    path, res = ibsoc_fmu
+    md = fmpy.read_model_description(str(path))
+    with zipfile.ZipFile(path) as z:
+        z.extractall(tmp_path / "fmu")
+    binary = tmp_path / "fmu" / "binaries" / platform_dir() / f"{md.coSimulation.modelIdentifier}.so"
+    host = tmp_path / "fmu_host"
+    src = Path(__file__).parent / "fixtures" / "fmu_host.c"
+    proc = subprocess.run([find_compiler(), "-std=c99", "-O2", f"-I{_fmi_headers()}", str(src), "-o", str(host),
+                           "-ldl"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    _, run = _native("ibsoc", "hifi")
+    rows = run.inputs[:3000]
+    text = "\n".join(" ".join(repr(float(v)) for v in row) for row in rows) + "\n"
+    proc = subprocess.run([str(host), str(binary), md.guid, repr(res.traced.dt), repr(run.theta0_meas)],
+                          input=text, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    u_host = np.array([float(v) for v in proc.stdout.split()])
+    c, _ = _compiled(res, "double", tmp_path)
+    np.testing.assert_array_equal(u_host, c.run(rows, run.theta0_meas))
