@@ -244,3 +244,31 @@ def test_controller_fmu_runs_in_the_c_test_host(ibsoc_fmu, tmp_path):
     u_host = np.array([float(v) for v in proc.stdout.split()])
     c, _ = _compiled(res, "double", tmp_path)
     np.testing.assert_array_equal(u_host, c.run(rows, run.theta0_meas))
+
+
+def test_controller_fmu_sources_build_with_fmpy(ibsoc_fmu, tmp_path):
+    """The FMU's sources/ alone (binaries removed) build with FMPy's own builder
+    (fmpy.build, CMake) into an FMU that simulates as the shipped binary does."""
+    import shutil
+    import zipfile
+
+    import fmpy
+
+    if shutil.which("cmake") is None:
+        pytest.skip("no cmake (FMPy's source-FMU builder needs it)")
+    from fmpy.build import build_platform_binary
+
+    path, _ = ibsoc_fmu
+    unz = tmp_path / "src"
+    with zipfile.ZipFile(path) as z:
+        z.extractall(unz)
+    shutil.rmtree(unz / "binaries")
+    build_platform_binary(unz)  # its own temporary build folder
+    rebuilt = tmp_path / "rebuilt.fmu"
+    with zipfile.ZipFile(rebuilt, "w") as z:
+        for f in sorted(unz.rglob("*")):
+            if f.is_file():
+                z.write(f, f.relative_to(unz).as_posix())
+    kw = dict(stop_time=0.01, start_values={"r1": 0.1, "p1": 5e6, "p2": 5e6})
+    np.testing.assert_allclose(fmpy.simulate_fmu(str(rebuilt), **kw)["u"], fmpy.simulate_fmu(str(path), **kw)["u"],
+                               rtol=1e-13, atol=1e-12)

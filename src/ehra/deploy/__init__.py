@@ -7,5 +7,6 @@ co-simulation FMU (:mod:`ehra.deploy.fmu`). See ``docs/deploy.md``.
 """
 
 from .export import export_controller, generate_sources, resolve_export
+from .loop import simulate_controller_fmu
 
-__all__ = ["export_controller", "generate_sources", "resolve_export"]
+__all__ = ["export_controller", "generate_sources", "resolve_export", "simulate_controller_fmu"]
