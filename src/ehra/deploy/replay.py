@@ -50,10 +50,8 @@ def native_run(scenario) -> NativeRun:
     """Run ``scenario`` natively (JAX) storing every step's controller inputs and command."""
     pr = prepare(scenario)
     sc = pr.scenario
-    sig = ("t", "u", "theta", "meas_theta", "meas_p1", "meas_p2")
     res = simulate(scenario.replace(store_every=1))
     s = res.signals
-    del sig
     n = s["u"].shape[0]
     t = np.arange(n) * pr.dt  # the loop's t = k dt
     refs = np.asarray(_refs(sc.reference, jnp.asarray(t)))

@@ -117,9 +117,8 @@ def leaf_names(tree, prefix: str = "") -> tuple:
 
 
 def make_functions(spec, rig):
-    """``(init, step)`` of the controller side as plain JAX functions of pytrees."""
-    dt_static = float(rig.control.sample_time)
-    del dt_static
+    """``(init, step)`` of the controller side as plain JAX functions of pytrees
+    (``rig``: :func:`controller_rig`'s, passed to both as ``crig``)."""
 
     def init(cparams, crig, theta0):
         return CtrlState(spec.init(cparams), sensor_init(jnp.asarray(theta0, float), crig),
