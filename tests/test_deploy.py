@@ -272,3 +272,19 @@ def test_controller_fmu_sources_build_with_fmpy(ibsoc_fmu, tmp_path):
     kw = dict(stop_time=0.01, start_values={"r1": 0.1, "p1": 5e6, "p2": 5e6})
     np.testing.assert_allclose(fmpy.simulate_fmu(str(rebuilt), **kw)["u"], fmpy.simulate_fmu(str(path), **kw)["u"],
                                rtol=1e-13, atol=1e-12)
+
+
+@needs_cc
+def test_users_registered_controller_exports(tmp_path):
+    """The custom controller of docs/controllers.md (registered as 'pff') exports and its C
+    equals its JAX step in a closed loop (2 s, design plant)."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "controllers.md").read_text()
+    block = re.findall(r"```python\n(.*?)```", text, flags=re.S)[0]
+    exec(compile(block, "docs/controllers.md", "exec"), {})
+    sc = _scenario("pff", "design", duration=2.0)
+    res, run = resolve_for(sc), native_run(sc)
+    c, _ = _compiled(res, "double", tmp_path)
+    err = command_error(c.run(run.inputs, run.theta0_meas), run.u)
+    assert err["max_abs"] <= 1e-12 * np.abs(run.u).max(), err
