@@ -131,6 +131,7 @@ class _Emitter:
         self.ct, self.lines, self.prefix, self.n = ct, lines, prefix, 0
         self.indent = 1
         self.pinned: set = set()  # ids of storage an inlined call must not update in place
+        self.dest: dict = {}  # jaxpr var -> the output storage it is computed into
 
     def fresh(self, shape, dtype) -> Storage:
         self.n += 1
@@ -138,6 +139,14 @@ class _Emitter:
         t = self.ct.of(dtype)
         self.w(f"{t} {st.name};" if not shape else f"{t} {st.name}[{st.size}];")
         return st
+
+    def out_for(self, var) -> Storage:
+        """Storage for the result ``var``: its destination when one was given (a function
+        output written in place, :func:`emit_function` ``direct``), else a fresh local."""
+        dst = self.dest.pop(var, None)
+        if dst is not None:
+            return dst
+        return self.fresh(var.aval.shape, var.aval.dtype)
 
     def w(self, line: str):
         self.lines.append("    " * self.indent + line)
@@ -272,7 +281,7 @@ class _Emitter:
         (o,) = eqn.outvars
         shape = o.aval.shape
         ins = [self.read(env, a) for a in eqn.invars]
-        out = self.fresh(shape, o.aval.dtype)
+        out = self.out_for(o)
 
         def body(idx):
             flat = self.flat_of(idx, shape)
@@ -360,7 +369,7 @@ class _Emitter:
     def op_broadcast_in_dim(self, eqn, env, uses, i):
         (o,), x = eqn.outvars, self.read(env, eqn.invars[0])
         shape = o.aval.shape
-        out = self.fresh(shape, o.aval.dtype)
+        out = self.out_for(o)
         bd = eqn.params["broadcast_dimensions"]
         in_shape = eqn.invars[0].aval.shape
         st = _strides(in_shape)
@@ -374,7 +383,7 @@ class _Emitter:
 
     def _flatcopy(self, eqn, env):
         (o,), x = eqn.outvars, self.read(env, eqn.invars[0])
-        out = self.fresh(o.aval.shape, o.aval.dtype)
+        out = self.out_for(o)
         self._copy_map(out, x, (out.size,) if o.aval.shape else (), lambda idx: idx[0] if idx else "0")
         env[o] = out
 
@@ -393,7 +402,7 @@ class _Emitter:
         start = eqn.params["start_indices"]
         strides = eqn.params["strides"] or (1,) * len(in_shape)
         st = _strides(in_shape)
-        out = self.fresh(o.aval.shape, o.aval.dtype)
+        out = self.out_for(o)
         self._copy_map(out, x, o.aval.shape, lambda idx: " + ".join(
             f"({start[d]} + {idx[d]} * {strides[d]}) * {st[d]}" for d in range(len(in_shape))) or "0")
         env[o] = out
@@ -416,7 +425,7 @@ class _Emitter:
         in_shape = eqn.invars[0].aval.shape
         sizes = eqn.params["slice_sizes"]
         starts = self._starts(env, eqn.invars[1:], in_shape, sizes)
-        out = self.fresh(o.aval.shape, o.aval.dtype)
+        out = self.out_for(o)
         st = _strides(in_shape)
         self._copy_map(out, x, o.aval.shape, lambda idx: " + ".join(
             f"({starts[d]} + {idx[d]}) * {st[d]}" for d in range(len(in_shape))) or "0")
@@ -434,7 +443,7 @@ class _Emitter:
         if dies:
             out = x  # in place: the operand is not read again
         else:
-            out = self.fresh(in_shape, o.aval.dtype)
+            out = self.out_for(o)
             self._copy_map(out, x, (out.size,), lambda idx: idx[0])
         st = _strides(in_shape)
 
@@ -448,7 +457,7 @@ class _Emitter:
     def _concat(self, eqn, env, dim):
         (o,) = eqn.outvars
         shape = o.aval.shape
-        out = self.fresh(shape, o.aval.dtype)
+        out = self.out_for(o)
         off = 0
         for a in eqn.invars:
             x = self.read(env, a)
@@ -470,7 +479,7 @@ class _Emitter:
         (o,) = eqn.outvars
         axis = eqn.params["axis"]
         shape = o.aval.shape
-        out = self.fresh(shape, o.aval.dtype)
+        out = self.out_for(o)
         in_shape = eqn.invars[0].aval.shape
         for j, a in enumerate(eqn.invars):
             x = self.read(env, a)
@@ -487,7 +496,7 @@ class _Emitter:
     def op_iota(self, eqn, env, uses, i):
         (o,) = eqn.outvars
         shape, dim = o.aval.shape, eqn.params["dimension"]
-        out = self.fresh(shape, o.aval.dtype)
+        out = self.out_for(o)
         t = self.ct.of(o.aval.dtype)
 
         def body(idx):
@@ -501,7 +510,7 @@ class _Emitter:
         perm = eqn.params["permutation"]
         in_shape = eqn.invars[0].aval.shape
         st = _strides(in_shape)
-        out = self.fresh(o.aval.shape, o.aval.dtype)
+        out = self.out_for(o)
         self._copy_map(out, x, o.aval.shape, lambda idx: " + ".join(
             f"{idx[k]} * {st[perm[k]]}" for k in range(len(perm))) or "0")
         env[o] = out
@@ -516,7 +525,7 @@ class _Emitter:
         afree = [d for d in range(len(ash)) if d not in lc]
         bfree = [d for d in range(len(bsh)) if d not in rc]
         cshape = tuple(ash[d] for d in lc)
-        out = self.fresh(o.aval.shape, o.aval.dtype)
+        out = self.out_for(o)
         sa, sb = _strides(ash), _strides(bsh)
         zero = _lit(0, o.aval.dtype, self.ct)
 
@@ -552,7 +561,7 @@ class _Emitter:
         (o,), x = eqn.outvars, self.read(env, eqn.invars[0])
         axes = tuple(eqn.params["axes"])
         in_shape = eqn.invars[0].aval.shape
-        out = self.fresh(o.aval.shape, o.aval.dtype)
+        out = self.out_for(o)
         kept = [d for d in range(len(in_shape)) if d not in axes]
         red_shape = tuple(in_shape[d] for d in axes)
         st = _strides(in_shape)
@@ -617,16 +626,30 @@ def check_supported(closed, what: str) -> None:
         )
 
 
-def emit_function(closed, in_storage: list, out_storage: list, ct: CType, prefix: str = "v") -> list[str]:
+def emit_function(closed, in_storage: list, out_storage: list, ct: CType, prefix: str = "v",
+                  direct: bool = False) -> list[str]:
     """C statements computing ``closed`` (a ClosedJaxpr) from ``in_storage`` into
     ``out_storage`` (one :class:`Storage` per invar / outvar; an output may alias an
     input of the same storage, then it is updated in place or left alone).
+
+    ``direct``: compute each output of a top-level equation straight into its output
+    storage (no local copy; no stack for an initial memory). Only valid when no input
+    reads an output's storage (``init``, whose inputs are the parameters).
 
     Returns the lines of the function body (indented one level)."""
     check_supported(closed, "traced function")
     lines: list = []
     em = _Emitter(ct, lines, prefix)
     jaxpr = closed.jaxpr
+    if direct:
+        produced = {o for e in jaxpr.eqns for o in e.outvars}
+        seen = set()
+        for v, dst in zip(jaxpr.outvars, out_storage):
+            if _is_lit(v):
+                continue
+            if v in produced and v not in seen:
+                em.dest[v] = dst
+            seen.add(v)
     env = {}
     for cv, c in zip(jaxpr.constvars, closed.consts):
         env[cv] = em.const(c)

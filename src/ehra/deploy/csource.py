@@ -105,7 +105,7 @@ def generate(tr: Traced, real: str = "double", rig_name: str = "") -> CSource:
                  for n, v, keep in zip(tr.param_names, sj.jaxpr.invars[n_s + tr.n_inputs:], p_used)]
     s_store = [cgen.Storage(f"s->{n}", shp, dt, owner=f"state:{i}") for i, (n, shp, dt) in enumerate(state)]
     theta0 = cgen.Storage("theta0", (), np.float64)
-    init_body = cgen.emit_function(ij, p_store_i + [theta0], s_store, ct, prefix="a")
+    init_body = cgen.emit_function(ij, p_store_i + [theta0], s_store, ct, prefix="a", direct=True)
     inputs = [cgen.Storage(f"in->{n}", (), np.float64) for n, _, _ in INPUTS]
     u_out = cgen.Storage("u_out", (), np.float64)
     step_body = cgen.emit_function(sj, s_store + inputs + p_store_s, [u_out] + s_store, ct, prefix="b")
