@@ -1,4 +1,10 @@
 import dataclasses
+import os
+
+# An unexpected exception in `ehra.cli.main` (a bug) propagates with its traceback in the
+# tests, here and in the `ehra` subprocesses they start, instead of the one-paragraph
+# report and exit code 70 a user gets (tests/test_errors.py checks that report).
+os.environ.setdefault("EHRA_DEBUG", "1")
 
 import pytest
 

@@ -117,3 +117,86 @@ def test_batch_structure_mismatch():
 def test_store_every_must_divide():
     with pytest.raises(ConfigError, match="store_every = 3 does not divide the 100 control steps"):
         simulate(None, "pid", "sinusoidal", duration=0.1, store_every=3)
+
+
+# --------------------------------------------------------------- the top-level handler
+
+
+@pytest.fixture
+def boom_command(monkeypatch):
+    """A subcommand ``boom`` whose entry raises what the test puts in ``raised`` (added
+    the way any subcommand is: an entry of ``ehra.cli.COMMANDS``)."""
+    import sys
+    import types
+
+    from ehra import cli
+
+    raised = []
+    mod = types.ModuleType("ehra_test_boom")
+    mod.configure = lambda p: p.add_argument("--x", default="1")
+
+    def main(args):
+        import warnings
+
+        warnings.warn("the boom is loud")
+        raise raised[0]
+
+    mod.main = main
+    monkeypatch.setitem(sys.modules, "ehra_test_boom", mod)
+    monkeypatch.setitem(cli.COMMANDS, "boom", ("ehra_test_boom", "raise"))
+    return raised
+
+
+def test_an_unexpected_exception_is_one_paragraph_and_exit_70(boom_command, monkeypatch, capsys):
+    from ehra.cli import EXIT_INTERNAL, main
+
+    monkeypatch.delenv("EHRA_DEBUG", raising=False)
+    boom_command.append(ZeroDivisionError("float division by zero"))
+    with pytest.warns(UserWarning, match="the boom is loud"):
+        rc = main(["boom", "--x", "a b"])
+    err = capsys.readouterr().err
+    assert rc == EXIT_INTERNAL == 70
+    assert "Traceback" not in err and err.count("\n") == 1, err  # one paragraph
+    assert err.startswith("ehra boom: internal error: ZeroDivisionError: float division by zero.")
+    assert "report it" in err and "`ehra boom --x 'a b'`" in err and "EHRA_DEBUG=1" in err
+
+
+def test_with_ehra_debug_the_exception_propagates(boom_command, monkeypatch):
+    from ehra.cli import main
+
+    monkeypatch.setenv("EHRA_DEBUG", "1")
+    boom_command.append(ZeroDivisionError("float division by zero"))
+    with pytest.warns(UserWarning), pytest.raises(ZeroDivisionError):
+        main(["boom"])
+
+
+def test_user_errors_and_interrupts_keep_their_exit_codes(boom_command, monkeypatch, capsys):
+    from ehra.cli import main
+
+    monkeypatch.delenv("EHRA_DEBUG", raising=False)
+    for exc, code, text in [(ConfigError("x = 1: expected 2"), 2, "ehra boom: error: x = 1: expected 2"),
+                            (KeyboardInterrupt(), 130, "ehra boom: interrupted")]:
+        boom_command[:] = [exc]
+        with pytest.warns(UserWarning):
+            assert main(["boom"]) == code
+        assert capsys.readouterr().err.strip() == text
+
+
+def test_warnings_print_as_one_ehra_line_without_source(boom_command, monkeypatch, capsys):
+    """From the command line (``main()`` reading ``sys.argv``) a warning is
+    ``ehra: warning: MESSAGE``, not Python's ``FILE:LINE: UserWarning`` plus a source line."""
+    import sys
+    import warnings
+
+    from ehra.cli import main
+
+    monkeypatch.delenv("EHRA_DEBUG", raising=False)
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # restored after the test
+    monkeypatch.setattr(sys, "argv", ["ehra", "boom"])
+    boom_command.append(ConfigError("bad"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert main() == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[0] == "ehra: warning: the boom is loud", err
+    assert ".py:" not in err and "UserWarning" not in err

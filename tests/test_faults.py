@@ -768,3 +768,36 @@ def test_study_seeds_are_checked_like_run_seeds(reproduced, capsys):
     study, _ = reproduced
     assert _cli("reproduce", "--study", study, "--out", study.parent / "x", "--seed", str(2**63), "--quiet") == 2
     assert "[0, 2^63)" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- ehra excite
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--amplitude", "-1"], "--amplitude -1.0: expected a positive finite number"),
+    (["--amplitude", "nan"], "--amplitude nan"),
+    (["--f-max", "2000"], "Nyquist frequency 500 Hz"),
+    (["--f-max", "1e6"], "Nyquist frequency 500 Hz"),
+    (["--duration", "1e9"], "--allow-large"),
+    (["--kind", "steps", "--seed", "-5"], "--seed -5: expected an integer in [0, 2^63)"),
+    (["--kind", "steps", "--hold", "1e-9"], "--hold 1e-09 s is shorter than the sample time"),
+    (["--lead-in", "nan"], "--lead-in nan"),
+    (["--period", "1e9"], "--period 1000000000.0 s: expected at most"),
+], ids=["amp-neg", "amp-nan", "fmax-2000", "fmax-1e6", "duration-1e9", "seed-neg", "hold-tiny", "lead-nan",
+        "period-huge"])
+def test_bad_excite_inputs_are_clear_errors(tmp_path, capsys, args, needle):
+    rc = _cli("excite", "--out", tmp_path / "o", *args)
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("ehra excite: error: ") and needle in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_excite_amplitude_within_the_limits_is_what_the_summary_says(tmp_path, capsys):
+    """The peak pump speed and pressure that ``excite.json`` reports for a given amplitude
+    are within the rig's limits (with the amplitude's sign fixed, they are |A| times the
+    unit shape's)."""
+    out = tmp_path / "o"
+    assert _cli("excite", "--out", out, "--duration", "3", "--amplitude", "0.05", "--f-max", "2") == 0
+    lim = json.loads((out / "excite.json").read_text())["limits"]
+    assert lim["peak_pump_speed_rad_s"] <= lim["speed_limit_rad_s"]
+    assert 0 < lim["peak_pressure_difference_pa"] <= lim["pressure_limit_pa"]

@@ -16,7 +16,8 @@
 * :func:`progress_bar`: the one progress bar (tqdm) of the long commands.
 
 Exit codes of the ``ehra`` commands: 0 done, 1 done but runs failed (or every run of a
-study failed), 2 bad input or an output that cannot be written, 130 interrupted (SIGINT,
+study failed), 2 bad input or an output that cannot be written, 70 internal error (a bug;
+``ehra.cli.main``), 130 interrupted (SIGINT,
 Ctrl-C), 143 terminated (SIGTERM).
 """
 

@@ -97,7 +97,80 @@ def markdown_help(width: int = 100) -> str:
     return "\n".join(out) + "\n"
 
 
+#: exit code of an unexpected error (a bug in ehra): ``EX_SOFTWARE`` of ``sysexits.h``
+EXIT_INTERNAL = 70
+#: where an unexpected error is to be reported
+REPORT_TO = "the ehra issue tracker (the project's repository)"
+#: set (to anything but "" or "0") to let an unexpected exception propagate with its traceback
+DEBUG_ENV = "EHRA_DEBUG"
+
+
+def _debug() -> bool:
+    import os
+
+    return os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """``ehra: warning: MESSAGE`` on stderr: no source file, line or code (a warning of
+    a command is a message to its user, not a traceback)."""
+    stream = file if file is not None else sys.stderr
+    name = category.__name__
+    kind = "" if name in ("UserWarning", "RuntimeWarning") else f" ({name})"
+    try:
+        stream.write(f"ehra: warning: {message}{kind}\n")
+    except (OSError, ValueError):  # stderr closed
+        pass
+
+
+def internal_error_report(command: str, argv, exc: BaseException) -> str:
+    """The one-paragraph report of an unexpected exception: what failed, the command
+    and where to report it (``ehra`` exits with :data:`EXIT_INTERNAL`)."""
+    import shlex
+
+    line = "ehra " + " ".join(shlex.quote(str(a)) for a in argv)
+    text = " ".join(str(exc).split())
+    text = text if len(text) <= 300 else text[:280] + " ..."
+    what = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return (f"ehra {command}: internal error: {what}. This is a bug in ehra, not a problem with your input. "
+            f"Please report it to {REPORT_TO} with this message and the command `{line}` "
+            f"(run it again with {DEBUG_ENV}=1 for the traceback).")
+
+
 def main(argv=None) -> int:
+    """Run ``ehra ARGS`` (``argv``, default ``sys.argv[1:]``) and return its exit code
+    (``docs/security.md``): 0 done, 1 done but runs failed, 2 bad input or an output
+    that cannot be written, 70 an internal error (a bug: one paragraph, no traceback,
+    unless ``$EHRA_DEBUG`` is set), 130 interrupted, 143 terminated.
+
+    Called from the command line (``argv`` None), warnings print as
+    ``ehra: warning: ...``; called with ``argv`` (tests, scripts) the caller's warning
+    handling is left as it is.
+    """
+    import warnings
+
+    if argv is None:
+        warnings.showwarning = _show_warning
+    from .._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated
+
+    argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
+    command = next((a for a in argv if a in COMMANDS), "?")
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # also while JAX and the subcommand are imported
+        print(f"ehra {command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Terminated:
+        print(f"ehra {command}: terminated (SIGTERM)", file=sys.stderr)
+        return EXIT_TERMINATED
+    except Exception as exc:  # anything not caught by _main is a bug in ehra: one paragraph, exit 70
+        if _debug():
+            raise
+        print(internal_error_report(command, argv, exc), file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _main(argv) -> int:
     from .._atomic import describe_os_error
     from .._cache import enable_compilation_cache
     from .._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, install_sigterm

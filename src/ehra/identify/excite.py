@@ -49,7 +49,7 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ["ExciteSpec", "Excitation", "excite", "KINDS"]
+__all__ = ["ExciteSpec", "Excitation", "excite", "KINDS", "MAX_SYNTHESIS"]
 
 KINDS = ("multisine", "prbs", "chirp", "steps")
 
@@ -79,18 +79,60 @@ class ExciteSpec:
             raise ConfigError(f"--kind {self.kind!r}: expected one of {list(KINDS)}")
         if self.target not in ("reference", "pump"):
             raise ConfigError(f"--target {self.target!r}: expected 'reference' or 'pump'")
-        for name in ("duration", "f_min", "f_max", "hold"):
+        for name in ("duration", "f_min", "f_max", "hold", "period", "ramp", "amplitude", "sample_time"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise ConfigError(f"--{name.replace('_', '-')} {v!r}: expected a positive number")
+            if v is None and name in ("period", "ramp", "amplitude", "sample_time"):
+                continue
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0):
+                what = (" (the signal's sign is its shape's: a negative amplitude is the same excitation, "
+                        "inverted)" if name == "amplitude" else "")
+                raise ConfigError(f"--{name.replace('_', '-')} {v!r}: expected a positive finite number{what}")
         if self.f_min >= self.f_max:
             raise ConfigError(f"--f-min {self.f_min:g} Hz >= --f-max {self.f_max:g} Hz: expected f_min < f_max")
         for name in ("stroke_fraction", "speed_fraction", "pressure_fraction"):
             v = getattr(self, name)
-            if not (0 < v <= 1):
-                raise ConfigError(f"{name} = {v!r}: expected a fraction in (0, 1]")
-        if self.lead_in < 0 or self.lead_in >= self.duration:
-            raise ConfigError(f"--lead-in {self.lead_in!r} s: expected 0 <= lead-in < duration")
+            if not (isinstance(v, (int, float)) and 0 < v <= 1):
+                raise ConfigError(f"--{name.replace('_', '-')} {v!r}: expected a fraction in (0, 1]")
+        if not (isinstance(self.lead_in, (int, float)) and 0 <= self.lead_in < self.duration):
+            raise ConfigError(f"--lead-in {self.lead_in!r} s: expected 0 <= lead-in < duration ({self.duration:g} s)")
+        if self.period is not None and self.period > self.duration - self.lead_in + 1e-12:
+            raise ConfigError(f"--period {self.period!r} s: expected at most the duration minus the lead-in "
+                              f"({self.duration - self.lead_in:g} s)")
+        if not (isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool)
+                and 0 <= self.seed < 2**63):
+            raise ConfigError(f"--seed {self.seed!r}: expected an integer in [0, 2^63)")
+
+    def check_grid(self, dt: float, substeps: int = 1, allow_large: bool = False) -> int:
+        """Check the settings against the sample time ``dt`` [s] and return the number of
+        samples: ``f_max`` at most the Nyquist frequency ``1/(2 dt)``, ``hold`` and the
+        ramp at least one sample, the record within the cost guard (:mod:`ehra._guard`,
+        as the closed-loop run of ``run.toml``; ``substeps`` its integrator substeps),
+        and a multisine's synthesis (frequencies x samples) at most
+        :data:`MAX_SYNTHESIS`."""
+        from .._guard import check_cost
+
+        nyquist = 0.5 / dt
+        if self.f_max > nyquist * (1 + 1e-12):
+            raise ConfigError(f"--f-max {self.f_max:g} Hz is above the Nyquist frequency {nyquist:g} Hz of the "
+                              f"sample time {dt:g} s: expected at most {nyquist:g} Hz")
+        for name in ("hold", "ramp"):
+            v = getattr(self, name)
+            if v is not None and v < dt * (1 - 1e-12):
+                raise ConfigError(f"--{name} {v!r} s is shorter than the sample time {dt:g} s: expected at least that")
+        n = int(round(self.duration / dt)) + 1
+        check_cost(n, substeps, allow_large=allow_large)
+        if self.kind == "multisine":
+            period = self.period or (self.duration - self.lead_in)
+            work = float(np.floor(self.f_max * period)) * n
+            if work > MAX_SYNTHESIS and not allow_large:
+                raise ConfigError(
+                    f"a multisine of about {self.f_max * period:.3g} frequencies over {n} samples ({work:.3g} cosine "
+                    f"evaluations) exceeds the limit {MAX_SYNTHESIS:.3g}: lower --f-max or shorten --duration/--period")
+        return n
+
+
+#: most cosine evaluations (frequencies x samples) of one multisine (about 10 s of one core)
+MAX_SYNTHESIS = 1e9
 
 
 @dataclass
@@ -202,7 +244,8 @@ def _shape(t, spec):
 
 
 def excite(rig, spec: ExciteSpec | None = None, **kwargs) -> Excitation:
-    """An excitation of ``spec`` (or the :class:`ExciteSpec` fields as keywords) for ``rig``.
+    """An excitation of ``spec`` (or the :class:`ExciteSpec` fields as keywords) for ``rig``;
+    ``allow_large=True`` (keyword) lifts the size limits of :meth:`ExciteSpec.check_grid`.
 
     Returns
     -------
@@ -211,9 +254,10 @@ def excite(rig, spec: ExciteSpec | None = None, **kwargs) -> Excitation:
         and every limit (module docstring) in ``limits`` [rad or rad/s], with the one
         that bound named in ``limits["binding"]``.
     """
+    allow_large = kwargs.pop("allow_large", False)
     spec = spec or ExciteSpec(**kwargs)
     dt = float(spec.sample_time or rig.control.sample_time)
-    n = int(round(spec.duration / dt)) + 1
+    n = spec.check_grid(dt, int(rig.control.substeps), allow_large=allow_large)
     t = np.arange(n) * dt
     s, freqs = _shape(t, spec)
     a = rig.actuator
