@@ -576,10 +576,23 @@ def _run_err(capsys, *args):
     (["--case", "multistep", "--set", 'reference.levels=[0.1, "high"]'], "reference.levels[1]"),
     (["--set", "a=" + "[" * 5000 + "]" * 5000], "nested too deeply"),
     (["--duration", "1e6"], "--allow-large"),
-    (["--set", "delay_steps=1000000000"], "delay buffer"),
+    (["--set", "delay_steps=1000000000"], "never reach the plant"),
+    (["--set", "delay_steps=100000"], "delay_steps = 100000 is not shorter than the run (1000 control steps)"),
     (["--set", "rig.control.substeps=100000000"], "integrator steps"),
+    (["--set", f"rig.valves.laminar_pressure={2**63}"], "ValveBlock.laminar_pressure = 9.223372036854776e+18 Pa is "
+                                                         "implausible"),
+    (["--set", "rig.sensors.pressure_full_scale=2.5e13"], "Sensors.pressure_full_scale = 25000000000000.0 Pa is "
+                                                          "implausible"),
+    (["--set", "rig.pump.rated_speed=1e-320"], "Pump.rated_speed = 1e-320 rad/s is implausible"),
+    (["--set", "rig.sensors.velocity_filter_hz=2e32"], "Sensors.velocity_filter_hz = 2e+32 Hz is implausible"),
+    (["--set", "rig.actuator.volume_1=1e6"], "Actuator.volume_1 = 1000000.0 m^3 is implausible"),
+    (["--set", "rig.pump.rated_pressure=1e308"], "Pump.rated_pressure = 1e+308 Pa is implausible"),
+    (["--set", f"rig.fluid.bulk_modulus_liquid={2**63}"], "Fluid.bulk_modulus_liquid = 9.223372036854776e+18 Pa is "
+                                                          "implausible"),
 ], ids=["seed-2^63", "seed-neg", "substeps-0", "bits-0", "bits-2000", "step-times-text", "steps-mismatch",
-        "levels-text", "deep", "duration-1e6", "delay-1e9", "substeps-1e8"])
+        "levels-text", "deep", "duration-1e6", "delay-1e9", "delay-longer-than-run", "substeps-1e8",
+        "laminar-2^63", "full-scale-2.5e13", "rated-speed-1e-320", "filter-2e32", "volume-1e6", "rated-p-1e308",
+        "bulk-2^63"])
 def test_bad_run_inputs_are_clear_errors(tmp_path, capsys, args, needle):
     err = _run_err(capsys, "--out", tmp_path / "o", *args)
     assert needle in err
@@ -670,6 +683,16 @@ def test_fmu_members_with_absolute_paths_or_a_huge_size_are_refused(tmp_path, mo
     corrupt.write_bytes(bytes(data))
     with pytest.raises(FmuError, match="CRC|corrupt"):
         inspect_fmu(corrupt, {})
+    deflated = tmp_path / "zlib.fmu"  # a deflated member whose compressed stream is broken (zlib.error)
+    with zipfile.ZipFile(deflated, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("modelDescription.xml", "<fmiModelDescription/>")
+        zf.writestr("binaries/blob", bytes(range(256)) * 400)
+    data = bytearray(deflated.read_bytes())
+    start = data.find(b"binaries/blob") + len("binaries/blob") + 20
+    data[start:start + 40] = b"\xff" * 40
+    deflated.write_bytes(bytes(data))
+    with pytest.raises(FmuError, match="corrupt"):
+        inspect_fmu(deflated, {})
 
 
 def test_unmapped_fmu_disturbance_inputs_are_warned_about():
@@ -801,3 +824,118 @@ def test_excite_amplitude_within_the_limits_is_what_the_summary_says(tmp_path, c
     lim = json.loads((out / "excite.json").read_text())["limits"]
     assert lim["peak_pump_speed_rad_s"] <= lim["speed_limit_rad_s"]
     assert 0 < lim["peak_pressure_difference_pa"] <= lim["pressure_limit_pa"]
+
+
+def test_plausibility_bounds_in_the_docs_are_the_code_s():
+    import re
+
+    from ehra.params import PLAUSIBLE
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
+    rows = dict((m[1], (float(m[2]), float(m[3]))) for m in re.finditer(r"^\| `(\w+\.\w+)` \| (\S+) \| (\S+) \|$",
+                                                                       text.split("## 7. Plausibility bounds")[1], re.M))
+    assert rows == PLAUSIBLE
+    from ehra.presets import get_preset  # every preset lies within the bounds (constructing it checks)
+
+    get_preset("ehra-rig-v1")
+
+
+@pytest.mark.parametrize("out, needle", [
+    ("", "--out '': expected a folder name"),
+    (".", "--out '.' is the current folder or one above it"),
+    ("..", "--out '..' is the current folder or one above it"),
+], ids=["empty", "dot", "dotdot"])
+def test_out_that_is_empty_or_the_current_folder_is_refused(tmp_path, monkeypatch, capsys, out, needle):
+    (tmp_path / "here").mkdir()
+    monkeypatch.chdir(tmp_path / "here")
+    for cmd in (["excite", "--duration", "3"], ["run", "--duration", "1", "--no-plots"]):
+        rc = _cli(*cmd, "--out", out)
+        err = capsys.readouterr().err
+        assert rc == 2 and needle in err and "Traceback" not in err, err
+    assert sorted(os.listdir(tmp_path)) == ["here"] and os.listdir(tmp_path / "here") == []
+
+
+def test_a_read_only_out_folder_is_not_replaced(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert _cli("excite", "--out", out, "--duration", "3") == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    out.chmod(0o555)
+    try:
+        rc = _cli("excite", "--out", out, "--duration", "3", "--f-max", "4")
+        err = capsys.readouterr().err
+    finally:
+        out.chmod(0o755)
+    assert rc == 2 and "is a read-only folder" in err, err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before and _tmp_siblings(out) == []
+
+
+def test_a_folder_given_as_an_input_file_is_named_a_folder(tmp_path, capsys):
+    d = tmp_path / "adir"
+    d.mkdir()
+    for args, what in [(["run", "--config", d], "config file"), (["run", "--gains", d], "config file"),
+                       (["identify", d, "--params", "actuator.inertia"], "record")]:
+        rc = _cli(*args, "--out", tmp_path / "o")
+        err = capsys.readouterr().err
+        assert rc == 2 and f"{what} {str(d)!r} is a folder: expected a file" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_huge_config_file_is_refused_before_it_is_parsed(tmp_path, capsys):
+    from ehra.config import MAX_BYTES
+
+    p = tmp_path / "huge.toml"
+    with open(p, "w") as fh:  # valid TOML, over the size limit: refused by its size, not parsed
+        fh.write("# " + "x" * (MAX_BYTES + 10) + "\n")
+    rc = _cli("run", "--config", p, "--out", tmp_path / "o")
+    err = capsys.readouterr().err
+    assert rc == 2 and "MiB: expected at most 8 MiB" in err, err
+
+
+_COMPILE_ONE = """
+import signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit: the write fails (EFBIG) instead of a kill
+from ehra._cache import enable_compilation_cache
+enable_compilation_cache(sys.argv[1])
+import jax, jax.numpy as jnp
+print(float(jax.jit(lambda x: jnp.sin(x) * 3.0 + jnp.cos(2.0 * x))(jnp.arange(7.0)).sum()))
+"""
+
+
+@pytest.mark.filterwarnings("ignore:os.fork")
+def test_a_cache_write_cut_short_leaves_no_truncated_entry(tmp_path):
+    """Under a file-size limit JAX's cache entry cannot be written whole; ehra's atomic
+    cache writes leave no entry then, so the next run reads nothing broken (and does not
+    warn about a cache entry it cannot read)."""
+    cache = tmp_path / "cache"
+    cmd = [PY, "-c", _COMPILE_ONE, str(cache)]
+    first = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300, preexec_fn=_fsize_limit(2000))
+    assert first.returncode == 0, first.stderr
+    assert [p.name for p in cache.iterdir() if p.name.endswith("-cache") and p.stat().st_size <= 2000] == []
+    assert [p.name for p in cache.iterdir() if ".ehra-tmp-" in p.name] == []
+    second = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0 and second.stdout == first.stdout, second.stderr
+    assert "Error reading persistent compilation cache" not in second.stderr, second.stderr
+
+
+def test_a_sweep_linspace_with_a_billion_points_is_refused_before_allocating(tmp_path, capsys):
+    from ehra.studies.sweep.parse import MAX_AXIS_POINTS
+
+    items = AXIS_J.replace("values = [0.1, 0.12]", "linspace = [0.1, 0.2, 1000000000]")
+    rc = _cli("sweep", _study_file(tmp_path, items=items), "--out", tmp_path / "o")
+    err = capsys.readouterr().err
+    assert rc == 2 and "linspace[2]" in err and f"{MAX_AXIS_POINTS}" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_csv_reference_with_a_million_rows_is_refused_while_it_is_read(tmp_path, capsys):
+    from ehra.references import MAX_CSV_ROWS
+
+    p = tmp_path / "ref.csv"
+    n = 1_000_000
+    t = [f"{i * 1e-4:.4f},0.0" for i in range(n)]
+    p.write_text("time,angle\n" + "\n".join(t) + "\n")
+    rc = _cli("run", "--set", "reference.kind='csv'", "--set", f"reference.path='{p}'", "--duration", "1",
+              "--out", tmp_path / "o", "--no-plots")
+    err = capsys.readouterr().err
+    assert rc == 2 and f"more than {MAX_CSV_ROWS} samples" in err, err
+    assert not (tmp_path / "o").exists()

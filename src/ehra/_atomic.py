@@ -112,14 +112,25 @@ def recover(out: Path) -> None:
 def check_out_dir(out, what: str = "--out", owned=None) -> Path:
     """Check that ``out`` can be an output folder *before* any work is done.
 
-    Raises :class:`OutputError` when ``out`` is an existing file, when its parent cannot
-    be created or written to, or (``owned`` given: glob patterns of the files the command
+    Raises :class:`OutputError` when ``out`` is empty, the current folder or one above
+    it, an existing file or a read-only folder, when its parent cannot be created or
+    written to, or (``owned`` given: glob patterns of the files the command
     writes) when ``out`` is a non-empty folder without an ehra ``manifest.json`` holding
     files that do not match ``owned`` (replacing it would delete the user's files).
     """
+    text = str(out)
+    if not text.strip():
+        raise OutputError(f"{what} {text!r}: expected a folder name (the output replaces the whole folder)")
     out = Path(out)
+    here = Path.cwd().resolve()
+    if out.resolve() in (here, *here.parents) or out.name in ("", ".", ".."):
+        raise OutputError(f"{what} {text!r} is the current folder or one above it, which the output would replace "
+                          "as a whole: expected a new folder, e.g. ./out")
     if out.exists() and not out.is_dir():
         raise OutputError(f"{what} {str(out)!r} is a file: expected a folder (or a path that does not exist)")
+    if out.is_dir() and (not out.stat().st_mode & 0o200 or not os.access(out, os.W_OK | os.X_OK)):  # root too
+        raise OutputError(f"{what} {str(out)!r} is a read-only folder, which the output would replace: make it "
+                          "writable (chmod u+w) to replace it, or choose another folder")
     if owned is not None and out.is_dir() and not (out / MANIFEST).is_file():
         foreign = sorted(p.name for p in out.iterdir() if not any(p.match(g) for g in owned))
         if foreign:

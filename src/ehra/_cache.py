@@ -10,6 +10,9 @@
   it. On a simulation loop of a few hundred scalar operations per step this is the
   difference between ~40x and ~1.5x the time of the same loop in C (measurements in
   ``docs/performance.md``).
+* :func:`atomic_cache_writes` makes JAX write each cache entry to a temporary file and
+  rename it into place, so a write cut short (a full disk, a file-size limit, a kill)
+  leaves no truncated entry that every later run would fail to read and warn about.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["cache_dir", "enable_compilation_cache", "unsafe_cache_reason", "configure_xla_cpu", "SMALL_LOOP_BYTES"]
+__all__ = ["cache_dir", "enable_compilation_cache", "unsafe_cache_reason", "configure_xla_cpu", "SMALL_LOOP_BYTES",
+           "atomic_cache_writes"]
 
 #: Loops whose HLO cost analysis accesses fewer bytes than this are compiled into one
 #: kernel by XLA:CPU (its default is 1 kB, which excludes every closed loop of ehra).
@@ -79,10 +83,58 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
             "native code; see docs/security.md)", stacklevel=2,
         )
         return None
+    atomic_cache_writes()
     jax.config.update("jax_compilation_cache_dir", str(directory))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return directory
+
+
+_TMP_MARK = ".ehra-tmp-"
+
+
+def atomic_cache_writes() -> bool:
+    """Make JAX's file cache (``jax._src.lru_cache.LRUCache``, a private class) write
+    each entry atomically: the bytes go to ``.KEY-cache.ehra-tmp-PID`` in the cache
+    folder, are flushed, and the file is renamed to ``KEY-cache``; on an error the
+    temporary file is deleted and the error propagates (JAX then warns once and
+    compiles without caching). Only the default, eviction-free local cache is changed.
+
+    Returns whether the writes are atomic (False if this JAX has no such class)."""
+    try:
+        from jax._src import lru_cache
+    except ImportError:  # pragma: no cover - another JAX layout
+        return False
+    cls = getattr(lru_cache, "LRUCache", None)
+    if cls is None or not hasattr(cls, "put"):  # pragma: no cover
+        return False
+    if getattr(cls.put, "_ehra_atomic", False):
+        return True
+    plain_put = cls.put
+    suffix = getattr(lru_cache, "_CACHE_SUFFIX", "-cache")
+
+    def put(self, key: str, value: bytes) -> None:
+        folder = getattr(self, "path", None)
+        if getattr(self, "eviction_enabled", True) or not isinstance(folder, Path) or not key:
+            return plain_put(self, key, value)
+        final = folder / f"{key}{suffix}"
+        if final.exists():
+            return None
+        tmp = folder / f".{final.name}{_TMP_MARK}{os.getpid()}"
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(value)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, final)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return None
+
+    put._ehra_atomic = True
+    cls.put = put
+    return True
 
 
 def ensure_compilation_cache() -> None:

@@ -41,13 +41,14 @@ from pathlib import Path
 from typing import Any
 
 
-from .errors import ConfigError, short
+from .errors import ConfigError, missing_file, short
 
 __all__ = ["RunConfig", "load_toml", "parse_override", "apply_override", "apply_overrides", "command_table",
            "dump_toml", "resolve"]
 
 MAX_DEPTH = 32  # tables/arrays nested deeper than this are an error
 MAX_ITEMS = 1_000_000  # scalars in one configuration
+MAX_BYTES = 8 * 2**20  # size of a configuration file, checked before it is read and parsed
 
 from .scenario import DEFAULTS, SEED_LIMIT, TOP_KEYS, check_seed  # noqa: E402,F401  (the scenario table's keys)
 
@@ -85,8 +86,12 @@ def load_toml(path) -> dict:
     non-UTF-8 file, a syntax error or absurd nesting."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
+        raise ConfigError(f"config file {str(path)!r} {missing_file(path)}")
     try:
+        size = path.stat().st_size
+        if size > MAX_BYTES:
+            raise ConfigError(f"config file {str(path)!r} is {size / 2**20:.3g} MiB: expected at most "
+                              f"{MAX_BYTES // 2**20} MiB (a run configuration is a few kB)")
         raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"config file {str(path)!r} cannot be read ({exc.strerror})") from None

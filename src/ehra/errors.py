@@ -38,6 +38,11 @@ def describe_range(lo, hi, lo_open, hi_open) -> str:
 def short(value, limit: int = 120) -> str:
     """``repr(value)`` cut to about ``limit`` characters (a huge array in a config is not
     echoed whole in an error message)."""
+    if hasattr(value, "dtype") and getattr(value, "shape", None) == ():  # a NumPy/JAX scalar: as a Python one
+        try:
+            value = value.item()
+        except (AttributeError, TypeError, ValueError):
+            pass
     if isinstance(value, (list, tuple, dict)) and len(value) > 50:
         kind = type(value).__name__
         head = list(value)[:3] if not isinstance(value, dict) else list(value)[:3]
@@ -46,3 +51,16 @@ def short(value, limit: int = 120) -> str:
     if len(text) > limit:
         return f"{text[: limit - 20]}... ({len(text)} characters)"
     return text
+
+
+def missing_file(path) -> str:
+    """Why ``path`` cannot be read as a file (``path.is_file()`` is false): ``"is a
+    folder: expected a file"`` or ``"does not exist"``."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_dir():
+        return "is a folder: expected a file"
+    if p.exists():
+        return "is not a regular file: expected a file"
+    return "does not exist"

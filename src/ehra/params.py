@@ -50,6 +50,8 @@ __all__ = [
     "param",
     "static",
     "params_dataclass",
+    "PLAUSIBLE",
+    "plausible_range",
 ]
 
 
@@ -68,6 +70,60 @@ def static(default, doc: str = "", choices=None, lo=None, hi=None):
     if lo is not None or hi is not None:
         meta["int_range"] = (lo, hi)
     return field(default=default, metadata=meta)
+
+
+#: Plausibility bounds ``[lo, hi]`` of the float fields, beyond their mathematical range:
+#: orders of magnitude around any real pump-driven rotary actuator (a micro rig to a
+#: ship's steering gear), so that a typo (a pressure in Pa given as 2^63, a volume of
+#: 1e6 m^3, a speed of 1e-320 rad/s) is an error instead of a silently absurd run.
+#: ``ehra presets --show ID`` prints them beside each value; docs/model.md states them.
+PLAUSIBLE = {
+    "Actuator.displacement": (1e-9, 1e-1),
+    "Actuator.theta_min": (-1e3, 0.0),
+    "Actuator.theta_max": (0.0, 1e3),
+    "Actuator.volume_1": (1e-9, 1.0),
+    "Actuator.volume_2": (1e-9, 1.0),
+    "Actuator.internal_leakage": (0.0, 1e-6),
+    "Actuator.external_leakage": (0.0, 1e-6),
+    "Actuator.inertia": (1e-9, 1e6),
+    "Actuator.end_stop_stiffness": (1e-3, 1e12),
+    "Actuator.end_stop_damping": (0.0, 1e9),
+    "Friction.viscous": (0.0, 1e6),
+    "Friction.coulomb": (0.0, 1e7),
+    "Friction.breakaway": (0.0, 1e7),
+    "Friction.stribeck_velocity": (1e-9, 1e3),
+    "Friction.smoothing_velocity": (1e-12, 1e3),
+    "Pump.displacement": (1e-10, 1e-2),
+    "Pump.rated_pressure": (1e3, 1e9),
+    "Pump.rated_speed": (1e-3, 1e5),
+    "Drive.speed_limit": (1e-3, 1e5),
+    "Drive.time_constant": (1e-7, 1e3),
+    "Drive.accel_limit": (1e-3, 1e9),
+    "Fluid.density": (1.0, 1e5),
+    "Fluid.bulk_modulus_liquid": (1e5, 1e11),
+    "Fluid.polytropic_index": (0.5, 3.0),
+    "Fluid.atmospheric_pressure": (1e3, 1e7),
+    "Fluid.bulk_modulus_design": (1e5, 1e11),
+    "Fluid.design_pressure": (0.0, 1e9),
+    "ValveBlock.charge_pressure": (0.0, 1e8),
+    "ValveBlock.check_crack": (0.0, 1e8),
+    "ValveBlock.check_full_open": (1e-3, 1e8),
+    "ValveBlock.check_area": (1e-12, 1.0),
+    "ValveBlock.relief_crack": (1e3, 1e9),
+    "ValveBlock.relief_range": (1.0, 1e9),
+    "ValveBlock.relief_rated_flow": (1e-12, 10.0),
+    "ValveBlock.laminar_pressure": (1e-3, 1e6),
+    "Load.torque": (-1e9, 1e9),
+    "Sensors.pressure_full_scale": (1e3, 1e9),
+    "Sensors.pressure_noise": (0.0, 1.0),
+    "Sensors.velocity_filter_hz": (0.0, 1e7),
+    "Control.sample_time": (1e-7, 10.0),
+}
+
+
+def plausible_range(cls_name: str, field_name: str):
+    """``(lo, hi)`` of :data:`PLAUSIBLE` for ``Class.field``, or None."""
+    return PLAUSIBLE.get(f"{cls_name}.{field_name}")
 
 
 def _is_concrete(value) -> bool:
@@ -113,11 +169,20 @@ def _validate(obj) -> None:
         if hi is not None:
             bad |= (arr >= hi) if hi_open else (arr > hi)
         if np.any(bad):
-            shown = arr.flat[int(np.argmax(bad.ravel()))] if arr.ndim else float(arr)
+            shown = float(arr.flat[int(np.argmax(bad.ravel()))]) if arr.ndim else float(arr)
             raise ParameterError(
                 f"{cls}.{f.name} = {shown!r} is out of range: expected "
                 f"{describe_range(lo, hi, lo_open, hi_open)} {meta.get('unit', '')}".rstrip()
             )
+        bounds = PLAUSIBLE.get(f"{cls}.{f.name}")
+        if bounds is not None:
+            far = (arr < bounds[0]) | (arr > bounds[1])
+            if np.any(far):
+                shown = float(arr.flat[int(np.argmax(far.ravel()))]) if arr.ndim else float(arr)
+                raise ParameterError(
+                    f"{cls}.{f.name} = {shown!r} {meta.get('unit', '')} is implausible for a hydraulic rig: expected "
+                    f"[{bounds[0]:g}, {bounds[1]:g}] {meta.get('unit', '')} (ehra.params.PLAUSIBLE, docs/model.md)"
+                )
 
 
 def params_dataclass(cls):
@@ -165,12 +230,12 @@ class Actuator:
             da = np.asarray(self.displacement)
             if np.any(np.asarray(self.volume_1) + da * np.asarray(self.theta_min) <= 0):
                 raise ParameterError(
-                    f"Actuator.volume_1 = {self.volume_1!r} m^3 is too small: chamber 1 would vanish "
+                    f"Actuator.volume_1 = {short(self.volume_1)} m^3 is too small: chamber 1 would vanish "
                     f"at theta_min; expected volume_1 > displacement * |theta_min|"
                 )
             if np.any(np.asarray(self.volume_2) - da * np.asarray(self.theta_max) <= 0):
                 raise ParameterError(
-                    f"Actuator.volume_2 = {self.volume_2!r} m^3 is too small: chamber 2 would vanish "
+                    f"Actuator.volume_2 = {short(self.volume_2)} m^3 is too small: chamber 2 would vanish "
                     f"at theta_max; expected volume_2 > displacement * theta_max"
                 )
 
@@ -276,8 +341,8 @@ class ValveBlock:
         if _is_concrete(self.check_full_open) and _is_concrete(self.check_crack):
             if np.any(np.asarray(self.check_full_open) <= np.asarray(self.check_crack)):
                 raise ParameterError(
-                    f"ValveBlock.check_full_open = {self.check_full_open!r} must exceed "
-                    f"check_crack = {self.check_crack!r} Pa"
+                    f"ValveBlock.check_full_open = {short(self.check_full_open)} must exceed "
+                    f"check_crack = {short(self.check_crack)} Pa"
                 )
 
 

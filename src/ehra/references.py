@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ReferenceSpecError
+from .errors import ReferenceSpecError, missing_file
 from .params import param, params_dataclass, static
 
 __all__ = [
@@ -375,6 +375,10 @@ def sample(reference, times) -> Ref:
     return jax.jit(jax.vmap(lambda s: evaluate(reference, s)))(jnp.asarray(times, float))
 
 
+#: most samples of a CSV reference (200 s at 1 kHz); checked while the file is read
+MAX_CSV_ROWS = 200_000
+
+
 def load_csv(path, smoothing: float | None = None, period: float = 0.0, cache: bool = True) -> Spline:
     """User reference from a CSV file of ``time, angle`` rows (s, rad; header optional).
 
@@ -392,14 +396,15 @@ def load_csv(path, smoothing: float | None = None, period: float = 0.0, cache: b
     Raises
     ------
     ReferenceSpecError
-        If the file has fewer than 5 rows, a non-numeric value, non-finite values, or
-        time that is not strictly increasing (the row is named).
+        If the file has fewer than 5 or more than :data:`MAX_CSV_ROWS` rows, a
+        non-numeric value, non-finite values, or time that is not strictly increasing
+        (the row is named), or the spline cannot be fitted.
     """
     from scipy.interpolate import PPoly, make_smoothing_spline
 
     path = Path(path)
     if not path.is_file():
-        raise ReferenceSpecError(f"reference CSV {str(path)!r} does not exist")
+        raise ReferenceSpecError(f"reference CSV {str(path)!r} {missing_file(path)}")
     cached = _cache_file(path, smoothing) if cache else None
     if cached is not None and cached.is_file():
         try:
@@ -415,6 +420,10 @@ def load_csv(path, smoothing: float | None = None, period: float = 0.0, cache: b
                 continue
             if len(row) < 2:
                 raise ReferenceSpecError(f"{path}:{lineno}: expected two columns 'time, angle', got {row!r}")
+            if len(rows) >= MAX_CSV_ROWS:
+                raise ReferenceSpecError(
+                    f"{path}: more than {MAX_CSV_ROWS} samples: expected at most that (the smoothing spline's fit "
+                    "grows with the samples); resample the reference, e.g. to the controller's sample time")
             try:
                 rows.append((float(row[0]), float(row[1]), lineno))
             except ValueError:
@@ -433,7 +442,11 @@ def load_csv(path, smoothing: float | None = None, period: float = 0.0, cache: b
         raise ReferenceSpecError(
             f"{path}:{rows[i][2]}: time must be strictly increasing, got t = {float(t[i])!r} s after {float(t[i - 1])!r} s"
         )
-    spl = make_smoothing_spline(t, y, lam=smoothing)
+    try:
+        spl = make_smoothing_spline(t, y, lam=smoothing)
+    except (ValueError, np.linalg.LinAlgError) as exc:  # e.g. scipy's "ill-posed" on badly scaled samples
+        raise ReferenceSpecError(f"{path}: the smoothing spline cannot be fitted ({exc}): expected samples of a "
+                                 "smooth angle; give reference.smoothing or resample the file") from None
     pp = PPoly.from_spline(spl)
     # keep only the pieces inside the data range
     keep = (pp.x[:-1] >= t[0] - 1e-12) & (pp.x[:-1] < t[-1])

@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, missing_file
 
 
 def configure(p):
@@ -85,7 +85,7 @@ def _fmu_table(args, table: dict) -> dict | None:
             raise ConfigError("--plant-fmu needs --map MAP.toml (and --map needs --plant-fmu)")
         for flag, value in (("--plant-fmu", args.plant_fmu), ("--map", args.map)):
             if not Path(value).is_file():
-                raise ConfigError(f"{flag} {value!r}: file does not exist")
+                raise ConfigError(f"{flag} {value!r} {missing_file(value)}")
         from .._atomic import sha256
 
         fmu = {"path": args.plant_fmu, "map": args.map, "sha256": sha256(args.plant_fmu)}

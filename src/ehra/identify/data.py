@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import EhraError
+from ..errors import EhraError, missing_file
 
 __all__ = ["DataError", "Record", "parse_columns", "load_record", "check_record", "UNITS", "ROLES"]
 
@@ -161,7 +161,7 @@ def load_record(path, columns: dict | None = None, rig=None, input_kind: str = "
 
     path = Path(path)
     if not path.is_file():
-        raise DataError(f"record {str(path)!r} does not exist")
+        raise DataError(f"record {str(path)!r} {missing_file(path)}")
     if input_kind not in ("command", "motor_speed"):
         raise DataError(f"input kind {input_kind!r}: expected 'command' or 'motor_speed'")
     try:

@@ -46,6 +46,7 @@ import tempfile
 import time
 import warnings
 import zipfile
+import zlib
 from dataclasses import dataclass
 from functools import lru_cache, partial
 from pathlib import Path
@@ -176,7 +177,7 @@ def inspect_fmu(fmu_path, fmu_map, validation: str = "strict") -> FmuInfo:
             names = zf.namelist()
             _check_members(path, zf.infolist())  # before anything is decompressed
             bad = zf.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError) as exc:
+    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError, zlib.error) as exc:
         raise FmuError(path, f"not an FMU: corrupt ZIP archive ({exc})") from None
     if bad is not None:
         raise FmuError(path, f"corrupt FMU: archive member {bad!r} fails its CRC check")

@@ -136,6 +136,9 @@ def _check_options(store_every, delay_steps, n_steps):
         raise ConfigError(f"store_every = {store_every} does not divide the {n_steps} control steps")
     if not isinstance(delay_steps, int) or delay_steps < 0:
         raise ConfigError(f"delay_steps = {delay_steps!r}: expected a non-negative integer")
+    if delay_steps >= n_steps:
+        raise ConfigError(f"delay_steps = {delay_steps} is not shorter than the run ({n_steps} control steps): the "
+                          f"command would never reach the plant; expected fewer than {n_steps}")
 
 
 class Prepared(NamedTuple):

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from ..disturbances import Disturbance
-from ..errors import ConfigError, EhraError
+from ..errors import ConfigError, EhraError, missing_file
 from ..params import Rig, from_dict, to_dict
 from ..scenario import DEFAULTS as SCENARIO_DEFAULTS
 from ..scenario import REFERENCES, build_disturbance, build_reference, parse_scenario
@@ -331,7 +331,7 @@ def load_study(path_or_id: str | Path = "ehra-paper-v1") -> Study:
     text_path = Path(path_or_id)
     if text_path.suffix == ".toml" or text_path.is_file():
         if not text_path.is_file():
-            raise ConfigError(f"study file {str(text_path)!r} does not exist")
+            raise ConfigError(f"study file {str(text_path)!r} {missing_file(text_path)}")
         path, source = text_path, str(text_path)
     else:
         path, source = study_path(str(path_or_id)), str(path_or_id)

@@ -320,12 +320,19 @@ def run_study(
             with study_lock(out):
                 _prepare_out(study, out, table)
                 return _run_locked(study, out, table, chunks, client, jobs, progress, retries, log, SimulationError)
-        except EhraError:
-            if not existed:  # a failed start leaves nothing behind
+        except EhraError as exc:
+            from ..._atomic import OutputError
+
+            kept = list(_results_dir(out).glob("chunk-*")) if out.is_dir() else []
+            if not existed and not kept:  # a failed start leaves nothing behind
                 import shutil
 
-                if not any(_results_dir(out).glob("chunk-*")):
-                    shutil.rmtree(out, ignore_errors=True)
+                shutil.rmtree(out, ignore_errors=True)
+                if isinstance(exc, OutputError):
+                    raise OutputError(f"{exc}; no chunk had finished: nothing was left in {str(out)!r}") from None
+            elif isinstance(exc, OutputError):
+                raise OutputError(f"{exc}; the {len(kept)} finished chunk(s) are kept in {str(out)!r}: rerun the same "
+                                  "command to resume") from None
             raise
     finally:
         if client is not None:

@@ -31,6 +31,10 @@ from .spec import (
 from .scenarios import build_scenario
 
 
+#: most points of one sweep axis (a linspace's num): larger grids are a typo, not a study
+MAX_AXIS_POINTS = 100_000
+
+
 def _parse_item(table, where, is_axis, controllers):
     keys = {"name", "path", "op"} | ({"values", "linspace"} if is_axis else {"dist"} | _DIST_OPTIONAL | {
         a for args in DISTS.values() for a in args
@@ -76,7 +80,8 @@ def _parse_item(table, where, is_axis, controllers):
             if not isinstance(ls, list) or len(ls) != 3:
                 raise _err(f"{where}.linspace", f"{ls!r}: expected [start, stop, num]")
             a, b = _number(ls[0], f"{where}.linspace[0]"), _number(ls[1], f"{where}.linspace[1]")
-            num = _number(ls[2], f"{where}.linspace[2]", 1, None, lo_open=False, integer=True)
+            num = _number(ls[2], f"{where}.linspace[2]", 1, MAX_AXIS_POINTS, lo_open=False, hi_open=False,
+                          integer=True)
             vals = tuple(float(v) for v in np.round(np.linspace(a, b, num), 12))
         if len(set(vals)) != len(vals):
             raise _err(f"{where}.values", f"{list(vals)!r}: values repeat")

@@ -69,7 +69,7 @@ def _write_chunk(out: Path, chunk: Chunk, rows: list[dict], columns: list[str], 
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise OutputError(
-            f"could not write {final}: {describe_os_error(exc)}; the finished chunks are kept, rerun to resume"
+            f"could not write {final}: {describe_os_error(exc)}"
         ) from None
 
 
