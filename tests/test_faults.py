@@ -939,3 +939,100 @@ def test_a_csv_reference_with_a_million_rows_is_refused_while_it_is_read(tmp_pat
     err = capsys.readouterr().err
     assert rc == 2 and f"more than {MAX_CSV_ROWS} samples" in err, err
     assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------- ehra ablation
+
+
+@pytest.fixture
+def fake_ablation_batches(monkeypatch):
+    """``run_batch_rows`` replaced by rows computed from (case, variant, seed) at once:
+    the output contract is under test here, not IBSOC. ``calls`` lists the pairs run;
+    ``fail_at`` (a number of calls) makes that call raise ``fail_with``."""
+    import zlib
+
+    from ehra.studies import fair
+
+    state = {"calls": [], "fail_at": None, "fail_with": KeyboardInterrupt}
+
+    def fake(rig, controller, reference, disturbance, seeds, gain_list, study, *, case, labels, label_key):
+        if state["fail_at"] is not None and len(state["calls"]) == state["fail_at"]:
+            raise state["fail_with"]()
+        state["calls"].append((case, labels[0]))
+        rows = []
+        for i, s in enumerate(seeds):
+            h = zlib.crc32(f"{case}/{labels[0]}/{int(s)}".encode()) / 2**32
+            rows.append({"case": case, label_key: labels[0], "scenario": i, "seed": int(s), "status": "ok",
+                         "reason": "", "rmse_rad": 1e-3 * (1 + h), "nare_pct": 1 + h})
+        return rows
+
+    monkeypatch.setattr(fair, "run_batch_rows", fake)
+    return state
+
+
+_ABL = ["ablation", "--seeds", "2", "--duration", "1", "--variants", "full,plain,-dob,+dob", "--quiet"]
+
+
+def test_ablation_out_is_checked_before_any_work(tmp_path, capsys, fake_ablation_batches):
+    f = tmp_path / "file"
+    f.write_text("x")
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("x")
+    for out, needle in ((f, "is a file"), (foreign, "holds files that ehra did not write")):
+        assert _cli(*_ABL, "--out", out) == 2
+        assert needle in capsys.readouterr().err
+    assert fake_ablation_batches["calls"] == [] and (foreign / "thesis.tex").read_text() == "x"
+
+
+def test_ablation_is_atomic_keeps_the_previous_output_and_resumes(tmp_path, capsys, fake_ablation_batches):
+    from ehra.cli.ablation import partial_dir
+
+    out = tmp_path / "abl"
+    assert _cli(*_ABL, "--out", out) == 0
+    _assert_complete(out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    n_pairs = len(fake_ablation_batches["calls"])
+    assert n_pairs == 5 * 4 and not partial_dir(out).exists()  # 5 cases x 4 variants
+    # a second run with other seeds, interrupted after 7 pairs: the previous output stays whole
+    fake_ablation_batches.update(calls=[], fail_at=7)
+    args = [a if a != "2" else "3" for a in _ABL]
+    assert _cli(*args, "--out", out) == 130
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert _tmp_siblings(out) == [partial_dir(out)]  # no temporary output folder, the finished pairs
+    assert len(list(partial_dir(out).glob("*.parquet"))) == 7
+    # the same command again: only the 13 missing pairs are simulated; the result equals a fresh run's
+    fake_ablation_batches.update(calls=[], fail_at=None)
+    assert _cli(*args, "--out", out) == 0
+    assert len(fake_ablation_batches["calls"]) == n_pairs - 7
+    _assert_complete(out)
+    resumed = pd.read_csv(out / "ablation_runs.csv")
+    fresh = tmp_path / "fresh"
+    assert _cli(*args, "--out", fresh) == 0
+    pd.testing.assert_frame_equal(resumed, pd.read_csv(fresh / "ablation_runs.csv"))
+    assert (out / "ablation.md").read_text() == (fresh / "ablation.md").read_text()
+    assert not partial_dir(out).exists()
+
+
+def test_ablation_failing_while_writing_leaves_the_previous_output(tmp_path, capsys, fake_ablation_batches,
+                                                                    monkeypatch):
+    from ehra import _atomic as atomic
+
+    out = tmp_path / "abl"
+    assert _cli(*_ABL, "--out", out) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = atomic.write_text
+
+    def full_disk(path, text):
+        if Path(path).name == "ablation.md":
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, text)
+
+    monkeypatch.setattr(atomic, "write_text", full_disk)
+    assert _cli(*_ABL, "--out", out) == 2
+    err = capsys.readouterr().err
+    assert "no space left" in err and "previous output" in err, err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    from ehra.cli.ablation import partial_dir
+
+    assert _tmp_siblings(out) == [partial_dir(out)]  # the simulated pairs, for the rerun
