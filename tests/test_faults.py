@@ -1036,3 +1036,109 @@ def test_ablation_failing_while_writing_leaves_the_previous_output(tmp_path, cap
     from ehra.cli.ablation import partial_dir
 
     assert _tmp_siblings(out) == [partial_dir(out)]  # the simulated pairs, for the rerun
+
+
+# --------------------------------------------------------------------------- interrupts
+
+
+def test_an_interrupt_swallowed_by_a_gc_callback_is_delivered_again(monkeypatch, capsys):
+    """JAX's ``_xla_gc_callback`` runs inside the garbage collector, where Python cannot
+    raise; a Ctrl-C that lands there was printed as "Exception ignored in ..." and lost
+    (the run finished and exited 0). The CLI delivers it again: exit 130."""
+    import gc
+    import types
+
+    from ehra import cli
+
+    def swallowing_callback(phase, info, _fired=[]):
+        if not _fired:
+            _fired.append(1)
+            raise KeyboardInterrupt  # what a SIGINT arriving inside the callback does
+
+    def entry(args):
+        gc.callbacks.append(swallowing_callback)
+        try:
+            gc.collect()
+        finally:
+            gc.callbacks.remove(swallowing_callback)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:  # the rest of a long run
+            time.sleep(0.01)
+        return 0
+
+    mod = types.ModuleType("ehra_test_gc")
+    mod.configure = lambda p: None
+    mod.main = entry
+    monkeypatch.setitem(sys.modules, "ehra_test_gc", mod)
+    monkeypatch.setitem(cli.COMMANDS, "gcrun", ("ehra_test_gc", "a run whose interrupt lands in a gc callback"))
+    t0 = time.monotonic()
+    assert cli.main(["gcrun"]) == 130
+    assert time.monotonic() - t0 < 4.0  # interrupted, not finished (a bound, not a timing)
+    assert capsys.readouterr().err.strip().endswith("ehra gcrun: interrupted")
+
+
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # Python installs its KeyboardInterrupt handler then
+
+
+_STRESS = [
+    ["run", "--duration", "2", "--no-plots"],
+    ["run", "--duration", "1", "--plant", "design", "--no-plots"],
+    ["excite", "--duration", "30", "--f-max", "50"],
+    ["excite", "--duration", "5", "--kind", "steps", "--target", "pump"],
+    ["presets", "--show", "ehra-rig-v1"],
+]
+
+
+@pytest.mark.slow
+def test_ctrl_c_at_random_times_is_never_lost_and_never_crashes(tmp_path):
+    """50 Ctrl-C trials at random times (0-2.5 s after JAX starts to load: while JAX,
+    SciPy and the subcommand are imported, while compiling, simulating or writing)
+    across subcommands. Each interrupt
+    that reaches a running process ends it with 130 and "interrupted" (or the command
+    had finished: exit 0 before the signal); never a lost interrupt (exit 0 after it), a
+    crash (SIGSEGV, 139) or a traceback, and the output folder is absent or complete."""
+    import random
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = random.Random(27)
+    trials = [(i, _STRESS[i % len(_STRESS)], rng.uniform(0.0, 2.5)) for i in range(50)]
+
+    def one(trial):
+        i, args, delay = trial
+        out = tmp_path / f"o{i}"
+        cmd = args + (["--out", str(out)] if args[0] != "presets" else [])
+        proc = _popen(cmd, preexec_fn=_default_sigint)
+        maps = Path(f"/proc/{proc.pid}/maps")
+        # the window starts once ehra runs (JAX's extension loads, from ehra/__init__): a
+        # Ctrl-C during Python's own start-up (site, runpy; the first ~0.2 s) is Python's
+        _wait_for(lambda: maps.exists() and "jaxlib" in maps.read_text(errors="replace"), proc, timeout=60)
+        time.sleep(delay)
+        running = proc.poll() is None
+        if running:
+            proc.send_signal(signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return i, args, delay, "hang", ""
+        rc = proc.returncode
+        if "Traceback" in err:
+            return i, args, delay, "traceback", err[-2000:]
+        if rc == 130 and "interrupted" in err:
+            verdict = "interrupted"
+        elif rc == 0 and not running:
+            verdict = "finished first"
+        elif rc == 0:
+            verdict = "lost"
+        else:
+            verdict = f"crash rc={rc}"
+        if out.exists():
+            _assert_complete(out)
+        return i, args, delay, verdict, err[-500:]
+
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(one, trials))
+    bad = [r for r in results if r[3] not in ("interrupted", "finished first")]
+    assert bad == [], "\n\n".join(f"{r[:4]}: {r[4]}" for r in bad)
+    assert sum(r[3] == "interrupted" for r in results) >= 25  # most trials did interrupt a running command

@@ -7,7 +7,11 @@ scenarios and under ``jax.grad``.
 
 from __future__ import annotations
 
-from ._cache import configure_xla_cpu as _configure_xla_cpu
+from ._interrupt import defer_during_import as _defer_sigint
+
+_defer_sigint()  # in the `ehra` command only: a Ctrl-C during these imports ends it with 130 (ehra._interrupt)
+
+from ._cache import configure_xla_cpu as _configure_xla_cpu  # noqa: E402
 
 _configure_xla_cpu()  # XLA:CPU compiles each simulation loop into one kernel (docs/performance.md)
 

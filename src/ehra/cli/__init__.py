@@ -137,6 +137,48 @@ def internal_error_report(command: str, argv, exc: BaseException) -> str:
             f"(run it again with {DEBUG_ENV}=1 for the traceback).")
 
 
+class _RedeliverInterrupt:
+    """``sys.unraisablehook`` while a command runs: a ``KeyboardInterrupt`` that Python
+    could not raise where it arrived (inside a garbage-collector callback, such as JAX's
+    ``_xla_gc_callback``, or a ``__del__``: "Exception ignored in ...") is not lost but
+    delivered again to the main thread a moment later, outside that callback. Other
+    unraisable exceptions go to the previous hook."""
+
+    def __init__(self, previous):
+        self.previous = previous
+
+    def __call__(self, unraisable):
+        if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            import _thread
+            import threading
+
+            def later():
+                import time
+
+                time.sleep(0.01)  # the main thread has left the callback by then
+                _thread.interrupt_main()
+
+            threading.Thread(target=later, name="ehra-redeliver-sigint", daemon=True).start()
+            return
+        self.previous(unraisable)
+
+
+def _exit_now(code: int) -> None:
+    """End an interrupted command-line process at once (``os._exit``) after flushing
+    its output: Python's normal teardown would destroy JAX's runtime while XLA's own
+    threads may still run a dispatched computation, which crashed with SIGSEGV
+    (exit 139 instead of 130). Every clean-up of ehra (temporary folders, worker pools)
+    has run in ``finally`` blocks by then."""
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def main(argv=None) -> int:
     """Run ``ehra ARGS`` (``argv``, default ``sys.argv[1:]``) and return its exit code
     (``docs/security.md``): 0 done, 1 done but runs failed, 2 bad input or an output
@@ -149,25 +191,42 @@ def main(argv=None) -> int:
     """
     import warnings
 
-    if argv is None:
-        warnings.showwarning = _show_warning
     from .._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated
 
+    command_line = argv is None
+    if command_line:
+        warnings.showwarning = _show_warning
     argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     command = next((a for a in argv if a in COMMANDS), "?")
+    from .._interrupt import command_handler, interrupted, restore
+
+    previous_hook = sys.unraisablehook
+    sys.unraisablehook = _RedeliverInterrupt(previous_hook)
+    previous_sigint = None
     try:
-        return _main(argv)
+        previous_sigint = command_handler()  # raises KeyboardInterrupt if Ctrl-C came during `import ehra`
+        code = _main(argv)
     except KeyboardInterrupt:  # also while JAX and the subcommand are imported
         print(f"ehra {command}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        code = EXIT_INTERRUPTED
     except Terminated:
         print(f"ehra {command}: terminated (SIGTERM)", file=sys.stderr)
-        return EXIT_TERMINATED
+        code = EXIT_TERMINATED
     except Exception as exc:  # anything not caught by _main is a bug in ehra: one paragraph, exit 70
-        if _debug():
+        if interrupted():  # an error a Ctrl-C caused inside a C extension (e.g. an ImportError)
+            print(f"ehra {command}: interrupted", file=sys.stderr)
+            code = EXIT_INTERRUPTED
+        elif _debug():
             raise
-        print(internal_error_report(command, argv, exc), file=sys.stderr)
-        return EXIT_INTERNAL
+        else:
+            print(internal_error_report(command, argv, exc), file=sys.stderr)
+            code = EXIT_INTERNAL
+    finally:
+        sys.unraisablehook = previous_hook
+        restore(previous_sigint)
+    if command_line and code in (EXIT_INTERRUPTED, EXIT_TERMINATED):
+        _exit_now(code)
+    return code
 
 
 def _main(argv) -> int:
