@@ -336,9 +336,14 @@ def load_study(path_or_id: str | Path = "ehra-paper-v1") -> Study:
     else:
         path, source = study_path(str(path_or_id)), str(path_or_id)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"study file {str(path)!r} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"study file {str(path)!r} is not UTF-8 text (byte {exc.start}): expected a UTF-8 TOML "
+                          "file") from None
+    except RecursionError:
+        raise ConfigError(f"study file {str(path)!r}: arrays or tables nested too deeply") from None
     if isinstance(data, dict) and "kind" in data and "schema" not in data:
         raise ConfigError(
             f"study file {str(path)!r} is a {data['kind']!r} study, not a reproduction study "

@@ -332,9 +332,10 @@ def load_study(path, check_controllers: bool = True) -> Study:
             source = f"{path} (shipped)"
         else:
             raise ConfigError(f"study {str(path)!r}: no such file and no shipped study of that name ({list_studies()})")
-    else:
-        text = p.read_text()
-        source = str(p)
+    else:  # the checks of a run configuration: a file, its size, UTF-8 text, TOML, nesting
+        from ...config import load_toml
+
+        return parse_study(load_toml(p), str(p), check_controllers)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
