@@ -1142,3 +1142,27 @@ def test_ctrl_c_at_random_times_is_never_lost_and_never_crashes(tmp_path):
     bad = [r for r in results if r[3] not in ("interrupted", "finished first")]
     assert bad == [], "\n\n".join(f"{r[:4]}: {r[4]}" for r in bad)
     assert sum(r[3] == "interrupted" for r in results) >= 25  # most trials did interrupt a running command
+
+
+def test_a_study_whose_first_chunk_cannot_be_written_says_nothing_was_kept(tmp_path, capsys, monkeypatch):
+    """A file-size limit on the first chunk: the folder is removed (a failed start leaves
+    nothing), and the message says so instead of "the finished chunks are kept"."""
+    import errno
+
+    import pyarrow.parquet as pq
+
+    real = pq.write_table
+
+    def efbig(table, where, *a, **k):
+        if "chunk-" not in str(where):
+            return real(table, where, *a, **k)
+        raise OSError(errno.EFBIG, "File too large", str(where))
+
+    monkeypatch.setattr(pq, "write_table", efbig)
+    out = tmp_path / "mc"
+    items = '[[param]]\nname = "J"\npath = "rig.actuator.inertia"\nop = "scale"\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'
+    rc = _cli("montecarlo", _study_file(tmp_path, kind="montecarlo", count="n = 2", items=items), "--out", out,
+              "--no-progress", "--jobs", "1")
+    err = capsys.readouterr().err
+    assert rc == 2 and "file too large" in err and "no chunk had finished: nothing was left" in err, err
+    assert "kept" not in err and not out.exists()
