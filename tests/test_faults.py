@@ -1091,6 +1091,7 @@ _STRESS = [
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:os.fork")
 def test_ctrl_c_at_random_times_is_never_lost_and_never_crashes(tmp_path):
     """50 Ctrl-C trials at random times (0-2.5 s after JAX starts to load: while JAX,
     SciPy and the subcommand are imported, while compiling, simulating or writing)
