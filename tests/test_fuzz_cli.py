@@ -25,7 +25,7 @@ from ehra.cli import main
 CLI = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                       HealthCheck.function_scoped_fixture],
                derandomize=True)
-DOCUMENTED = {0, 1, 2}
+DOCUMENTED = {0, 1, 2, 3}  # 3: `ehra identify` done but not converged (on main since issue 24)
 
 numbers = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True, width=64),
