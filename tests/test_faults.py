@@ -576,10 +576,23 @@ def _run_err(capsys, *args):
     (["--case", "multistep", "--set", 'reference.levels=[0.1, "high"]'], "reference.levels[1]"),
     (["--set", "a=" + "[" * 5000 + "]" * 5000], "nested too deeply"),
     (["--duration", "1e6"], "--allow-large"),
-    (["--set", "delay_steps=1000000000"], "delay buffer"),
+    (["--set", "delay_steps=1000000000"], "never reach the plant"),
+    (["--set", "delay_steps=100000"], "delay_steps = 100000 is not shorter than the run (1000 control steps)"),
     (["--set", "rig.control.substeps=100000000"], "integrator steps"),
+    (["--set", f"rig.valves.laminar_pressure={2**63}"], "ValveBlock.laminar_pressure = 9.223372036854776e+18 Pa is "
+                                                         "implausible"),
+    (["--set", "rig.sensors.pressure_full_scale=2.5e13"], "Sensors.pressure_full_scale = 25000000000000.0 Pa is "
+                                                          "implausible"),
+    (["--set", "rig.pump.rated_speed=1e-320"], "Pump.rated_speed = 1e-320 rad/s is implausible"),
+    (["--set", "rig.sensors.velocity_filter_hz=2e32"], "Sensors.velocity_filter_hz = 2e+32 Hz is implausible"),
+    (["--set", "rig.actuator.volume_1=1e6"], "Actuator.volume_1 = 1000000.0 m^3 is implausible"),
+    (["--set", "rig.pump.rated_pressure=1e308"], "Pump.rated_pressure = 1e+308 Pa is implausible"),
+    (["--set", f"rig.fluid.bulk_modulus_liquid={2**63}"], "Fluid.bulk_modulus_liquid = 9.223372036854776e+18 Pa is "
+                                                          "implausible"),
 ], ids=["seed-2^63", "seed-neg", "substeps-0", "bits-0", "bits-2000", "step-times-text", "steps-mismatch",
-        "levels-text", "deep", "duration-1e6", "delay-1e9", "substeps-1e8"])
+        "levels-text", "deep", "duration-1e6", "delay-1e9", "delay-longer-than-run", "substeps-1e8",
+        "laminar-2^63", "full-scale-2.5e13", "rated-speed-1e-320", "filter-2e32", "volume-1e6", "rated-p-1e308",
+        "bulk-2^63"])
 def test_bad_run_inputs_are_clear_errors(tmp_path, capsys, args, needle):
     err = _run_err(capsys, "--out", tmp_path / "o", *args)
     assert needle in err
@@ -670,6 +683,16 @@ def test_fmu_members_with_absolute_paths_or_a_huge_size_are_refused(tmp_path, mo
     corrupt.write_bytes(bytes(data))
     with pytest.raises(FmuError, match="CRC|corrupt"):
         inspect_fmu(corrupt, {})
+    deflated = tmp_path / "zlib.fmu"  # a deflated member whose compressed stream is broken (zlib.error)
+    with zipfile.ZipFile(deflated, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("modelDescription.xml", "<fmiModelDescription/>")
+        zf.writestr("binaries/blob", bytes(range(256)) * 400)
+    data = bytearray(deflated.read_bytes())
+    start = data.find(b"binaries/blob") + len("binaries/blob") + 20
+    data[start:start + 40] = b"\xff" * 40
+    deflated.write_bytes(bytes(data))
+    with pytest.raises(FmuError, match="corrupt"):
+        inspect_fmu(deflated, {})
 
 
 def test_unmapped_fmu_disturbance_inputs_are_warned_about():
@@ -768,3 +791,379 @@ def test_study_seeds_are_checked_like_run_seeds(reproduced, capsys):
     study, _ = reproduced
     assert _cli("reproduce", "--study", study, "--out", study.parent / "x", "--seed", str(2**63), "--quiet") == 2
     assert "[0, 2^63)" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- ehra excite
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--amplitude", "-1"], "--amplitude -1.0: expected a positive finite number"),
+    (["--amplitude", "nan"], "--amplitude nan"),
+    (["--f-max", "2000"], "Nyquist frequency 500 Hz"),
+    (["--f-max", "1e6"], "Nyquist frequency 500 Hz"),
+    (["--duration", "1e9"], "--allow-large"),
+    (["--kind", "steps", "--seed", "-5"], "--seed -5: expected an integer in [0, 2^63)"),
+    (["--kind", "steps", "--hold", "1e-9"], "--hold 1e-09 s is shorter than the sample time"),
+    (["--lead-in", "nan"], "--lead-in nan"),
+    (["--period", "1e9"], "--period 1000000000.0 s: expected at most"),
+], ids=["amp-neg", "amp-nan", "fmax-2000", "fmax-1e6", "duration-1e9", "seed-neg", "hold-tiny", "lead-nan",
+        "period-huge"])
+def test_bad_excite_inputs_are_clear_errors(tmp_path, capsys, args, needle):
+    rc = _cli("excite", "--out", tmp_path / "o", *args)
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("ehra excite: error: ") and needle in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_excite_amplitude_within_the_limits_is_what_the_summary_says(tmp_path, capsys):
+    """The peak pump speed and pressure that ``excite.json`` reports for a given amplitude
+    are within the rig's limits (with the amplitude's sign fixed, they are |A| times the
+    unit shape's)."""
+    out = tmp_path / "o"
+    assert _cli("excite", "--out", out, "--duration", "3", "--amplitude", "0.05", "--f-max", "2") == 0
+    lim = json.loads((out / "excite.json").read_text())["limits"]
+    assert lim["peak_pump_speed_rad_s"] <= lim["speed_limit_rad_s"]
+    assert 0 < lim["peak_pressure_difference_pa"] <= lim["pressure_limit_pa"]
+
+
+def test_plausibility_bounds_in_the_docs_are_the_code_s():
+    import re
+
+    from ehra.params import PLAUSIBLE
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
+    rows = dict((m[1], (float(m[2]), float(m[3]))) for m in re.finditer(r"^\| `(\w+\.\w+)` \| (\S+) \| (\S+) \|$",
+                                                                       text.split("## 7. Plausibility bounds")[1], re.M))
+    assert rows == PLAUSIBLE
+    from ehra.presets import get_preset  # every preset lies within the bounds (constructing it checks)
+
+    get_preset("ehra-rig-v1")
+
+
+@pytest.mark.parametrize("out, needle", [
+    ("", "--out '': expected a folder name"),
+    (".", "--out '.' is the current folder or one above it"),
+    ("..", "--out '..' is the current folder or one above it"),
+], ids=["empty", "dot", "dotdot"])
+def test_out_that_is_empty_or_the_current_folder_is_refused(tmp_path, monkeypatch, capsys, out, needle):
+    (tmp_path / "here").mkdir()
+    monkeypatch.chdir(tmp_path / "here")
+    for cmd in (["excite", "--duration", "3"], ["run", "--duration", "1", "--no-plots"]):
+        rc = _cli(*cmd, "--out", out)
+        err = capsys.readouterr().err
+        assert rc == 2 and needle in err and "Traceback" not in err, err
+    assert sorted(os.listdir(tmp_path)) == ["here"] and os.listdir(tmp_path / "here") == []
+
+
+def test_a_read_only_out_folder_is_not_replaced(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert _cli("excite", "--out", out, "--duration", "3") == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    out.chmod(0o555)
+    try:
+        rc = _cli("excite", "--out", out, "--duration", "3", "--f-max", "4")
+        err = capsys.readouterr().err
+    finally:
+        out.chmod(0o755)
+    assert rc == 2 and "is a read-only folder" in err, err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before and _tmp_siblings(out) == []
+
+
+def test_a_folder_given_as_an_input_file_is_named_a_folder(tmp_path, capsys):
+    d = tmp_path / "adir"
+    d.mkdir()
+    for args, what in [(["run", "--config", d], "config file"), (["run", "--gains", d], "config file"),
+                       (["identify", d, "--params", "actuator.inertia"], "record")]:
+        rc = _cli(*args, "--out", tmp_path / "o")
+        err = capsys.readouterr().err
+        assert rc == 2 and f"{what} {str(d)!r} is a folder: expected a file" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_huge_config_file_is_refused_before_it_is_parsed(tmp_path, capsys):
+    from ehra.config import MAX_BYTES
+
+    p = tmp_path / "huge.toml"
+    with open(p, "w") as fh:  # valid TOML, over the size limit: refused by its size, not parsed
+        fh.write("# " + "x" * (MAX_BYTES + 10) + "\n")
+    rc = _cli("run", "--config", p, "--out", tmp_path / "o")
+    err = capsys.readouterr().err
+    assert rc == 2 and "MiB: expected at most 8 MiB" in err, err
+
+
+_COMPILE_ONE = """
+import signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit: the write fails (EFBIG) instead of a kill
+from ehra._cache import enable_compilation_cache
+enable_compilation_cache(sys.argv[1])
+import jax, jax.numpy as jnp
+print(float(jax.jit(lambda x: jnp.sin(x) * 3.0 + jnp.cos(2.0 * x))(jnp.arange(7.0)).sum()))
+"""
+
+
+@pytest.mark.filterwarnings("ignore:os.fork")
+def test_a_cache_write_cut_short_leaves_no_truncated_entry(tmp_path):
+    """Under a file-size limit JAX's cache entry cannot be written whole; ehra's atomic
+    cache writes leave no entry then, so the next run reads nothing broken (and does not
+    warn about a cache entry it cannot read)."""
+    cache = tmp_path / "cache"
+    cmd = [PY, "-c", _COMPILE_ONE, str(cache)]
+    first = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300, preexec_fn=_fsize_limit(2000))
+    assert first.returncode == 0, first.stderr
+    assert [p.name for p in cache.iterdir() if p.name.endswith("-cache") and p.stat().st_size <= 2000] == []
+    assert [p.name for p in cache.iterdir() if ".ehra-tmp-" in p.name] == []
+    second = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0 and second.stdout == first.stdout, second.stderr
+    assert "Error reading persistent compilation cache" not in second.stderr, second.stderr
+
+
+def test_a_sweep_linspace_with_a_billion_points_is_refused_before_allocating(tmp_path, capsys):
+    from ehra.studies.sweep.parse import MAX_AXIS_POINTS
+
+    items = AXIS_J.replace("values = [0.1, 0.12]", "linspace = [0.1, 0.2, 1000000000]")
+    rc = _cli("sweep", _study_file(tmp_path, items=items), "--out", tmp_path / "o")
+    err = capsys.readouterr().err
+    assert rc == 2 and "linspace[2]" in err and f"{MAX_AXIS_POINTS}" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_csv_reference_with_a_million_rows_is_refused_while_it_is_read(tmp_path, capsys):
+    from ehra.references import MAX_CSV_ROWS
+
+    p = tmp_path / "ref.csv"
+    n = 1_000_000
+    t = [f"{i * 1e-4:.4f},0.0" for i in range(n)]
+    p.write_text("time,angle\n" + "\n".join(t) + "\n")
+    rc = _cli("run", "--set", "reference.kind='csv'", "--set", f"reference.path='{p}'", "--duration", "1",
+              "--out", tmp_path / "o", "--no-plots")
+    err = capsys.readouterr().err
+    assert rc == 2 and f"more than {MAX_CSV_ROWS} samples" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------- ehra ablation
+
+
+@pytest.fixture
+def fake_ablation_batches(monkeypatch):
+    """``run_batch_rows`` replaced by rows computed from (case, variant, seed) at once:
+    the output contract is under test here, not IBSOC. ``calls`` lists the pairs run;
+    ``fail_at`` (a number of calls) makes that call raise ``fail_with``."""
+    import zlib
+
+    from ehra.studies import fair
+
+    state = {"calls": [], "fail_at": None, "fail_with": KeyboardInterrupt}
+
+    def fake(rig, controller, reference, disturbance, seeds, gain_list, study, *, case, labels, label_key):
+        if state["fail_at"] is not None and len(state["calls"]) == state["fail_at"]:
+            raise state["fail_with"]()
+        state["calls"].append((case, labels[0]))
+        rows = []
+        for i, s in enumerate(seeds):
+            h = zlib.crc32(f"{case}/{labels[0]}/{int(s)}".encode()) / 2**32
+            rows.append({"case": case, label_key: labels[0], "scenario": i, "seed": int(s), "status": "ok",
+                         "reason": "", "rmse_rad": 1e-3 * (1 + h), "nare_pct": 1 + h})
+        return rows
+
+    monkeypatch.setattr(fair, "run_batch_rows", fake)
+    return state
+
+
+_ABL = ["ablation", "--seeds", "2", "--duration", "1", "--variants", "full,plain,-dob,+dob", "--quiet"]
+
+
+def test_ablation_out_is_checked_before_any_work(tmp_path, capsys, fake_ablation_batches):
+    f = tmp_path / "file"
+    f.write_text("x")
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("x")
+    for out, needle in ((f, "is a file"), (foreign, "holds files that ehra did not write")):
+        assert _cli(*_ABL, "--out", out) == 2
+        assert needle in capsys.readouterr().err
+    assert fake_ablation_batches["calls"] == [] and (foreign / "thesis.tex").read_text() == "x"
+
+
+def test_ablation_is_atomic_keeps_the_previous_output_and_resumes(tmp_path, capsys, fake_ablation_batches):
+    from ehra.cli.ablation import partial_dir
+
+    out = tmp_path / "abl"
+    assert _cli(*_ABL, "--out", out) == 0
+    _assert_complete(out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    n_pairs = len(fake_ablation_batches["calls"])
+    assert n_pairs == 5 * 4 and not partial_dir(out).exists()  # 5 cases x 4 variants
+    # a second run with other seeds, interrupted after 7 pairs: the previous output stays whole
+    fake_ablation_batches.update(calls=[], fail_at=7)
+    args = [a if a != "2" else "3" for a in _ABL]
+    assert _cli(*args, "--out", out) == 130
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert _tmp_siblings(out) == [partial_dir(out)]  # no temporary output folder, the finished pairs
+    assert len(list(partial_dir(out).glob("*.parquet"))) == 7
+    # the same command again: only the 13 missing pairs are simulated; the result equals a fresh run's
+    fake_ablation_batches.update(calls=[], fail_at=None)
+    assert _cli(*args, "--out", out) == 0
+    assert len(fake_ablation_batches["calls"]) == n_pairs - 7
+    _assert_complete(out)
+    resumed = pd.read_csv(out / "ablation_runs.csv")
+    fresh = tmp_path / "fresh"
+    assert _cli(*args, "--out", fresh) == 0
+    pd.testing.assert_frame_equal(resumed, pd.read_csv(fresh / "ablation_runs.csv"))
+    assert (out / "ablation.md").read_text() == (fresh / "ablation.md").read_text()
+    assert not partial_dir(out).exists()
+
+
+def test_ablation_failing_while_writing_leaves_the_previous_output(tmp_path, capsys, fake_ablation_batches,
+                                                                    monkeypatch):
+    from ehra import _atomic as atomic
+
+    out = tmp_path / "abl"
+    assert _cli(*_ABL, "--out", out) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = atomic.write_text
+
+    def full_disk(path, text):
+        if Path(path).name == "ablation.md":
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, text)
+
+    monkeypatch.setattr(atomic, "write_text", full_disk)
+    assert _cli(*_ABL, "--out", out) == 2
+    err = capsys.readouterr().err
+    assert "no space left" in err and "previous output" in err, err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    from ehra.cli.ablation import partial_dir
+
+    assert _tmp_siblings(out) == [partial_dir(out)]  # the simulated pairs, for the rerun
+
+
+# --------------------------------------------------------------------------- interrupts
+
+
+def test_an_interrupt_swallowed_by_a_gc_callback_is_delivered_again(monkeypatch, capsys):
+    """JAX's ``_xla_gc_callback`` runs inside the garbage collector, where Python cannot
+    raise; a Ctrl-C that lands there was printed as "Exception ignored in ..." and lost
+    (the run finished and exited 0). The CLI delivers it again: exit 130."""
+    import gc
+    import types
+
+    from ehra import cli
+
+    def swallowing_callback(phase, info, _fired=[]):
+        if not _fired:
+            _fired.append(1)
+            raise KeyboardInterrupt  # what a SIGINT arriving inside the callback does
+
+    def entry(args):
+        gc.callbacks.append(swallowing_callback)
+        try:
+            gc.collect()
+        finally:
+            gc.callbacks.remove(swallowing_callback)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:  # the rest of a long run
+            time.sleep(0.01)
+        return 0
+
+    mod = types.ModuleType("ehra_test_gc")
+    mod.configure = lambda p: None
+    mod.main = entry
+    monkeypatch.setitem(sys.modules, "ehra_test_gc", mod)
+    monkeypatch.setitem(cli.COMMANDS, "gcrun", ("ehra_test_gc", "a run whose interrupt lands in a gc callback"))
+    t0 = time.monotonic()
+    assert cli.main(["gcrun"]) == 130
+    assert time.monotonic() - t0 < 4.0  # interrupted, not finished (a bound, not a timing)
+    assert capsys.readouterr().err.strip().endswith("ehra gcrun: interrupted")
+
+
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # Python installs its KeyboardInterrupt handler then
+
+
+_STRESS = [
+    ["run", "--duration", "2", "--no-plots"],
+    ["run", "--duration", "1", "--plant", "design", "--no-plots"],
+    ["excite", "--duration", "30", "--f-max", "50"],
+    ["excite", "--duration", "5", "--kind", "steps", "--target", "pump"],
+    ["presets", "--show", "ehra-rig-v1"],
+]
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:os.fork")
+def test_ctrl_c_at_random_times_is_never_lost_and_never_crashes(tmp_path):
+    """50 Ctrl-C trials at random times (0-2.5 s after JAX starts to load: while JAX,
+    SciPy and the subcommand are imported, while compiling, simulating or writing)
+    across subcommands. Each interrupt
+    that reaches a running process ends it with 130 and "interrupted" (or the command
+    had finished: exit 0 before the signal); never a lost interrupt (exit 0 after it), a
+    crash (SIGSEGV, 139) or a traceback, and the output folder is absent or complete."""
+    import random
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = random.Random(27)
+    trials = [(i, _STRESS[i % len(_STRESS)], rng.uniform(0.0, 2.5)) for i in range(50)]
+
+    def one(trial):
+        i, args, delay = trial
+        out = tmp_path / f"o{i}"
+        cmd = args + (["--out", str(out)] if args[0] != "presets" else [])
+        proc = _popen(cmd, preexec_fn=_default_sigint)
+        maps = Path(f"/proc/{proc.pid}/maps")
+        # the window starts once ehra runs (JAX's extension loads, from ehra/__init__): a
+        # Ctrl-C during Python's own start-up (site, runpy; the first ~0.2 s) is Python's
+        _wait_for(lambda: maps.exists() and "jaxlib" in maps.read_text(errors="replace"), proc, timeout=60)
+        time.sleep(delay)
+        running = proc.poll() is None
+        if running:
+            proc.send_signal(signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return i, args, delay, "hang", ""
+        rc = proc.returncode
+        if "Traceback" in err:
+            return i, args, delay, "traceback", err[-2000:]
+        if rc == 130 and "interrupted" in err:
+            verdict = "interrupted"
+        elif rc == 0 and not running:
+            verdict = "finished first"
+        elif rc == 0:
+            verdict = "lost"
+        else:
+            verdict = f"crash rc={rc}"
+        if out.exists():
+            _assert_complete(out)
+        return i, args, delay, verdict, err[-500:]
+
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(one, trials))
+    bad = [r for r in results if r[3] not in ("interrupted", "finished first")]
+    assert bad == [], "\n\n".join(f"{r[:4]}: {r[4]}" for r in bad)
+    assert sum(r[3] == "interrupted" for r in results) >= 25  # most trials did interrupt a running command
+
+
+def test_a_study_whose_first_chunk_cannot_be_written_says_nothing_was_kept(tmp_path, capsys, monkeypatch):
+    """A file-size limit on the first chunk: the folder is removed (a failed start leaves
+    nothing), and the message says so instead of "the finished chunks are kept"."""
+    import errno
+
+    import pyarrow.parquet as pq
+
+    real = pq.write_table
+
+    def efbig(table, where, *a, **k):
+        if "chunk-" not in str(where):
+            return real(table, where, *a, **k)
+        raise OSError(errno.EFBIG, "File too large", str(where))
+
+    monkeypatch.setattr(pq, "write_table", efbig)
+    out = tmp_path / "mc"
+    items = '[[param]]\nname = "J"\npath = "rig.actuator.inertia"\nop = "scale"\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'
+    rc = _cli("montecarlo", _study_file(tmp_path, kind="montecarlo", count="n = 2", items=items), "--out", out,
+              "--no-progress", "--jobs", "1")
+    err = capsys.readouterr().err
+    assert rc == 2 and "file too large" in err and "no chunk had finished: nothing was left" in err, err
+    assert "kept" not in err and not out.exists()

@@ -98,7 +98,139 @@ def markdown_help(width: int = 100) -> str:
     return "\n".join(out) + "\n"
 
 
+#: exit code of an unexpected error (a bug in ehra): ``EX_SOFTWARE`` of ``sysexits.h``
+EXIT_INTERNAL = 70
+#: where an unexpected error is to be reported
+REPORT_TO = "the ehra issue tracker (the project's repository)"
+#: set (to anything but "" or "0") to let an unexpected exception propagate with its traceback
+DEBUG_ENV = "EHRA_DEBUG"
+
+
+def _debug() -> bool:
+    import os
+
+    return os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """``ehra: warning: MESSAGE`` on stderr: no source file, line or code (a warning of
+    a command is a message to its user, not a traceback)."""
+    stream = file if file is not None else sys.stderr
+    name = category.__name__
+    kind = "" if name in ("UserWarning", "RuntimeWarning") else f" ({name})"
+    try:
+        stream.write(f"ehra: warning: {message}{kind}\n")
+    except (OSError, ValueError):  # stderr closed
+        pass
+
+
+def internal_error_report(command: str, argv, exc: BaseException) -> str:
+    """The one-paragraph report of an unexpected exception: what failed, the command
+    and where to report it (``ehra`` exits with :data:`EXIT_INTERNAL`)."""
+    import shlex
+
+    line = "ehra " + " ".join(shlex.quote(str(a)) for a in argv)
+    text = " ".join(str(exc).split())
+    text = text if len(text) <= 300 else text[:280] + " ..."
+    what = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return (f"ehra {command}: internal error: {what}. This is a bug in ehra, not a problem with your input. "
+            f"Please report it to {REPORT_TO} with this message and the command `{line}` "
+            f"(run it again with {DEBUG_ENV}=1 for the traceback).")
+
+
+class _RedeliverInterrupt:
+    """``sys.unraisablehook`` while a command runs: a ``KeyboardInterrupt`` that Python
+    could not raise where it arrived (inside a garbage-collector callback, such as JAX's
+    ``_xla_gc_callback``, or a ``__del__``: "Exception ignored in ...") is not lost but
+    delivered again to the main thread a moment later, outside that callback. Other
+    unraisable exceptions go to the previous hook."""
+
+    def __init__(self, previous):
+        self.previous = previous
+
+    def __call__(self, unraisable):
+        if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            import _thread
+            import threading
+
+            def later():
+                import time
+
+                time.sleep(0.01)  # the main thread has left the callback by then
+                _thread.interrupt_main()
+
+            threading.Thread(target=later, name="ehra-redeliver-sigint", daemon=True).start()
+            return
+        self.previous(unraisable)
+
+
+def _exit_now(code: int) -> None:
+    """End an interrupted command-line process at once (``os._exit``) after flushing
+    its output: Python's normal teardown would destroy JAX's runtime while XLA's own
+    threads may still run a dispatched computation, which crashed with SIGSEGV
+    (exit 139 instead of 130). Every clean-up of ehra (temporary folders, worker pools)
+    has run in ``finally`` blocks by then."""
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def main(argv=None) -> int:
+    """Run ``ehra ARGS`` (``argv``, default ``sys.argv[1:]``) and return its exit code
+    (``docs/security.md``): 0 done, 1 done but runs failed, 2 bad input or an output
+    that cannot be written, 70 an internal error (a bug: one paragraph, no traceback,
+    unless ``$EHRA_DEBUG`` is set), 130 interrupted, 143 terminated.
+
+    Called from the command line (``argv`` None), warnings print as
+    ``ehra: warning: ...``; called with ``argv`` (tests, scripts) the caller's warning
+    handling is left as it is.
+    """
+    import warnings
+
+    from .._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated
+
+    command_line = argv is None
+    if command_line:
+        warnings.showwarning = _show_warning
+    argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
+    command = next((a for a in argv if a in COMMANDS), "?")
+    from .._interrupt import command_handler, interrupted, restore
+
+    previous_hook = sys.unraisablehook
+    sys.unraisablehook = _RedeliverInterrupt(previous_hook)
+    previous_sigint = None
+    try:
+        previous_sigint = command_handler()  # raises KeyboardInterrupt if Ctrl-C came during `import ehra`
+        code = _main(argv)
+    except KeyboardInterrupt:  # also while JAX and the subcommand are imported
+        print(f"ehra {command}: interrupted", file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    except Terminated:
+        print(f"ehra {command}: terminated (SIGTERM)", file=sys.stderr)
+        code = EXIT_TERMINATED
+    except Exception as exc:  # anything not caught by _main is a bug in ehra: one paragraph, exit 70
+        if interrupted():  # an error a Ctrl-C caused inside a C extension (e.g. an ImportError)
+            print(f"ehra {command}: interrupted", file=sys.stderr)
+            code = EXIT_INTERRUPTED
+        elif _debug():
+            raise
+        else:
+            print(internal_error_report(command, argv, exc), file=sys.stderr)
+            code = EXIT_INTERNAL
+    finally:
+        sys.unraisablehook = previous_hook
+        restore(previous_sigint)
+    if command_line and code in (EXIT_INTERRUPTED, EXIT_TERMINATED):
+        _exit_now(code)
+    return code
+
+
+def _main(argv) -> int:
     from .._atomic import describe_os_error
     from .._cache import enable_compilation_cache
     from .._pool import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, install_sigterm
