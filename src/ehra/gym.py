@@ -16,7 +16,7 @@ an agent in the same process switches it back explicitly after the import::
     jax.config.update("jax_enable_x64", False)   # the agent's JAX: float32 again
 
 the environments still integrate the plant in float64 (tested: same trajectories to
-1e-12, float32 arrays of the agent stay float32). Observations and actions are float32
+1e-12, float32 arrays of the agent stay float32). Observations, actions and rewards are float32
 (``dtype=np.float64`` to get float64 spaces).
 
 Importing :mod:`ehra.gym` registers one environment id per case of study
@@ -105,9 +105,8 @@ from gymnasium.vector.utils import batch_space
 from . import metrics as met
 from .verdict import judge
 from .errors import ConfigError
-from .plant import PlantInput, get_plant
+from .plant import get_plant
 from .references import CASES, evaluate
-from .sensors import measure
 from .sim import step as S
 
 __all__ = ["PositionTrackingEnv", "PositionTrackingVectorEnv", "env_id", "ENV_IDS", "OBS_NAMES"]
@@ -128,7 +127,9 @@ class EnvParams(NamedTuple):
 
 
 class EnvState(NamedTuple):
-    """Explicit state of one environment."""
+    """Explicit state of one environment at ``t_k``: ``sensor`` is the sensor state before
+    the measurement at ``t_k`` (the observation the agent got is that measurement,
+    made again by :func:`ehra.sim.step.period` when the agent's command comes)."""
 
     x: jax.Array  # plant state, (n_x,)
     sensor: Any  # SensorState
@@ -136,6 +137,8 @@ class EnvState(NamedTuple):
     k: jax.Array  # control step index
     key: jax.Array  # PRNG key of this episode's noise
     health: Any  # streaming health figures of the episode (ehra.metrics.HealthState)
+    ubuf: jax.Array  # transport-delay queue of commands (max(delay_steps, 1),) [rad/s]
+    u_held: jax.Array  # command applied over the last interval [rad/s]
 
 
 def env_id(case: str) -> str:
@@ -152,43 +155,54 @@ def _stochastic(rig, disturbance) -> bool:
     return _is_stochastic(rig, disturbance)
 
 
-def _scenario_args(scenario, rig, plant, disturbance, reference, max_episode_steps):
-    """``(rig, plant, disturbance, reference, max_episode_steps)`` of a
-    :class:`ehra.scenario.Scenario` (the episode is its duration), else the arguments."""
+def _scenario_args(scenario, rig, plant, disturbance, reference, max_episode_steps, delay_steps):
+    """``(rig, plant, disturbance, reference, max_episode_steps, delay_steps, theta0)`` of a
+    :class:`ehra.scenario.Scenario` (the episode is its duration), else the arguments.
+    A field the environment cannot honour (``x0``) is refused."""
     if scenario is None:
-        return rig, plant, disturbance, reference, max_episode_steps
+        return rig, plant, disturbance, reference, max_episode_steps, delay_steps, None
     from .scenario import Scenario, resolve_reference, resolve_rig
     from .sim.prepare import n_steps_for
 
     if not isinstance(scenario, Scenario):
         raise ConfigError(f"scenario = {scenario!r}: expected an ehra.scenario.Scenario")
+    if scenario.x0 is not None:
+        raise ConfigError(f"scenario.x0 = {scenario.x0!r}: the environment starts at rest at theta0 "
+                          "(reset(options={'theta0': ...})); expected x0 = None")
     rig = resolve_rig(scenario.rig)
     steps = n_steps_for(scenario.duration, float(rig.control.sample_time))
-    return rig, scenario.plant, scenario.disturbance, resolve_reference(scenario.reference), steps
+    return (rig, scenario.plant, scenario.disturbance, resolve_reference(scenario.reference), steps,
+            scenario.delay_steps, scenario.theta0)
+
+
+def _check_delay(delay_steps) -> int:
+    if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
+        raise ConfigError(f"delay_steps = {delay_steps!r}: expected a non-negative integer [control steps]")
+    return int(delay_steps)
 
 
 @lru_cache(maxsize=None)
-def _functions(plant_name: str, stochastic: bool):
-    """Pure ``reset`` and ``step`` of one environment for a plant and randomness switch."""
+def _functions(plant_name: str, stochastic: bool, delay_steps: int = 0):
+    """Pure ``reset`` and ``step`` of one environment for a plant, randomness switch and
+    transport delay: the period of :func:`ehra.sim.step.period` with the agent acting."""
     plant = get_plant(plant_name)
 
-    def observe(p: EnvParams, x, sensor, k, key, u_held, tl, lf):
+    def observation(p: EnvParams, state: EnvState):
+        """The observation at ``t_k`` of ``state``, with the true outputs and reference."""
         rig = p.rig
-        t = k * rig.control.sample_time
-        ref = evaluate(p.reference, t)
-        z = S.normals(key, k, stochastic)
-        true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
-        obs, sensor = measure(t, true, sensor, z[:2], rig)
+        z = S.normals(state.key, state.k, stochastic)
+        _, _, true, ref, obs, _ = S.sense(plant.outputs, rig, p.reference, p.disturbance,
+                                          state.k * rig.control.sample_time, state.x, state.sensor, state.noise,
+                                          state.u_held, z)
         vec = jnp.stack([obs.theta, obs.omega, obs.p1, obs.p2, ref.r, ref.r1]).astype(float)
-        return vec, sensor, true, ref, z
+        return vec, true, ref
 
     def reset(p: EnvParams, key, theta0):
-        rig = p.rig
-        ini = S.initial(plant, rig, p.disturbance, key, theta0, None, stochastic)
-        k0 = jnp.asarray(0)
-        tl, lf = S.exogenous(p.disturbance, rig, 0.0, ini.noise)
-        obs, s0, _, _, _ = observe(p, ini.x, ini.sensor, k0, ini.key_steps, jnp.asarray(0.0), tl, lf)
-        return EnvState(ini.x, s0, ini.noise, k0, ini.key_steps, met.health_init()), jnp.nan_to_num(obs)
+        ini = S.initial(plant, p.rig, p.disturbance, key, theta0, None, stochastic)
+        state = EnvState(ini.x, ini.sensor, ini.noise, jnp.asarray(0), ini.key_steps, met.health_init(),
+                         S.delay_buffer(delay_steps), jnp.asarray(0.0))
+        obs, _, _ = observation(p, state)
+        return state, jnp.nan_to_num(obs)
 
     def step(p: EnvParams, state: EnvState, action):
         rig = p.rig
@@ -196,28 +210,28 @@ def _functions(plant_name: str, stochastic: bool):
         a = jnp.clip(jnp.reshape(jnp.asarray(action, float), ()), -1.0, 1.0)
         u = a * rig.drive.speed_limit
         k = state.k
-        t = k * dt
+
+        def act(obs, ref, c):  # the agent's command for this period
+            return u, c
+
+        def score(smp, health):  # the sample of step k for the verdict, as in the simulation loop
+            true = smp.true
+            return met.health_update(health, smp.t, smp.ref.r - true["theta"], smp.ref.r, smp.ref.r1, true["theta"],
+                                     smp.u, true["p1"], true["p2"], rig, p.max_episode_steps * dt)
+
         z = S.normals(state.key, k, stochastic)
-        tl, lf = S.exogenous(p.disturbance, rig, t, state.noise)
-        # the sample of step k for the verdict, as in the simulation loop: true signals at
-        # t_k and the command computed there
-        true_k = plant.outputs(state.x, PlantInput(u, tl, lf), rig)
-        ref_k = evaluate(p.reference, t)
-        health = met.health_update(
-            state.health, t, ref_k.r - true_k["theta"], ref_k.r, ref_k.r1, true_k["theta"], u,
-            true_k["p1"], true_k["p2"], rig, p.max_episode_steps * dt,
-        )
-        x, noise = S.plant_side(plant, rig, t, state.x, u, tl, lf, state.noise, z, p.disturbance, stochastic)
-        k1 = k + 1
-        tl1, lf1 = S.exogenous(p.disturbance, rig, k1 * dt, noise)
-        obs, sensor, true, ref, _ = observe(p, x, state.sensor, k1, state.key, u, tl1, lf1)
+        per = S.period(plant, rig, p.reference, p.disturbance, k, z, state.x, state.sensor, state.noise, state.ubuf,
+                       state.u_held, act, None, delay_steps=delay_steps, stochastic=stochastic, score=score,
+                       scores=state.health)
+        new = EnvState(per.x, per.sensor, per.noise, k + 1, state.key, per.scores, per.ubuf, per.sample.u_applied)
+        obs, true, ref = observation(p, new)
         err = ref.r - true["theta"]
         reward = -(1.0 - jnp.exp(-((err / p.e_scale) ** 2))) - p.effort_weight * a * a
-        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(obs))
+        finite = jnp.all(jnp.isfinite(per.x)) & jnp.all(jnp.isfinite(obs))
         worst = -(1.0 + p.effort_weight) * jnp.maximum(p.max_episode_steps - k, 1)
         reward = jnp.where(finite, reward, worst)
-        info = {"t": k1 * dt, "theta": true["theta"], "ref": ref.r, "u": u, "load_torque": tl}
-        return EnvState(x, sensor, noise, k1, state.key, health), jnp.nan_to_num(obs), reward, ~finite, info
+        info = {"t": (k + 1) * dt, "theta": true["theta"], "ref": ref.r, "u": u, "load_torque": per.sample.load_torque}
+        return new, jnp.nan_to_num(obs), reward, ~finite, info
 
     return jax.jit(reset), jax.jit(step), reset, step
 
@@ -317,27 +331,34 @@ class PositionTrackingEnv(gymnasium.Env):
     render_mode : None
         No rendering.
     scenario : Scenario, optional
-        Take the rig, plant, reference, disturbance and the episode length (its
-        duration) from an :class:`ehra.scenario.Scenario` (as ``ehra run`` would run it)
-        instead of ``rig``, ``plant``, ``case``/``reference``, ``disturbance`` and
-        ``max_episode_steps``; the agent replaces its controller.
+        Take the rig, plant, reference, disturbance, the episode length (its
+        duration), the transport delay and the start angle ``theta0`` from an
+        :class:`ehra.scenario.Scenario` (as ``ehra run`` would run it) instead of
+        ``rig``, ``plant``, ``case``/``reference``, ``disturbance``,
+        ``max_episode_steps`` and ``delay_steps``; the agent replaces its controller
+        and gains, ``reset(seed=)`` its seed; a scenario with ``x0`` is refused.
+    delay_steps : int
+        Extra transport delay of the command [control steps], as in
+        :func:`ehra.simulate`: the action of step ``k`` acts over ``[t_{k+d}, t_{k+d+1})``.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None, e_scale=0.05,
                  effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS, dtype=np.float32,
-                 render_mode=None, scenario=None):
-        rig, plant, disturbance, reference, max_episode_steps = _scenario_args(
-            scenario, rig, plant, disturbance, reference, max_episode_steps)
+                 render_mode=None, scenario=None, delay_steps=0):
+        rig, plant, disturbance, reference, max_episode_steps, delay_steps, theta0 = _scenario_args(
+            scenario, rig, plant, disturbance, reference, max_episode_steps, delay_steps)
+        self.delay_steps = _check_delay(delay_steps)
         if render_mode is not None:
             raise ConfigError(f"render_mode = {render_mode!r}: this environment does not render (expected None)")
         self.dtype = _dtype(dtype)
         self.params = _make_params(case, rig, disturbance, e_scale, effort_weight, reference, max_episode_steps)
         self.plant_name = get_plant(plant).name
-        self._reset_fn, self._step_fn, _, _ = _functions(self.plant_name, _stochastic(self.params.rig, self.params.disturbance))
+        self._reset_fn, self._step_fn, _, _ = _functions(
+            self.plant_name, _stochastic(self.params.rig, self.params.disturbance), self.delay_steps)
         with jax.enable_x64(True):
-            self._theta0 = float(evaluate(self.params.reference, 0.0).r)
+            self._theta0 = float(evaluate(self.params.reference, 0.0).r) if theta0 is None else float(theta0)
         self.observation_space, self.action_space = _spaces(self.dtype)
         self.render_mode = None
         self._state = None
@@ -365,7 +386,7 @@ class PositionTrackingEnv(gymnasium.Env):
             self._state, obs, reward, terminated, info = self._step_fn(self.params, self._state, action)
             info = {k: float(v) for k, v in info.items()}
             obs = np.asarray(obs, dtype=self.dtype)
-            reward, terminated = float(reward), bool(terminated)
+            reward, terminated = self.dtype.type(reward), bool(terminated)  # float32 with float32 spaces
             if terminated or int(np.asarray(self._state.k)) >= self.params.max_episode_steps:
                 v = _episode_verdict(self._state, self.params.rig, terminated)
                 info["status"], info["verdict"] = v.status, v.message
@@ -393,9 +414,10 @@ class PositionTrackingVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int = 1, case="sinusoidal", rig="ehra-rig-v1", plant="hifi", disturbance=None,
                  e_scale=0.05, effort_weight=1e-3, reference=None, max_episode_steps=DEFAULT_EPISODE_STEPS,
-                 dtype=np.float32, render_mode=None, scenario=None):
-        rig, plant, disturbance, reference, max_episode_steps = _scenario_args(
-            scenario, rig, plant, disturbance, reference, max_episode_steps)
+                 dtype=np.float32, render_mode=None, scenario=None, delay_steps=0):
+        rig, plant, disturbance, reference, max_episode_steps, delay_steps, theta0 = _scenario_args(
+            scenario, rig, plant, disturbance, reference, max_episode_steps, delay_steps)
+        self.delay_steps = _check_delay(delay_steps)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError(f"num_envs = {num_envs!r}: expected a positive integer")
         if render_mode is not None:
@@ -406,9 +428,9 @@ class PositionTrackingVectorEnv(VectorEnv):
         self.max_episode_steps = one.max_episode_steps
         self.params = jax.tree.map(lambda v: np.stack([np.asarray(v)] * num_envs), one)
         with jax.enable_x64(True):
-            self._theta0 = float(evaluate(one.reference, 0.0).r)
+            self._theta0 = float(evaluate(one.reference, 0.0).r) if theta0 is None else float(theta0)
         plant_name = get_plant(plant).name
-        _, _, reset, step = _functions(plant_name, _stochastic(one.rig, one.disturbance))
+        _, _, reset, step = _functions(plant_name, _stochastic(one.rig, one.disturbance), self.delay_steps)
         self._vreset = jax.jit(jax.vmap(reset))
         max_steps = self.max_episode_steps
 
@@ -474,7 +496,7 @@ class PositionTrackingVectorEnv(VectorEnv):
                 self.params, self._state, actions, resetting, keys, self._theta0_b
             )
             obs = np.asarray(obs, dtype=self.dtype)
-            reward = np.asarray(reward, dtype=np.float64)
+            reward = np.asarray(reward, dtype=self.dtype)  # float32 with float32 spaces
             terminated = np.asarray(terminated, dtype=bool)
             truncated = np.asarray(truncated, dtype=bool)
             raw = {k: np.asarray(v, dtype=np.float64) for k, v in info.items()}

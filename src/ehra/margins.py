@@ -37,13 +37,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers import get_controller, make_gains
+from .disturbances import Disturbance
 from .errors import ConfigError
 from .params import Effects, Rig
-from .plant import PlantInput, get_plant
-from .references import Ref
-from .sensors import measure, sensor_init
-from .sim import _resolve_rig
-from .sim.integrators import integrate
+from .plant import get_plant
+from .references import Sine
+from .scenario import resolve_rig
+from .sensors import sensor_init
+from .sim import step as S
 
 __all__ = ["loop_system", "margins", "PLANTS", "N_FREQ", "NEUTRAL_TOL"]
 
@@ -99,30 +100,26 @@ def loop_system(rig=None, controller="pid", gains=None, *, plant: str = "design+
         applied command [rad/s], output the controller's command [rad/s]), ``L = -G``,
         ``A_cl`` (closed-loop state matrix), ``u0`` (operating command [rad/s]).
     """
-    rig = _resolve_rig(rig)
+    rig = resolve_rig(rig)
     spec = get_controller(controller)
     model, prig = _plant_rig(rig, plant)
     g = gains if (gains is not None and not isinstance(gains, dict)) else make_gains(spec, gains)
     cparams = spec.make_params(rig, g, None)
     dt = float(rig.control.sample_time)
-    n_sub, method = rig.control.substeps, rig.control.method
     tl = float(rig.load.torque)
     d = rig.design()
     u0 = float(rig.actuator.internal_leakage) * (tl / float(d.displacement)) / float(d.pump_displacement)
     x0 = model.initial_state(prig, theta0, tl)
     if model.name == "hifi":
         x0 = x0.at[4].set(u0)
-    ref = Ref(jnp.asarray(float(theta0)), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(0.0))
+    reference = Sine(amplitude=0.0, offset=float(theta0))  # the constant reference r = theta0
+    nominal = Disturbance()  # the rig's nominal load, leakage factor 1
     s0 = sensor_init(jnp.asarray(float(theta0)), prig)
-    zeros2 = jnp.zeros(2)
-
-    def observe(x, s):
-        true = model.outputs(x, PlantInput(u0, tl, 1.0), prig)
-        return measure(0.0, true, s, zeros2, prig)
+    zeros3 = jnp.zeros(3)
 
     @jax.jit
     def warm(c):
-        obs, _ = observe(x0, s0)
+        _, _, _, ref, obs, _ = S.sense(model.outputs, prig, reference, nominal, 0.0, x0, s0, 0.0, u0, zeros3)
 
         def body(c, _):
             _, c = spec.step(c, obs, ref, cparams)
@@ -155,16 +152,19 @@ def loop_system(rig=None, controller="pid", gains=None, *, plant: str = "design+
         return jnp.concatenate([jnp.ravel(jnp.asarray(p, float)) for p in parts])
 
     def open_loop(vec, u_in):
+        """One control period of the simulation (:func:`ehra.sim.step.period`), the loop
+        broken at the command: the controller's output ``v`` goes out, ``u_in`` into the
+        delay queue in its place."""
         x, s, c, buf = unpack(vec)
-        obs, s_new = observe(x, s)
-        v, c_new = spec.step(c, obs, ref, cparams)
-        if nd > 0:
-            u_app = buf[0]
-            buf = jnp.concatenate([buf[1:], u_in[None]])
-        else:
-            u_app = u_in
-        x_new = integrate(model.rhs, 0.0, x, PlantInput(u_app, tl, 1.0), prig, dt, n_sub, method)
-        return pack(x_new, s_new, c_new, buf), jnp.asarray(v, float)
+
+        def act(obs, ref, c):
+            v, c_new = spec.step(c, obs, ref, cparams)
+            return u_in, (c_new, jnp.asarray(v, float))
+
+        p = S.period(model, prig, reference, nominal, 0, zeros3, x, s, 0.0, buf, u0, act, c, delay_steps=nd,
+                     stochastic=False)
+        c_new, v = p.act_state
+        return pack(p.x, p.sensor, c_new, p.ubuf), v
 
     vec0 = pack(x0, s0, c_eq, jnp.full(nd, u0))
     u_in0 = jnp.asarray(u0)

@@ -114,11 +114,8 @@ def main(args) -> int:
     if fmu is not None:
         from ..interop.fmu_plant import simulate_fmu
 
-        res = simulate_fmu(
-            fmu["path"], fmu["map"], rc.controller, rc.reference, rc.disturbance,
-            rig=rc.rig, gains=rc.gains, duration=rc.duration, seed=rc.seed,
-            fmu_validation=args.fmu_validation,
-        )
+        # the whole Scenario: its delay, storage and start fields are honoured or refused
+        res = simulate_fmu(fmu["path"], fmu["map"], rc.scenario, fmu_validation=args.fmu_validation)
     else:
         res = simulate(
             rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant, gains=rc.gains,
@@ -149,7 +146,9 @@ def main(args) -> int:
         )
         write_text(tmp / "meta.json", dumps(meta))
         if not args.no_plots:
-            res.plot(tmp)
+            from ..plots import plot_run
+
+            plot_run(res, path=tmp)
         write_manifest(tmp, {"ehra_output": "run", "ehra_version": __version__, "status": res.message})
     print(
         f"{rc.controller} on {rc.plant} ({rc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "

@@ -5,8 +5,9 @@ Simscape, Hopsan and OpenModelica all export FMI 2.0 FMUs. :func:`simulate_fmu` 
 ehra's loop around such an FMU: the controller, the reference, the load torque and the
 sensors stay ehra's own (pure JAX, one jit-compiled step called from a Python loop),
 the plant is the FMU, connected through a map file (:mod:`ehra.interop.fmu_map`).
-The setup is :func:`ehra.sim.prepare`'s and the controller side of the step is
-:func:`ehra.sim.step.controller_side`, as in the scan loop. One module (about 730 lines)
+The setup is :func:`ehra.sim.prepare`'s and each control period is
+:func:`ehra.sim.step.period`, as in the scan loop (the FMU advances in it, with the
+command out of the run's delay queue). One module (about 730 lines)
 for one concept: the FMU wrapper (both interfaces, event iteration, error reporting) and
 the loop that drives it are read together.
 
@@ -17,7 +18,8 @@ At every control step ``k`` (``t_k = k dt``), as in :mod:`ehra.sim.loop`:
 2. ehra's compiled step evaluates the reference, the load torque and leakage factor,
    measures the outputs (:func:`ehra.sensors.measure`, the rig's sensors) and runs the
    controller (the same ``spec.step`` as in ehra's simulator);
-3. the pump-speed command, load torque and leakage factor are written to the FMU and
+3. the pump-speed command (``delay_steps`` steps old with an extra delay), load
+   torque and leakage factor are written to the FMU and
    held while the FMU advances to ``t_{k+1}``: a co-simulation FMU by
    ``steps_per_control_period`` calls of ``fmi2DoStep``, a model-exchange FMU by FMPy's
    CVode solver (restarted at each control step, where the held inputs jump).
@@ -54,7 +56,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import disturbances as dist_mod
 from .. import metrics as met
 from ..errors import ConfigError, SimulationError
 from ..sensors import sensor_init
@@ -228,29 +229,39 @@ def inspect_fmu(fmu_path, fmu_map, validation: str = "strict") -> FmuInfo:
 # ---------------------------------------------------------------------------
 
 
-def _step_function(spec, stochastic: bool):
-    """The controller-side step for one controller and randomness switch (pure JAX).
+def _fmu_outputs(y, inp, rig):
+    """The true outputs sensed from the FMU: ``y = [theta, omega, p1, p2]`` as read (SI)."""
+    return {"theta": y[0], "omega": y[1], "p1": y[2], "p2": y[3]}
+
+
+def _step_function(spec, stochastic: bool, delay_steps: int = 0):
+    """The ehra side of one control period for one controller, randomness switch and
+    delay (pure JAX): :func:`ehra.sim.step.period` with the FMU's read outputs sensed and
+    the FMU advanced by the host (``advance_plant=False``).
 
     ``step(carry, k, y, rig, cparams, reference, disturbance) -> (carry, out)`` with
+    ``carry = (controller state, sensor state, noise, delay queue)``,
     ``y = [theta, omega, p1, p2, z0, z1, z2]``: the true outputs (SI) and the step's three
     standard normals (:func:`_normals`), and ``out`` one flat vector ``[u, load_torque,
-    leakage_factor, ref, ref_d, meas_theta, meas_omega, meas_p1, meas_p2, *diagnostics]``.
+    leakage_factor, ref, ref_d, meas_theta, meas_omega, meas_p1, meas_p2, u_applied,
+    *diagnostics]`` (``u_applied``: the delayed command the host writes to the FMU).
     """
 
     def step(carry, k, y, rig, cparams, reference, disturbance):
-        c, s, noise = carry
-        dt = rig.control.sample_time
-        t = k * dt
+        c, s, noise, ubuf = carry
         z = y[4:7] if stochastic else jnp.zeros(3)
-        tl, lf = S.exogenous(disturbance, rig, t, noise)
-        true = {"theta": y[0], "omega": y[1], "p1": y[2], "p2": y[3]}
-        ref, obs, s, u, c = S.controller_side(spec, c, s, t, true, z, reference, cparams, rig)
-        noise = S.noise_step(noise, z, disturbance, dt, stochastic)
+
+        def act(obs, ref, c):
+            return spec.step(c, obs, ref, cparams)
+
+        p = S.period(None, rig, reference, disturbance, k, z, y[:4], s, noise, ubuf, 0.0, act, c,
+                     delay_steps=delay_steps, stochastic=stochastic, outputs=_fmu_outputs, advance_plant=False)
+        smp, c = p.sample, p.act_state
         diag = [jnp.asarray(v, float) for v in spec.diagnostics(c, cparams).values()]
-        out = jnp.stack(
-            [jnp.asarray(v, float) for v in (u, tl, lf, ref.r, ref.r1, obs.theta, obs.omega, obs.p1, obs.p2)] + diag
-        )
-        return (c, s, noise), out
+        vals = (smp.u, smp.load_torque, smp.leakage_factor, smp.ref.r, smp.ref.r1, smp.obs.theta, smp.obs.omega,
+                smp.obs.p1, smp.obs.p2, smp.u_applied)
+        out = jnp.stack([jnp.asarray(v, float) for v in vals] + diag)
+        return (c, p.sensor, p.noise, p.ubuf), out
 
     return step
 
@@ -259,26 +270,26 @@ _STEP_CACHE: dict = {}
 _STEP_CACHE_SIZE = 16
 
 
-def _step_key(spec, stochastic: bool, constants) -> tuple:
+def _step_key(spec, stochastic: bool, delay_steps: int, constants) -> tuple:
     """The cache key of a compiled step: the structure of the constants with their node
     types (:class:`ehra.sim.loop.TreeStructure`: a ``Sine`` and a ``Sawtooth`` with equal
     leaves are different runs) and the exact bytes of every leaf."""
     leaves, treedef = jax.tree.flatten(constants)
-    return (spec, stochastic, TreeStructure(treedef),
+    return (spec, stochastic, delay_steps, TreeStructure(treedef),
             tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in leaves))
 
 
-def _closed_step(spec, stochastic: bool, constants):
+def _closed_step(spec, stochastic: bool, delay_steps: int, constants):
     """The step jit-compiled with the run's constants closed over (compiled in).
 
     A call then passes only the small carry, ``k`` and ``y``, which keeps the dispatch
     overhead per control step low. Compiled steps are cached by the exact values of
     the constants (their bytes), so repeated runs of one configuration compile once.
     """
-    key = _step_key(spec, stochastic, constants)
+    key = _step_key(spec, stochastic, delay_steps, constants)
     fn = _STEP_CACHE.get(key)
     if fn is None:
-        raw = _step_function(spec, stochastic)
+        raw = _step_function(spec, stochastic, delay_steps)
 
         def closed(c, k, y):
             c, out = raw(c, k, y, *constants)
@@ -295,21 +306,22 @@ def _closed_step(spec, stochastic: bool, constants):
 @partial(jax.jit, static_argnums=1)
 def _normals(key_steps, n_steps: int):
     """The normals of every step, ``(n_steps, 3)``: row ``k`` is
-    ``normal(fold_in(key_steps, k), (3,))``, exactly the draw of :mod:`ehra.sim.loop`,
-    made in one vectorised call instead of one per step."""
-    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(key_steps, k), (3,)))(jnp.arange(n_steps))
+    :func:`ehra.sim.step.normals` of step ``k``, made in one vectorised call instead of
+    one per step."""
+    return jax.vmap(lambda k: S.normals(key_steps, k, True))(jnp.arange(n_steps))
 
 
 @lru_cache(maxsize=None)
-def _compiled_init(spec, stochastic: bool):
+def _compiled_init(spec, stochastic: bool, delay_steps: int = 0):
+    """The initial carry of :func:`_step_function` (:func:`ehra.sim.step.initial`
+    without a plant state: the FMU's is its own), the key of the steps and the load
+    torque and leakage factor at ``t = 0``."""
+
     def init(rig, cparams, disturbance, key, theta0):
-        key_init, key_steps = S.keys(key)
-        noise0 = (
-            dist_mod.noise_initial(jax.random.normal(key_init, ()), disturbance) if stochastic else jnp.asarray(0.0)
-        )
-        carry = (spec.init(cparams), sensor_init(jnp.asarray(theta0, float), rig), noise0)
+        ini = S.initial(None, rig, disturbance, key, theta0, None, stochastic)
+        carry = (spec.init(cparams), ini.sensor, ini.noise, S.delay_buffer(delay_steps))
         tl0, lf0 = S.exogenous(disturbance, rig, 0.0, 0.0)
-        return carry, key_steps, jnp.stack([jnp.asarray(tl0, float), jnp.asarray(lf0, float)])
+        return carry, ini.key_steps, jnp.stack([jnp.asarray(tl0, float), jnp.asarray(lf0, float)])
 
     return jax.jit(init)
 
@@ -525,6 +537,8 @@ def simulate_fmu(
     gains=None,
     duration: float = 10.0,
     seed: int = 0,
+    delay_steps: int = 0,
+    store_every: int = 1,
     fmu_validation: str = "strict",
 ):
     """Simulate one closed-loop run of an ehra controller against an FMU plant.
@@ -538,7 +552,9 @@ def simulate_fmu(
     controller : str, ControllerSpec or Scenario
         ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc`` or a registered spec; or a whole
         :class:`ehra.scenario.Scenario` (its rig, controller, gains, reference,
-        disturbance, duration and seed; the arguments below are then ignored).
+        disturbance, duration, seed, delay, storage and ``allow_infeasible``; the
+        arguments below are then ignored). A scenario with ``theta0`` or ``x0`` is
+        refused: the FMU's initial state is its own (its map's ``[start]`` values).
     reference : reference or str, optional
         Reference (``ehra.references``) or study case name (default sinusoidal).
     disturbance : Disturbance or {'paper', 'none'}, optional
@@ -553,6 +569,12 @@ def simulate_fmu(
         Simulated time [s], a multiple of the sample time.
     seed : int
         Seed of the sensor and disturbance noise (as in :func:`ehra.sim.simulate`).
+    delay_steps : int
+        Extra transport delay of the command [control steps], as in
+        :func:`ehra.sim.simulate`: the FMU's pump-speed input gets the command of
+        ``delay_steps`` steps before (the ``u`` signal is the controller's command).
+    store_every : int
+        Store every n-th sample (the scores see every sample), as in :func:`ehra.sim.simulate`.
     fmu_validation : {'strict', 'warn'}
         Whether a finding of FMPy's validation rejects the FMU (default) or only warns
         (:func:`inspect_fmu`).
@@ -587,7 +609,12 @@ def simulate_fmu(
         scenario = dataclasses.replace(controller, plant="fmu")
     else:
         scenario = Scenario(rig=rig, reference=reference, disturbance=disturbance, gains=gains, controller=controller,
-                            plant="fmu", duration=duration, seed=seed)
+                            plant="fmu", duration=duration, seed=seed, delay_steps=delay_steps,
+                            store_every=store_every)
+    for name in ("theta0", "x0"):  # a field this loop cannot honour is refused, not dropped
+        if getattr(scenario, name) is not None:
+            raise ConfigError(f"{name} = {getattr(scenario, name)!r}: an FMU plant starts from its own initial "
+                              "state (the map's [start] values); expected None")
     prep = prepare(scenario, allow_large=True, model=False)
     duration, seed = prep.scenario.duration, prep.scenario.seed
     rig, reference, dist = prep.scenario.rig, prep.scenario.reference, prep.scenario.disturbance
@@ -596,22 +623,23 @@ def simulate_fmu(
 
     info = inspect_fmu(fmu_path, map_path, validation=fmu_validation)
     md = info.model_description
-    init = _compiled_init(spec, stochastic)
+    delay = prep.scenario.delay_steps
+    init = _compiled_init(spec, stochastic, delay)
     diag_names = [f"ctrl_{k}" for k in spec.diagnostics(spec.init(cparams), cparams)]
 
-    n_sig = 9 + len(diag_names)
+    n_sig = 10 + len(diag_names)
     outs = np.full((n_steps, n_sig), np.nan)
     trues = np.full((n_steps, len(_OUTPUT_ORDER)), np.nan)
     unzipdir = tempfile.mkdtemp(prefix="ehra-fmu-")
     plant = None
-    u_prev = 0.0
+    u_held = 0.0  # the command applied over the last interval
     try:
         fmpy.extract(info.path, unzipdir)
         plant = _Plant(info, unzipdir, dt)
         _warn_unmapped(plant.in_roles, dist, path=info.path)
         key = jax.random.PRNGKey(int(seed))
         carry, key_steps, tl_lf0 = init(rig, cparams, dist, key, jnp.asarray(0.0))
-        step = _closed_step(spec, stochastic, (rig, cparams, reference, dist))
+        step = _closed_step(spec, stochastic, delay, (rig, cparams, reference, dist))
         normals = np.asarray(_normals(key_steps, n_steps)) if stochastic else np.zeros((n_steps, 3))
         inputs0 = _input_vector(plant.in_roles, 0.0, *np.asarray(tl_lf0))
         nan = float("nan")
@@ -642,7 +670,7 @@ def simulate_fmu(
                     )
             y4 = [nan if j is None else y[j] for j in idx4]
             if k == 0:
-                carry = _strong((carry[0], sensor_init(jnp.asarray(y4[0]), rig), carry[2]))
+                carry = _strong((carry[0], sensor_init(jnp.asarray(y4[0]), rig), *carry[2:]))
             carry, out = step(carry, k, np.array([*y4, *normals[k]]))
             out = np.asarray(out)
             u = float(out[0])
@@ -651,11 +679,11 @@ def simulate_fmu(
                 hint = f" (the map provides no {', '.join(missing)}: NaN to the controller)" if missing else ""
                 raise FmuError(info.path, f"controller {spec.name!r} returned a non-finite command u = {u!r} at t = {t:.9g} s{hint}")
             outs[k] = out
-            trues[k] = (*y4, u_prev if i_motor is None else y[i_motor])
-            values = {"pump_speed": u, "load_torque": float(out[1]), "leakage_factor": float(out[2])}
+            trues[k] = (*y4, u_held if i_motor is None else y[i_motor])
+            u_held = float(out[9])  # the delayed command (delay_steps), held while the FMU advances
+            values = {"pump_speed": u_held, "load_torque": float(out[1]), "leakage_factor": float(out[2])}
             plant.write([values[r] for r in in_roles])
             plant.advance(t)
-            u_prev = u
         loop_s = time.perf_counter() - t_loop0
         fmu_s = plant.fmu_seconds
     finally:
@@ -682,12 +710,14 @@ def simulate_fmu(
         "meas_p2": outs[:, 8],
     }
     for i, name in enumerate(diag_names):
-        signals[name] = outs[:, 9 + i]
+        signals[name] = outs[:, 10 + i]
     power = float(rig.pump.displacement) * (signals["p1"] - signals["p2"]) * signals["motor_speed"]
     metrics = met.from_signals(
         times, signals["ref"], signals["theta"], signals["u"], power, float(rig.drive.speed_limit), dt, float(duration)
     )
-    meta = _meta(rig, spec, g, _FmuPlantTag(f"fmu:{md.modelName}"), reference, dist, duration, dt, 1, 0, seed=int(seed))
+    store_every = prep.scenario.store_every
+    meta = _meta(rig, spec, g, _FmuPlantTag(f"fmu:{md.modelName}"), reference, dist, duration, dt, store_every, delay,
+                 seed=int(seed))
     fmap = info.fmu_map
     meta["fmu"] = {
         "path": str(Path(info.path).resolve()),
@@ -711,6 +741,8 @@ def simulate_fmu(
         "compile_s": compile_s,
     }
     health = met.health_from_signals(signals, rig, float(duration))
+    if store_every > 1:  # scores and health saw every sample
+        signals = {name: v[::store_every] for name, v in signals.items()}
     return Result(signals=signals, metrics=metrics, meta=meta, first_bad_step=-1, final_state=None, health=health)
 
 

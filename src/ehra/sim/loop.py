@@ -53,7 +53,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import metrics as met
-from ..plant.base import PlantInput
 from . import step as S
 
 __all__ = [
@@ -134,7 +133,7 @@ def _init(cfg: LoopConfig, a: _Args) -> LoopState:
     plant, ctrl, rig = cfg.plant, cfg.controller, a.rig
     ini = S.initial(plant, rig, a.disturbance, a.key, a.theta0, a.x0, cfg.stochastic)
     x0 = ini.x
-    ubuf0 = jnp.zeros((max(cfg.delay_steps, 1),))
+    ubuf0 = S.delay_buffer(cfg.delay_steps)
     z = jnp.asarray(0.0)
     xs0 = tuple(x0[i] for i in range(x0.shape[0])) if cfg.batch else x0
     state = LoopState(xs0, ctrl.init(a.cparams), ini.sensor, ini.noise, ubuf0, z, z, met.init(), jnp.asarray(-1),
@@ -161,28 +160,35 @@ def _step(cfg: LoopConfig, a: _Args, carry: LoopState, k):
     r_thresh = 0.01 * a.ref_peak
     w_start = cfg.duration - met.final_window(cfg.duration)
     _, key_steps = S.keys(a.key)
-    disturbance = a.disturbance
 
     xs, c, s, noise, ubuf, u_prev, u_held, ms, bad_k, hs = carry
-    x = jnp.stack(xs) if isinstance(xs, tuple) else xs
-    t = k * dt
+
+    def act(obs, ref, c):
+        return ctrl.step(c, obs, ref, a.cparams)
+
+    def score(smp, scores):
+        ms, hs = scores
+        true, ref, u, t = smp.true, smp.ref, smp.u, smp.t
+        pump_power = rig.pump.displacement * (true["p1"] - true["p2"]) * true["motor_speed"]
+        e = ref.r - true["theta"]
+        ms = met.update(
+            ms, e, ref.r, u, u - u_prev, jnp.abs(u) >= u_limit * (1 - 1e-12), pump_power, t >= w_start - 1e-9,
+            r_thresh, dt,
+        )
+        hs = met.health_update(hs, t, e, ref.r, ref.r1, true["theta"], u, true["p1"], true["p2"], rig, cfg.duration)
+        return ms, hs
+
     z = S.normals(key_steps, k, cfg.stochastic)
-    tl, lf = S.exogenous(disturbance, rig, t, noise)
-    # the command applied over the last interval (for outputs such as an ideal drive's speed)
-    true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
-    ref, obs, s, u, c = S.controller_side(ctrl, c, s, t, true, z, a.reference, a.cparams, rig)
-    u_applied, ubuf = S.delayed(ubuf, u, cfg.delay_steps)
-    pump_power = rig.pump.displacement * (true["p1"] - true["p2"]) * true["motor_speed"]
-    e = ref.r - true["theta"]
-    ms = met.update(
-        ms, e, ref.r, u, u - u_prev, jnp.abs(u) >= u_limit * (1 - 1e-12), pump_power, t >= w_start - 1e-9,
-        r_thresh, dt,
-    )
-    hs = met.health_update(hs, t, e, ref.r, ref.r1, true["theta"], u, true["p1"], true["p2"], rig, cfg.duration)
+    p = S.period(plant, rig, a.reference, a.disturbance, k, z, xs, s, noise, ubuf, u_held, act, c,
+                 delay_steps=cfg.delay_steps, stochastic=cfg.stochastic, score=score, scores=(ms, hs),
+                 batch=cfg.batch)
+    smp, c = p.sample, p.act_state
+    ms, hs = p.scores
+    u, true, ref, obs = smp.u, smp.true, smp.ref, smp.obs
     record = {}
     if cfg.signals is None or cfg.signals:
         full = {
-            "t": lambda: t,
+            "t": lambda: smp.t,
             "ref": lambda: ref.r,
             "ref_d": lambda: ref.r1,
             "theta": lambda: true["theta"],
@@ -191,8 +197,8 @@ def _step(cfg: LoopConfig, a: _Args, carry: LoopState, k):
             "p2": lambda: true["p2"],
             "motor_speed": lambda: true["motor_speed"],
             "u": lambda: u,
-            "load_torque": lambda: tl,
-            "leakage_factor": lambda: lf,
+            "load_torque": lambda: smp.load_torque,
+            "leakage_factor": lambda: smp.leakage_factor,
             "meas_theta": lambda: obs.theta,
             "meas_omega": lambda: obs.omega,
             "meas_p1": lambda: obs.p1,
@@ -204,7 +210,7 @@ def _step(cfg: LoopConfig, a: _Args, carry: LoopState, k):
         for name, val in ctrl.diagnostics(c, a.cparams).items():
             if _wanted(cfg, f"ctrl_{name}"):
                 record[f"ctrl_{name}"] = jnp.asarray(val, float)
-    x_new, noise = S.plant_side(plant, rig, t, xs, u_applied, tl, lf, noise, z, disturbance, cfg.stochastic, cfg.batch)
+    x_new = p.x
     if isinstance(x_new, tuple):
         finite = jnp.isfinite(u)
         for xi in x_new:
@@ -214,7 +220,7 @@ def _step(cfg: LoopConfig, a: _Args, carry: LoopState, k):
     bad_k = jnp.where((bad_k < 0) & ~finite, k, bad_k)
     # |du| of every step goes out of the step (a buffer of the segment's length) and into
     # the chatter histogram once per segment (metrics.add_du): no scatter per step
-    return LoopState(x_new, c, s, noise, ubuf, u, u_applied, ms, bad_k, hs), (record, u - u_prev)
+    return LoopState(x_new, c, p.sensor, p.noise, p.ubuf, u, smp.u_applied, ms, bad_k, hs), (record, u - u_prev)
 
 
 def _with_du(carry: LoopState, du) -> LoopState:

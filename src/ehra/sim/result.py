@@ -185,9 +185,3 @@ class Result:
         units = path.with_name(path.stem + ".units.json")
         units.write_text(json.dumps(column_units(df.columns), indent=1) + "\n")
         return path, units
-
-    def plot(self, path=None, title: str | None = None):
-        """Tracking, error, command and pressure plots (see :func:`ehra.plots.plot_run`)."""
-        from ..plots import plot_run
-
-        return plot_run(self, path=path, title=title)
