@@ -247,3 +247,16 @@ def test_paper_disturbance_is_the_one_simulate_builds_ramped_over_the_episode():
     assert to_dict(env.params.disturbance) == to_dict(sc.disturbance) == run.meta["disturbance"]
     assert type(env.params.reference).__name__ == "Chirp"
     env.close()
+
+
+def test_rewards_have_the_dtype_of_the_spaces():
+    """float32 spaces: float32 rewards (SB3 / CleanRL buffers); float64 spaces: float64."""
+    for dtype in (np.float32, np.float64):
+        env = eg.PositionTrackingEnv(dtype=dtype, max_episode_steps=5)
+        env.reset(seed=0)
+        _, reward, _, _, _ = env.step(np.zeros(1, dtype))
+        assert type(reward) is np.dtype(dtype).type
+        venv = eg.PositionTrackingVectorEnv(num_envs=2, dtype=dtype, max_episode_steps=5)
+        venv.reset(seed=0)
+        _, rewards, _, _, _ = venv.step(np.zeros((2, 1), dtype))
+        assert rewards.dtype == dtype
