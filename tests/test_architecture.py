@@ -1,99 +1,202 @@
-"""The import layering of docs/architecture.md: no import circle between the packages
-and top-level modules of ehra (every import, at module level or inside a function,
-counts), and the run description is parsed in one place."""
+"""The import rules of docs/architecture.md, read from the source (``scripts/arch_counts.py``).
+
+* no import circle between modules (every ``ehra.*`` module its own node, not folded
+  into packages; imports at module level and inside functions count alike);
+* the layer table of docs/architecture.md (:data:`LAYERS`, checked against the doc's
+  table itself): a module imports only from its own layer or below;
+* no private name (``_x``) imported from another module, but for the ratchet
+  :data:`PRIVATE_RATCHET`;
+* imports inside functions only for optional or heavy dependencies
+  (:data:`LAZY_OK`), but for the ratchet :data:`LAZY_RATCHET`.
+
+The two ratchets are explicit lists that may only shrink: an entry that is no longer
+needed fails the test until it is removed, a new private import or function-level
+import of anything else fails it at once.
+"""
 
 from __future__ import annotations
 
 import ast
+import importlib.util
+import re
+import sys
+from collections import Counter
 from pathlib import Path
 
-import ehra
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("ehra_arch_counts", ROOT / "scripts" / "arch_counts.py")
+ac = importlib.util.module_from_spec(_spec)
+sys.modules["ehra_arch_counts"] = ac
+_spec.loader.exec_module(ac)
+SRC = ac.SRC
 
-SRC = Path(ehra.__file__).parent
+#: The layer table of docs/architecture.md: layer -> its packages and top-level modules.
+LAYERS = {
+    0: ("errors", "params", "integrators", "_atomic", "_cache", "_pool", "_guard"),
+    1: ("presets", "plant", "references", "disturbances", "sensors", "controllers", "metrics", "verdict", "analysis"),
+    2: ("config", "scenario"),
+    3: ("sim",),
+    4: ("gym", "interop", "margins", "control", "studies", "tune", "identify", "report", "plots"),
+    5: ("cli",),
+}
+
+#: Dependencies that may be imported inside a function: optional extras (fmpy,
+#: pythonfmu, dask, control, gymnasium, optax) and the heavy plotting / table stacks
+#: (matplotlib, pandas) that a simulation never needs.
+LAZY_OK = frozenset({"matplotlib", "fmpy", "pythonfmu", "pandas", "dask", "distributed", "control", "gymnasium",
+                     "optax"})
+
+#: Private names that still cross modules (importer, module, name). May only shrink.
+PRIVATE_RATCHET = {
+    ("ehra.sim", "ehra.sim.prepare", "_check_options"),
+    ("ehra.sim", "ehra.sim.prepare", "_check_refs"),
+    ("ehra.sim", "ehra.sim.prepare", "_check_x0"),
+    ("ehra.sim", "ehra.sim.prepare", "_period"),
+    ("ehra.sim", "ehra.sim.prepare", "_reference_stats"),
+    ("ehra.sim", "ehra.sim.prepare", "_resolve_disturbance"),
+    ("ehra.sim", "ehra.sim.prepare", "_resolve_reference"),
+    ("ehra.sim", "ehra.sim.prepare", "_resolve_rig"),
+    ("ehra.studies.ablation", "ehra.tune.shipped", "_tuning_table"),
+    ("ehra.studies.sweep.execute", "ehra.studies.sweep.store", "_chunk_file"),
+    ("ehra.studies.sweep.execute", "ehra.studies.sweep.store", "_columns"),
+    ("ehra.studies.sweep.execute", "ehra.studies.sweep.store", "_prepare_out"),
+    ("ehra.studies.sweep.execute", "ehra.studies.sweep.store", "_results_dir"),
+    ("ehra.studies.sweep.execute", "ehra.studies.sweep.store", "_write_chunk"),
+    ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_BASE_KEYS"),
+    ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_DIST_OPTIONAL"),
+    ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_TOP_KEYS"),
+    ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_check_keys"),
+    ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_err"),
+    ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_number"),
+    ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_parse_base"),
+    ("ehra.tune.optimise", "ehra.sim", "_resolve_rig"),
+}
+
+#: Function-level imports of anything outside :data:`LAZY_OK`, per file (ehra's own
+#: modules, the standard library, required dependencies). May only shrink: lower a
+#: count when an import moves to module level.
+LAZY_RATCHET = {
+    "_cache.py": 4,
+    "_pool.py": 2,
+    "cli/__init__.py": 6,
+    "cli/identify.py": 11,
+    "cli/margins.py": 3,
+    "cli/presets.py": 1,
+    "cli/run.py": 13,
+    "cli/sweep.py": 5,
+    "cli/tune.py": 9,
+    "config.py": 2,
+    "control.py": 5,
+    "controllers/base.py": 1,
+    "controllers/design.py": 1,
+    "controllers/fuzzy.py": 4,
+    "gym.py": 4,
+    "identify/excite.py": 3,
+    "identify/fit.py": 6,
+    "identify/report.py": 7,
+    "interop/fmu_export.py": 4,
+    "interop/fmu_map.py": 1,
+    "interop/fmu_plant.py": 5,
+    "params.py": 4,
+    "references.py": 5,
+    "report/figures.py": 1,
+    "scenario.py": 21,
+    "sim/__init__.py": 5,
+    "sim/result.py": 3,
+    "studies/ablation.py": 12,
+    "studies/fair.py": 9,
+    "studies/reproduce.py": 13,
+    "studies/study.py": 4,
+    "studies/summary.py": 2,
+    "studies/sweep/execute.py": 12,
+    "studies/sweep/parse.py": 5,
+    "studies/sweep/scenarios.py": 4,
+    "studies/sweep/spec.py": 4,
+    "studies/sweep/store.py": 13,
+    "tune/gradient.py": 3,
+    "tune/objective.py": 2,
+    "tune/optimise.py": 4,
+    "tune/shipped.py": 7,
+}
 
 
 def _unit(module: str) -> str:
-    """``ehra.sim.loop`` -> ``sim``; ``ehra.config`` -> ``config`` (a package or a top-level module)."""
     parts = module.split(".")
     return parts[1] if len(parts) > 1 else parts[0]
 
 
-def _module_name(path: Path) -> str:
-    rel = path.relative_to(SRC.parent).with_suffix("")
-    parts = list(rel.parts)
-    if parts[-1] == "__init__":
-        parts.pop()
-    return ".".join(parts)
+def _layer_of() -> dict:
+    return {u: layer for layer, units in LAYERS.items() for u in units}
 
 
-def _imports(path: Path, module: str):
-    tree = ast.parse(path.read_text(encoding="utf-8"))
-    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            for a in node.names:
-                if a.name.startswith("ehra."):
-                    yield a.name
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = package.split(".")
-                base = base[: len(base) - node.level + 1]
-                target = ".".join(base + ([node.module] if node.module else []))
-            else:
-                target = node.module or ""
-            if target.startswith("ehra"):
-                if node.module is None or target == "ehra":  # from . import x
-                    for a in node.names:
-                        yield f"{target}.{a.name}"
-                else:
-                    yield target
+def test_layers_mirror_the_table_of_docs_architecture():
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    rows = re.findall(r"^\| (\d) [^|]*\| ([^|]*) \|", text, flags=re.M)
+    doc = {int(n): tuple(re.sub(r"/$", "", m) for m in re.findall(r"`([^`]+)`", mods)) for n, mods in rows}
+    assert set(doc) == set(LAYERS)
+    for n, units in LAYERS.items():
+        # the simulation row names the package and then its modules: `sim/` (`step`, ...)
+        assert (doc[n][:1] if n == 3 else doc[n]) == units, f"layer {n}"
 
 
-def _graph() -> dict:
-    graph: dict[str, set] = {}
-    for path in SRC.rglob("*.py"):
-        module = _module_name(path)
-        if module == "ehra":
-            continue  # the package's own re-exports
-        src = _unit(module)
-        for target in _imports(path, module):
-            if target == "ehra" or target.count(".") == 0:
-                continue
-            dst = _unit(target)
-            if dst != src:
-                graph.setdefault(src, set()).add(dst)
-    return graph
+def test_every_module_has_a_layer():
+    layer = _layer_of()
+    units = {_unit(ac.module_name(p)) for p in ac.files()} - {"ehra"}
+    assert units - set(layer) == set(), "a package or module missing from LAYERS (and docs/architecture.md)"
 
 
-def _cycles(graph: dict) -> list:
-    found, state = [], {}
-
-    def visit(node, stack):
-        state[node] = 1
-        stack.append(node)
-        for nxt in sorted(graph.get(node, ())):
-            if state.get(nxt) == 1:
-                found.append(stack[stack.index(nxt):] + [nxt])
-            elif state.get(nxt) is None:
-                visit(nxt, stack)
-        stack.pop()
-        state[node] = 2
-
-    for node in sorted(graph):
-        if state.get(node) is None:
-            visit(node, [])
-    return found
+def test_imports_go_down_the_layers():
+    layer = _layer_of()
+    upward = []
+    for path in ac.files():
+        for imp in ac.ehra_imports(path):
+            src, dst = _unit(imp.importer), _unit(imp.target)
+            if "ehra" in (src, dst):
+                continue  # the package's re-exports, and `import ehra`
+            if layer[dst] > layer[src]:
+                upward.append(f"{imp.importer}:{imp.line} imports {imp.target} (layer {layer[src]} -> {layer[dst]})")
+    assert upward == []
 
 
-def test_no_import_circle_between_packages():
-    graph = _graph()
-    assert "studies" in graph and "sim" in graph  # the scan found the imports
-    assert _cycles(graph) == []
+def test_no_import_cycle_between_modules():
+    graph = ac.module_graph()
+    assert "ehra.studies.reproduce" in graph and "ehra.sim.loop" in graph  # the scan found the imports
+    assert ac.cycles(graph) == []
 
 
 def test_the_cycle_finder_finds_a_circle():
-    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c", "a"]]
-    assert _cycles({"a": {"b"}, "b": set()}) == []
+    assert ac.cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c"]]
+    assert ac.cycles({"a": {"b"}, "b": set()}) == []
+    assert ac.cycles({"a.x": {"a.y"}, "a.y": {"a.x"}, "b": {"a.x"}}) == [["a.x", "a.y"]]
+
+
+def test_private_names_do_not_cross_modules_beyond_the_ratchet():
+    found = set(ac.private_imports())
+    assert found - PRIVATE_RATCHET == set(), "a new private name crosses modules: make it public or keep it local"
+    assert PRIVATE_RATCHET - found == set(), "no longer imported: remove from PRIVATE_RATCHET (it may only shrink)"
+
+
+def _lazy_counts() -> Counter:
+    counts = Counter()
+    for path in ac.files():
+        for node, in_fn, _ in ac.all_imports(path):
+            if not in_fn:
+                continue
+            if isinstance(node, ast.ImportFrom):
+                top = "ehra" if node.level else (node.module or "").split(".")[0]
+            else:
+                top = node.names[0].name.split(".")[0]
+            if top not in LAZY_OK:
+                counts[path.relative_to(SRC).as_posix()] += 1
+    return counts
+
+
+def test_function_level_imports_only_for_optional_dependencies_beyond_the_ratchet():
+    counts = _lazy_counts()
+    over = {f: (n, LAZY_RATCHET.get(f, 0)) for f, n in counts.items() if n > LAZY_RATCHET.get(f, 0)}
+    under = {f: (counts.get(f, 0), n) for f, n in LAZY_RATCHET.items() if counts.get(f, 0) < n}
+    assert over == {}, "(found, allowed): new function-level imports; import at module level"
+    assert under == {}, "(found, allowed): fewer than the ratchet allows; lower LAZY_RATCHET (it may only shrink)"
 
 
 def test_one_parser_of_a_run_description():

@@ -13,6 +13,9 @@
   reproduction): ``spawn`` worker processes that run :func:`worker_setup` and then the
   caller's initializer (typically :func:`ehra._cache.set_compilation_cache`); a Dask
   cluster is the alternative of the sweeps (:mod:`ehra.studies.sweep.execute`).
+* :func:`run_tasks`: the one task runner of the studies: ``fn(task)`` for every task, in
+  this process or on a :func:`process_pool`, results as they finish; the pool stopped
+  on Ctrl-C, SIGTERM or an error.
 * :func:`progress_bar`: the one progress bar (tqdm) of the long commands.
 
 Exit codes of the ``ehra`` commands: 0 done, 1 done but runs failed (or every run of a
@@ -23,12 +26,14 @@ Ctrl-C), 143 terminated (SIGTERM).
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
 import signal
 import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 __all__ = [
-    "Terminated", "worker_setup", "stop_pool", "install_sigterm", "process_pool", "progress_bar",
+    "Terminated", "worker_setup", "stop_pool", "install_sigterm", "process_pool", "run_tasks", "progress_bar",
     "EXIT_INTERRUPTED", "EXIT_TERMINATED",
 ]
 
@@ -95,13 +100,80 @@ def process_pool(jobs: int, initializer=None, initargs: tuple = ()):
     """A :class:`concurrent.futures.ProcessPoolExecutor` of ``jobs`` ``spawn`` workers that
     die with this process; each runs ``initializer(*initargs)`` (a module-level function)
     once. Stop it with :func:`stop_pool` on Ctrl-C or an error."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
     return ProcessPoolExecutor(
         max_workers=jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_pool_worker_init,
         initargs=(os.getpid(), initializer, tuple(initargs)),
     )
+
+
+def run_tasks(fn, tasks, jobs: int = 1, progress=None, *, initializer=None, initargs: tuple = (),
+              catch: bool = False):
+    """Run ``fn(task)`` for every task; yield ``(task, result)`` as each finishes.
+
+    Parameters
+    ----------
+    fn : callable
+        A picklable function of one task (a module-level function or a
+        :func:`functools.partial` of one) when ``jobs > 1``.
+    tasks : iterable
+    jobs : int
+        ``<= 1``: in this process, in order (``initializer(*initargs)`` is called here
+        first); else a :func:`process_pool` of ``min(jobs, len(tasks))`` workers, the
+        tasks submitted in order, results in the order they finish.
+    progress : callable, optional
+        ``progress(running)`` with the list of the tasks running now (the first ``jobs``
+        unfinished ones: a pool starts tasks in submission order), called before the
+        first task and after each one finishes (``[]`` at the end).
+    catch : bool
+        ``True``: a task's exception (``BrokenProcessPool`` of a worker that died
+        included) is yielded as its result; ``False``: raised.
+
+    On Ctrl-C, SIGTERM (:func:`install_sigterm`), a raised task error or a consumer that
+    stops iterating, every worker is stopped at once (:func:`stop_pool`).
+    """
+    tasks = list(tasks)
+    if jobs <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        for i, task in enumerate(tasks):
+            if progress is not None:
+                progress([task])
+            try:
+                result = fn(task)
+            except Exception as exc:
+                if not catch:
+                    raise
+                result = exc
+            yield task, result
+        if progress is not None:
+            progress([])
+        return
+    pool = process_pool(min(jobs, len(tasks)), initializer, initargs)
+    try:
+        futures = {pool.submit(fn, task): i for i, task in enumerate(tasks)}
+        done: set = set()
+
+        def running():
+            return [t for i, t in enumerate(tasks) if i not in done][:jobs]
+
+        if progress is not None:
+            progress(running())
+        for fut in as_completed(futures):
+            i = futures[fut]
+            done.add(i)
+            try:
+                result = fut.result()
+            except Exception as exc:
+                if not catch:
+                    raise
+                result = exc
+            yield tasks[i], result
+            if progress is not None:
+                progress(running())
+    except BaseException:  # Ctrl-C, SIGTERM, a failed task, the consumer gone: stop every worker now
+        stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
 
 
 def progress_bar(total: int, desc: str, *, unit: str = "run", initial: int = 0, enabled: bool = True,

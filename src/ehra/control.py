@@ -306,11 +306,11 @@ def controller_iosys(controller="pid", preset="ehra-rig-v1", gains=None, period=
     from .controllers import get_controller
     from .references import Ref
     from .sensors import Obs
-    from .sim import _gains_for
+    from .sim import gains_for
 
     rig = _rig(preset)
     spec = get_controller(controller)
-    g = _gains_for(spec, gains)
+    g = gains_for(spec, gains)
     cparams = spec.make_params(rig, g, period)
     # one float vector; unravel restores each leaf's dtype (integer counters of ILC memories)
     x0, unravel = ravel_pytree(spec.init(cparams))

@@ -82,7 +82,7 @@ episode (terminated, or the ``max_episode_steps``-th step), adds ``info["status"
 :mod:`ehra.verdict`) and ``info["verdict"]`` (its message); the vector environment reports
 them with the masks ``_status`` / ``_verdict`` set for the environments whose episode ended.
 
-(About 520 lines, one concept: the environments' specification above, their pure
+(About 540 lines, one concept: the environments' specification above, their pure
 reset and step over ehra's step functions, the single and the vector environment.)
 
 Version history: v0 -- first version (within v0, ehra 0.1: bounded reward, terminal
@@ -150,9 +150,9 @@ ENV_IDS = tuple(env_id(c) for c in CASES)
 
 
 def _stochastic(rig, disturbance) -> bool:
-    from .sim.prepare import _is_stochastic
+    from .sim.prepare import is_stochastic
 
-    return _is_stochastic(rig, disturbance)
+    return is_stochastic(rig, disturbance)
 
 
 def _scenario_args(scenario, rig, plant, disturbance, reference, max_episode_steps, delay_steps):

@@ -6,8 +6,8 @@ ehra's loop around such an FMU: the controller, the reference, the load torque a
 sensors stay ehra's own (pure JAX, one jit-compiled step called from a Python loop),
 the plant is the FMU, connected through a map file (:mod:`ehra.interop.fmu_map`).
 The setup is :func:`ehra.sim.prepare`'s and each control period is
-:func:`ehra.sim.step.period`, as in the scan loop (the FMU advances in it, with the
-command out of the run's delay queue). One module (about 730 lines)
+:func:`ehra.sim.step.period`, as in the scan loop (``advance_plant=False``: the host then
+advances the FMU with the command out of the run's delay queue). One module (about 780 lines)
 for one concept: the FMU wrapper (both interfaces, event iteration, error reporting) and
 the loop that drives it are read together.
 
@@ -270,7 +270,7 @@ _STEP_CACHE: dict = {}
 _STEP_CACHE_SIZE = 16
 
 
-def _step_key(spec, stochastic: bool, delay_steps: int, constants) -> tuple:
+def _step_key(spec, stochastic: bool, constants, delay_steps: int = 0) -> tuple:
     """The cache key of a compiled step: the structure of the constants with their node
     types (:class:`ehra.sim.loop.TreeStructure`: a ``Sine`` and a ``Sawtooth`` with equal
     leaves are different runs) and the exact bytes of every leaf."""
@@ -286,7 +286,7 @@ def _closed_step(spec, stochastic: bool, delay_steps: int, constants):
     overhead per control step low. Compiled steps are cached by the exact values of
     the constants (their bytes), so repeated runs of one configuration compile once.
     """
-    key = _step_key(spec, stochastic, delay_steps, constants)
+    key = _step_key(spec, stochastic, constants, delay_steps)
     fn = _STEP_CACHE.get(key)
     if fn is None:
         raw = _step_function(spec, stochastic, delay_steps)
@@ -600,7 +600,7 @@ def simulate_fmu(
     import fmpy
 
     from ..scenario import Scenario
-    from ..sim import _meta, prepare
+    from ..sim import run_meta, prepare
     from ..sim.result import Result
 
     # the setup of every run (ehra.sim.prepare); the FMU integrates itself, so ehra's
@@ -716,7 +716,7 @@ def simulate_fmu(
         times, signals["ref"], signals["theta"], signals["u"], power, float(rig.drive.speed_limit), dt, float(duration)
     )
     store_every = prep.scenario.store_every
-    meta = _meta(rig, spec, g, _FmuPlantTag(f"fmu:{md.modelName}"), reference, dist, duration, dt, store_every, delay,
+    meta = run_meta(rig, spec, g, _FmuPlantTag(f"fmu:{md.modelName}"), reference, dist, duration, dt, store_every, delay,
                  seed=int(seed))
     fmap = info.fmu_map
     meta["fmu"] = {

@@ -42,8 +42,8 @@ from .prepare import (  # noqa: E402  (the setup of a run; private names kept fo
     _check_options,
     _check_refs,
     _check_x0,
-    _gains_for,
-    _is_stochastic,
+    gains_for,
+    is_stochastic,
     _period,
     _reference_stats,
     _resolve_disturbance,
@@ -135,7 +135,7 @@ def simulate(
     res = Result(
         signals=out["signals"],
         metrics={k: float(v) for k, v in out["metrics"].items()},
-        meta=_meta(sc.rig, prep.spec, getattr(prep.cparams, "gains", prep.gains), prep.model, sc.reference,
+        meta=run_meta(sc.rig, prep.spec, getattr(prep.cparams, "gains", prep.gains), prep.model, sc.reference,
                    sc.disturbance, sc.duration, prep.dt, sc.store_every, sc.delay_steps, seed=int(sc.seed)),
         first_bad_step=int(out["first_bad_step"]),
         final_state=np.asarray(out["final_state"]),
@@ -262,7 +262,7 @@ def simulate_batch(
     check_cost(n_steps, max(r.control.substeps for r in rig_list), stored_every, delay_steps, size, allow_large)
     dist_list = [_resolve_disturbance(d, r, duration) for d, r in zip(_as_list(disturbances, size, "disturbances"), rig_list)]
     gains_in = _as_list(gains, size, "gains")
-    gain_list = [once("gains", g, lambda g: _gains_for(spec, g)) for g in gains_in]
+    gain_list = [once("gains", g, lambda g: gains_for(spec, g)) for g in gains_in]
     design_list = rig_list if design_rigs is None else [
         once("rig", r, _resolve_rig) for r in _as_list(design_rigs, size, "design_rigs")
     ]
@@ -295,7 +295,7 @@ def simulate_batch(
         if theta0s is None:
             theta0s = [float(x[0]) for x in x0_b]
     th0 = stats[4] if theta0s is None else np.asarray(_as_list(theta0s, size, "theta0s"), float)
-    stochastic = any(_is_stochastic(r, d) for r, d in zip(rig_list, dist_list))
+    stochastic = any(is_stochastic(r, d) for r, d in zip(rig_list, dist_list))
     stored = _check_signals(signals, spec)
     cfg = LoopConfig(model, spec, n_steps, store_every, delay_steps, stochastic, float(duration), stored)
     keys = np.asarray(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, dtype=jnp.int64)))
@@ -310,7 +310,7 @@ def simulate_batch(
     else:
         out = run_batch(cfg, *args, batched=tuple(batched), segment_steps=segment_steps)
     g0 = jax.tree.map(lambda a: np.asarray(a)[0], cparams.gains) if hasattr(cparams, "gains") else gain_list[0]
-    meta = _meta(rig_list[0], spec, g0, model, ref_list[0], dist_list[0], duration, dt, store_every, delay_steps)
+    meta = run_meta(rig_list[0], spec, g0, model, ref_list[0], dist_list[0], duration, dt, store_every, delay_steps)
     if design_rigs is not None and "design" in meta:
         from ..controllers.design import rig_numbers
 
@@ -378,7 +378,11 @@ def _check_signals(signals, spec):
     return names
 
 
-def _meta(rig, spec, gains, model, reference, dist, duration, dt, store_every, delay_steps, seed=None) -> dict:
+# the old private names, still read as attributes (tune.gradient: ``sim._is_stochastic``)
+_is_stochastic, _gains_for = is_stochastic, gains_for
+
+
+def run_meta(rig, spec, gains, model, reference, dist, duration, dt, store_every, delay_steps, seed=None) -> dict:
     meta = {
         "ehra_version": __version__,
         "preset": rig.preset,
@@ -404,6 +408,9 @@ def _meta(rig, spec, gains, model, reference, dist, duration, dt, store_every, d
     if seed is not None:
         meta["seed"] = seed
     return meta
+
+
+_meta = run_meta
 
 
 def _safe_dict(obj) -> dict:

@@ -78,7 +78,7 @@ def _warn_events_outside(dist: Disturbance, duration: float, stacklevel: int = 4
     return dist
 
 
-def _is_stochastic(rig: Rig, dist: Disturbance) -> bool:
+def is_stochastic(rig: Rig, dist: Disturbance) -> bool:
     noisy_sensor = rig.sensors.noise and np.any(np.asarray(rig.sensors.pressure_noise) > 0)
     return bool(noisy_sensor or np.any(np.asarray(dist.noise_std) > 0))
 
@@ -116,7 +116,7 @@ def _check_x0(x0, model):
     return x0
 
 
-def _gains_for(spec, gains):
+def gains_for(spec, gains):
     if gains is None or isinstance(gains, dict):
         return make_gains(spec, gains)
     if not isinstance(gains, spec.gains_cls):
@@ -222,7 +222,7 @@ def prepare(scenario: Scenario, *, allow_large: bool = False, model: bool = True
     check_seed(sc.seed)
     check_cost(n_steps, rig.control.substeps, sc.store_every, sc.delay_steps, 1, allow_large)
     dist = _resolve_disturbance(sc.disturbance, rig, sc.duration, stacklevel=6)  # at the caller of simulate
-    g = _gains_for(spec, sc.gains)
+    g = gains_for(spec, sc.gains)
     cparams = spec.make_params(rig, g, _period(reference))
     stats = [s[0] for s in _reference_stats(stack([reference]), sc.duration, dt)]
     _check_refs(stats, rig, sc.allow_infeasible)
@@ -237,5 +237,5 @@ def prepare(scenario: Scenario, *, allow_large: bool = False, model: bool = True
     for f in ("controller", "plant", "duration", "seed", "delay_steps", "store_every", "allow_infeasible", "theta0",
               "x0"):
         object.__setattr__(resolved, f, getattr(sc, f))
-    return Prepared(resolved, spec, plant, dt, n_steps, g, cparams, stats, th0, x0, _is_stochastic(rig, dist),
+    return Prepared(resolved, spec, plant, dt, n_steps, g, cparams, stats, th0, x0, is_stochastic(rig, dist),
                     jax.random.PRNGKey(int(sc.seed)))

@@ -25,6 +25,9 @@ import time
 
 import numpy as np
 
+from .._atomic import write_json
+from .tables import build_claims, honesty_notes, table_markdown, table_rows, write_csv
+
 __all__ = ["STAT_SCORES", "seed_grid", "run_batch_rows", "run_seeds", "cell_stats", "fmt_ci", "tuned_vs_default",
            "paired_against", "stats_markdown", "table_rows_from_cells"]
 
@@ -264,9 +267,7 @@ def stats_markdown(study, df, n_seeds: int) -> str:
 
 
 def table_rows_from_cells(study, cells):
-    """table1 rows of a run (:func:`ehra.studies.reproduce.table_rows`)."""
-    from .reproduce import table_rows
-
+    """table1 rows of a run (:func:`ehra.studies.tables.table_rows`)."""
     return table_rows(study, cells)
 
 
@@ -343,8 +344,6 @@ def side_by_side_markdown(study, rows, rows_t, source: str) -> str:
 
 def write_tuned(tmp, study, study_t, cells, cells_t, gains) -> dict:
     """Write ``table1_tuned.csv``, ``table1_tuned.md`` and ``claims_tuned.json``."""
-    from .reproduce import _write_json, build_claims, honesty_notes, table_markdown, table_rows, write_csv
-
     rows = table_rows(study, cells)
     rows_t = table_rows(study_t, cells_t)
     write_csv(tmp / "table1_tuned.csv", rows_t)
@@ -353,7 +352,7 @@ def write_tuned(tmp, study, study_t, cells, cells_t, gains) -> dict:
         "# Table 1:", "# Table 1 with the tuned gains:", 1)
     (tmp / "table1_tuned.md").write_text(md)
     claims = build_claims(study_t, cells_t, rows_t)
-    _write_json(tmp / "claims_tuned.json", claims)
+    write_json(tmp / "claims_tuned.json", claims)
     notes = honesty_notes(study_t, rows_t, cells_t, gains_note=f"Every controller runs with its equal-budget tuned "
                                                                f"gains ({source}), the same for every case,")
     return {"files": ["table1_tuned.csv", "table1_tuned.md", "claims_tuned.json"], "source": source, "rows": rows_t,

@@ -43,29 +43,32 @@ cells, the tables, the claims and the notes they need, the provenance and the CL
 
 from __future__ import annotations
 
-import argparse
-import csv
 import datetime as _dt
 import hashlib
-import json
-import math
 import os
 import platform
 import subprocess
 import sys
 import time
-from concurrent.futures import as_completed
+from functools import partial
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from .._atomic import write_json
+from .._pool import progress_bar, run_tasks
 from ..errors import ConfigError
-from .study import Study, load_study
+from .study import ReproductionStudy, load_study
+from .tables import (  # noqa: F401  (public here too: the names reproduce always had)
+    TABLE_COLUMNS,
+    build_claims,
+    honesty_notes,
+    table_markdown,
+    table_rows,
+    write_csv,
+)
 
 __all__ = [
-    "configure_parser",
-    "main",
     "reproduce",
     "run_cell",
     "run_controller",
@@ -76,25 +79,6 @@ __all__ = [
     "TABLE_COLUMNS",
     "ESTIMATED_STATES",
 ]
-
-#: columns of table1.csv, in order (after ``case, controller``)
-TABLE_COLUMNS = (
-    "rmse_rad",
-    "are_pct",
-    "are_excluded_frac",
-    "nare_pct",
-    "max_abs_err_rad",
-    "mean_abs_err_rad",
-    "std_err_rad",
-    "rmse_final_window_rad",
-    "are_final_window_pct",
-    "nare_final_window_pct",
-    "max_abs_err_final_window_rad",
-    "effort_rms_rad_s",
-    "chatter_p99_rad_s",
-    "saturated_frac",
-    "pump_energy_J",
-)
 
 from ..analysis import (  # noqa: E402,F401  (the analyses live below the report and the study)
     ESTIMATED_STATES,
@@ -117,7 +101,7 @@ def _decimate(x, stride):
 # ---------------------------------------------------------------------------
 
 
-def run_cell(study: Study, case: str, controller: str, keep_signals: bool = False) -> dict:
+def run_cell(study: ReproductionStudy, case: str, controller: str, keep_signals: bool = False) -> dict:
     """Simulate one (case, controller) of ``study`` alone and analyse it (:func:`analyse_cell`).
 
     ``ehra reproduce`` runs every case of a controller as one batch
@@ -144,7 +128,7 @@ def run_cell(study: Study, case: str, controller: str, keep_signals: bool = Fals
     return analyse_cell(study, case, controller, res, keep_signals, t0)
 
 
-def analyse_cell(study: Study, case: str, controller: str, res, keep_signals: bool = False, t0=None,
+def analyse_cell(study: ReproductionStudy, case: str, controller: str, res, keep_signals: bool = False, t0=None,
                  sim_s: float = 0.0) -> dict:
     """Analyse the run ``res`` (a single-run :class:`ehra.sim.Result`) of one (case, controller).
 
@@ -272,7 +256,7 @@ def default_cache_dir() -> Path:
 # ---------------------------------------------------------------------------
 
 
-def check_controllers(study: Study) -> None:
+def check_controllers(study: ReproductionStudy) -> None:
     """Raise :class:`ConfigError` naming every controller of ``study`` that is not registered."""
     from ..controllers import list_controllers
 
@@ -286,8 +270,6 @@ def check_controllers(study: Study) -> None:
 
 
 def _progress(total, enabled):
-    from .._pool import progress_bar
-
     return progress_bar(total, "ehra reproduce", enabled=enabled)
 
 
@@ -312,8 +294,8 @@ def _heaviest_first(controllers) -> list:
     return sorted(controllers, key=lambda k: not get_controller(k).learns)
 
 
-def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None,
-              also: Study | None = None):
+def run_study(study: ReproductionStudy, jobs: int = 1, progress: bool = True, keep_signals: bool = False, cache_dir=None,
+              also: ReproductionStudy | None = None):
     """Run every (case, controller) of ``study``; results in study order.
 
     Every controller is one task: one batch of all its cases (:func:`run_controller`).
@@ -334,265 +316,22 @@ def run_study(study: Study, jobs: int = 1, progress: bool = True, keep_signals: 
     n_cases = len(study.cases)
     bar = _progress(len(tasks) * n_cases, progress)
     results: dict = {}
-    if jobs <= 1:
-        set_compilation_cache(cache_dir)
-        for ctrl in tasks:
-            if bar is not None:
-                bar.set_postfix_str(f"running {ctrl}")
-            results[ctrl] = run_controller(studies, ctrl, keep_signals)
-            if bar is not None:
-                bar.update(n_cases)
-    else:
-        from .._pool import process_pool, stop_pool
 
-        pool = process_pool(jobs, set_compilation_cache, (cache_dir,))
-        try:
-            futs = {pool.submit(run_controller, studies, ctrl, keep_signals): ctrl for ctrl in tasks}
+    def running(tasks_now):
+        if bar is not None:
+            bar.set_postfix_str("running " + ", ".join(tasks_now) if tasks_now else "writing report")
 
-            def running():
-                # the pool starts tasks in submission order: the first `jobs` unfinished ones run
-                pending = [k for k in tasks if k not in results][:jobs]
-                return "running " + ", ".join(pending) if pending else "writing report"
-
-            if bar is not None:
-                bar.set_postfix_str(running())
-            for fut in as_completed(futs):
-                ctrl = futs[fut]
-                results[ctrl] = fut.result()
-                if bar is not None:
-                    bar.set_postfix_str(running())
-                    bar.update(n_cases)
-        except BaseException:  # Ctrl-C, SIGTERM, a failed run: stop every worker now
-            stop_pool(pool)
-            raise
-        pool.shutdown(wait=True)
+    work = partial(run_controller, studies, keep_signals=keep_signals)
+    for ctrl, res in run_tasks(work, tasks, jobs, running, initializer=set_compilation_cache, initargs=(cache_dir,)):
+        results[ctrl] = res
+        if bar is not None:
+            bar.update(n_cases)
     if bar is not None:
         bar.close()
     order = [(c.name, k) for c in study.cases for k in study.controllers]
     if also is not None:
         return [results[k][c][0] for c, k in order], [results[k][c][1] for c, k in order]
     return [results[k][c][0] for c, k in order]
-
-
-def _ranks(values: list[float]) -> list[int]:
-    """Rank 1 = smallest; non-finite values rank last."""
-    keyed = [(v if math.isfinite(v) else math.inf, i) for i, v in enumerate(values)]
-    order = sorted(keyed)
-    ranks = [0] * len(values)
-    for r, (_, i) in enumerate(order, start=1):
-        ranks[i] = r
-    return ranks
-
-
-def table_rows(study: Study, cells: list) -> list[dict]:
-    """Rows of table1.csv (study order) with ``rank`` by RMSE within each case."""
-    rows = []
-    for case in study.case_names:
-        group = [c for c in cells if c["case"] == case]
-        ranks = _ranks([c["metrics"]["rmse_rad"] for c in group])
-        for c, r in zip(group, ranks):
-            row = {"case": case, "controller": c["controller"]}
-            for k in TABLE_COLUMNS:
-                row[k] = c["metrics"][k]
-            row["rank_rmse"] = r
-            row["success"] = c["success"]
-            row["status"] = c.get("status", "ok" if c["success"] else "failed")
-            rows.append(row)
-    return rows
-
-
-def write_csv(path: Path, rows: list[dict]) -> None:
-    """Write ``rows`` (dicts with the same keys) as CSV; floats with ``repr`` (exact round trip)."""
-    cols = list(rows[0].keys())
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(cols)
-        for row in rows:
-            w.writerow([repr(v) if isinstance(v, float) else v for v in row.values()])
-
-
-def table_markdown(study: Study, rows: list[dict]) -> str:
-    """The paper's Table 1 layout: per case a row of ours and a row of the paper's."""
-    ctrls = list(study.controllers)
-    head = "| case | source | " + " | ".join(c.upper() for c in ctrls) + " | best |"
-    sep = "|---|---|" + "---|" * (len(ctrls) + 1)
-    lines = [
-        f"# Table 1: RMSE [rad] / ARE [%] (rank by RMSE) -- study {study.id}, {study.duration:g} s runs",
-        "",
-        "Ours: ehra, plant `" + study.plant + "`, rig `" + study.rig().preset + "`, seed "
-        + str(study.seed) + ". Paper: Table 1 of the paper (AMESim co-simulation, a different rig: "
-        "absolute values do not carry over, ranks do).",
-        "",
-        head,
-        sep,
-    ]
-    for case in study.case_names:
-        group = {r["controller"]: r for r in rows if r["case"] == case}
-        cells = []
-        for c in ctrls:
-            r = group.get(c)
-            mark = "" if r is None or r.get("status", "ok") == "ok" else f" **{r['status'].upper()}**"
-            cells.append("n/a" if r is None else f"{r['rmse_rad']:.6f} / {r['are_pct']:.4f} (#{r['rank_rmse']}){mark}")
-        best = min(group.values(), key=lambda r: r["rank_rmse"])["controller"].upper() if group else "n/a"
-        lines.append(f"| {case} | ours | " + " | ".join(cells) + f" | {best} |")
-        paper = study.paper_table1.get(case, {})
-        if paper:
-            vals = [paper.get(c, (math.nan, math.nan)) for c in ctrls]
-            pr = _ranks([v[0] for v in vals])
-            pcells = [
-                "n/a" if not math.isfinite(v[0]) else f"{v[0]:.6f} / {v[1]:.6f} (#{r})" for v, r in zip(vals, pr)
-            ]
-            pbest = ctrls[pr.index(1)].upper()
-            lines.append(f"| {case} | paper | " + " | ".join(pcells) + f" | {pbest} |")
-    lines += [
-        "",
-        "ARE (paper eq. 45) excludes samples where |r| < 1 % of the peak reference; the fraction "
-        "excluded is `are_excluded_frac` in table1.csv. The paper's ARE column is reproduced as printed.",
-        "A cell marked **UNSTABLE**, **OVERPRESSURE**, **SATURATED** (or another failed verdict, `status` in "
-        "table1.csv; ehra.verdict) is not a valid result: its RMSE is shown but does not rank a working controller.",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def build_claims(study: Study, cells: list, rows: list[dict]) -> dict:
-    """claims.json: the paper's two claims for the featured controller, per case."""
-    cl = study.claims
-    feat = study.featured
-    by = {(c["case"], c["controller"]): c for c in cells}
-    row_by = {(r["case"], r["controller"]): r for r in rows}
-    c1_cases, c2_cases = {}, {}
-    for case in study.case_names:
-        cell = by[(case, feat)]
-        p = cell["claim1"]
-        strict_met = p["strict_pct"] is not None and p["strict_pct"] < cl.position_error_pct
-        excl_met = p["excluding_load_steps_pct"] is not None and p["excluding_load_steps_pct"] < cl.position_error_pct
-        c1_cases[case] = {
-            **p,
-            "met_strict": bool(strict_met),
-            "met_excluding_load_steps": bool(excl_met),
-            "table": {k: row_by[(case, feat)][k] for k in ("rmse_rad", "max_abs_err_rad", "max_abs_err_final_window_rad")},
-            "all_controllers_strict_pct": {k: by[(case, k)]["claim1"]["strict_pct"] for k in study.controllers},
-        }
-        states = cell["claim2"]
-        c2_cases[case] = {
-            "states": {s: {**v, "met": bool(v["pct"] < cl.estimation_error_pct)} for s, v in states.items()},
-            "met": bool(states) and all(v["pct"] < cl.estimation_error_pct for v in states.values()),
-        }
-    expected_states = sorted(ESTIMATED_STATES)
-    missing_states = {
-        case: [s for s in expected_states if s not in c2_cases[case]["states"]] for case in study.case_names
-    }
-    notes = []
-    if study.duration <= cl.position_skip_s:
-        notes.append(
-            f"the runs ({study.duration:g} s) end before the {cl.position_skip_s:g} s that claim 1 skips: "
-            "claim 1 has no samples and counts as not met"
-        )
-    return {
-        "study": study.id,
-        "controller": feat,
-        "duration_s": study.duration,
-        "notes": notes,
-        "claim_1": {
-            "text": "position error below 0.5 %",
-            "definition": (
-                f"max |r - theta| over t >= {cl.position_skip_s:g} s divided by the peak |r|, in %; "
-                f"strictly, and excluding {cl.load_step_exclusion_s:g} s after each load step"
-            ),
-            "threshold_pct": cl.position_error_pct,
-            "cases": c1_cases,
-            "met_strict": all(v["met_strict"] for v in c1_cases.values()),
-            "met_excluding_load_steps": all(v["met_excluding_load_steps"] for v in c1_cases.values()),
-            "met": all(v["met_strict"] for v in c1_cases.values()),
-        },
-        "claim_2": {
-            "text": "state estimation errors within 1 % after 0.2 s",
-            "definition": (
-                f"for each estimated state (theta, omega, a34 = (D_a/J)(P1 - P2)), max |estimate - true| "
-                f"over t > {cl.estimation_skip_s:g} s divided by max |true| over the same samples, in %"
-            ),
-            "threshold_pct": cl.estimation_error_pct,
-            "cases": c2_cases,
-            "missing_estimates": {k: v for k, v in missing_states.items() if v},
-            "met": all(v["met"] for v in c2_cases.values()) and not any(missing_states.values()),
-        },
-    }
-
-
-def honesty_notes(study: Study, rows: list[dict], cells: list | None = None, gains_note: str | None = None) -> list[str]:
-    """Sentences on who wins each case, with the figures that bear on why (``gains_note``
-    replaces the sentence on which gains ran)."""
-    feat = study.featured
-    share = {(c["case"], c["controller"]): c.get("err_share_disturbance_freq") for c in (cells or [])}
-    fdist = float(study.disturbance_obj().sine_frequency)
-    notes = []
-    msg = {(c["case"], c["controller"]): c.get("message", "") for c in (cells or [])}
-    for r in rows:  # the diagnostics come first: a failed verdict explains a cell before any ranking does
-        if r.get("status", "ok") != "ok":
-            notes.append(f"{r['case']}/{r['controller'].upper()}: verdict {r['status']} -- "
-                         f"{msg.get((r['case'], r['controller'])) or r['status']}.")
-    for case in study.case_names:
-        group = {r["controller"]: r for r in rows if r["case"] == case}
-        win = min(group.values(), key=lambda r: r["rank_rmse"])
-        f = group[feat]
-        paper = study.paper_table1.get(case, {})
-        ks = [k for k in group if k in paper]  # the paper's controllers (pidff is ours)
-        if paper and len(ks) >= 2:
-            pr = dict(zip(ks, _ranks([paper[k][0] for k in ks])))
-            notes.append(
-                f"{case} ranks by RMSE, ours (paper): "
-                + ", ".join(f"{k.upper()} {group[k]['rank_rmse']} ({pr[k]})" for k in ks)
-                + "."
-            )
-        if win["controller"] == feat:
-            second = sorted(group.values(), key=lambda r: r["rank_rmse"])[1:2]
-            extra = f"; next {second[0]['controller'].upper()} {second[0]['rmse_rad']:.4g} rad" if second else ""
-            notes.append(f"{case}: {feat.upper()} has the lowest RMSE ({f['rmse_rad']:.4g} rad{extra}).")
-            continue
-        why = [
-            f"{case}: {feat.upper()} does not win -- {win['controller'].upper()} has the lowest RMSE "
-            f"({win['rmse_rad']:.4g} rad against {f['rmse_rad']:.4g} rad, rank {f['rank_rmse']})."
-        ]
-        facts = []
-        if f["rmse_final_window_rad"] < f["rmse_rad"] * 0.8:
-            facts.append(
-                f"its error is still falling (last-window RMSE {f['rmse_final_window_rad']:.4g} rad vs "
-                f"{f['rmse_rad']:.4g} rad over the whole run), so learning had not converged"
-            )
-        if win["rmse_final_window_rad"] < f["rmse_final_window_rad"]:
-            facts.append(
-                f"over the last window {win['controller'].upper()} is still better "
-                f"({win['rmse_final_window_rad']:.4g} vs {f['rmse_final_window_rad']:.4g} rad)"
-            )
-        else:
-            facts.append(
-                f"over the last window {feat.upper()} is better ({f['rmse_final_window_rad']:.4g} vs "
-                f"{win['rmse_final_window_rad']:.4g} rad): the whole-run figure is set by the early iterations"
-            )
-        sf, sw = share.get((case, feat)), share.get((case, win["controller"]))
-        if sf is not None and sw is not None:
-            facts.append(
-                f"{100 * sf:.0f} % of {feat.upper()}'s error variance ({100 * sw:.0f} % of "
-                f"{win['controller'].upper()}'s) lies within 10 % of the {fdist:g} Hz disturbance torque, which is "
-                "not periodic with the reference, so learning cannot remove it: the case is decided by "
-                "disturbance rejection"
-            )
-        if f["saturated_frac"] > 0.01:
-            facts.append(f"its command is saturated {100 * f['saturated_frac']:.2g} % of the time")
-        if f["chatter_p99_rad_s"] > 2 * max(win["chatter_p99_rad_s"], 1e-12):
-            facts.append(
-                f"its command is noisier (p99 |du| {f['chatter_p99_rad_s']:.3g} vs "
-                f"{win['chatter_p99_rad_s']:.3g} rad/s per step): sensor noise reaches it through the observer"
-            )
-        why.append(
-            "Measured facts: " + "; ".join(facts) + ". " + (gains_note or "Every controller runs with its documented "
-            "default gains, the same for every case,") + " on a rig with sensor noise, quantisation, friction, valves "
-            "and a motor lag that the paper's models do not share; the study was not tuned to reproduce the paper's "
-            "ranking."
-        )
-        notes.append(" ".join(why))
-    return notes
 
 
 def _git_commit() -> dict:
@@ -610,7 +349,7 @@ def _git_commit() -> dict:
         return {"commit": None, "dirty": None}
 
 
-def provenance(study: Study, jobs: int, wall_s: float, started: str) -> dict:
+def provenance(study: ReproductionStudy, jobs: int, wall_s: float, started: str) -> dict:
     """ehra version, git commit, seed, platform and run time of a reproduction."""
     import jax
 
@@ -646,25 +385,13 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _jsonable(obj):
-    from .._atomic import jsonable
-
-    return jsonable(obj)
-
-
-def _write_json(path: Path, data) -> None:
-    from .._atomic import write_json
-
-    write_json(path, data)
-
-
 # what `ehra reproduce` writes into its folder (a folder holding other files is refused)
 REPRODUCE_FILES = ("table1.csv", "table1.md", "claims.json", "report.html", "manifest.json", "signals", "*.png", "*.svg",
                    "table1_tuned.csv", "table1_tuned.md", "claims_tuned.json", "seeds.csv", "stats.csv", "stats.md")
 
 
 def reproduce(
-    study: Study | str = "ehra-paper-v1",
+    study: ReproductionStudy | str = "ehra-paper-v1",
     out="out/reproduce",
     *,
     jobs: int = 1,
@@ -678,7 +405,7 @@ def reproduce(
 
     Parameters
     ----------
-    study : Study or str
+    study : ReproductionStudy or str
         A study or a packaged id / TOML path.
     out : path
         Output folder (created).
@@ -709,7 +436,7 @@ def reproduce(
     from ..report import figures as figs
     from ..report import html as html_report
 
-    if not isinstance(study, Study):
+    if not isinstance(study, ReproductionStudy):
         study = load_study(study)
     if not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"jobs = {jobs!r}: expected a positive integer")
@@ -746,7 +473,7 @@ def reproduce(
         (tmp / "table1.md").write_text(table_markdown(study, rows))
         wrote("table1.md")
         claims = build_claims(study, cells, rows)
-        _write_json(tmp / "claims.json", claims)
+        write_json(tmp / "claims.json", claims)
         wrote("claims.json")
         if save_signals:
             (tmp / "signals").mkdir(exist_ok=True)
@@ -788,7 +515,7 @@ def reproduce(
             "provenance": prov,
             "files": [{"path": f, "bytes": (tmp / f).stat().st_size, "sha256": _sha256(tmp / f)} for f in files],
         }
-        _write_json(tmp / "manifest.json", manifest)
+        write_json(tmp / "manifest.json", manifest)
     return {"rows": rows, "claims": claims, "files": files + ["manifest.json"], "provenance": prov, "notes": notes,
             "tuned": tuned, "seeds": seed_df}
 
@@ -796,68 +523,3 @@ def reproduce(
 # ---------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------
-
-
-def configure_parser(p: argparse.ArgumentParser) -> None:
-    """Options of ``ehra reproduce``."""
-    p.add_argument("--out", default="out/reproduce", help="output folder (default: out/reproduce)")
-    p.add_argument(
-        "--study", default="ehra-paper-v1", metavar="PATH_OR_ID",
-        help="study TOML file or packaged study id (default: ehra-paper-v1)",
-    )
-    p.add_argument("--seed", type=int, default=None, help="master seed (default: the study's)")
-    p.add_argument("--duration", type=float, default=None, help="override the run duration [s] (e.g. 5 for a quick look)")
-    p.add_argument(
-        "--jobs", type=int, default=None,
-        help="worker processes for independent runs (default: number of CPUs, at most 4; 1 = in-process)",
-    )
-    p.add_argument("--save-signals", action="store_true", help="also write every run's signals (npz, full rate)")
-    p.add_argument(
-        "--gains", default="tuned", metavar="tuned|DIR|none",
-        help="gain sets of the equal-budget table beside the defaults one (table1_tuned.*): 'tuned' = the shipped "
-             "tuned gains of the study's rig (default), DIR = a folder of <controller>.toml gains files, 'none' = "
-             "defaults table only",
-    )
-    p.add_argument(
-        "--seeds", type=int, default=1,
-        help="also run every (case, controller, gain set) over N seeds: bootstrap CIs and paired win rates in "
-             "stats.md (default 1: off; N = 10 adds 480 runs of 100 s: 19 min on 2 shared cores at load 5-6)",
-    )
-    p.add_argument("--cache-dir", default=None, help="JAX compilation cache (default: $EHRA_CACHE_DIR or ~/.cache/ehra/jax)")
-    p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache (cold run)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
-
-
-def main(args) -> int:
-    """Entry point of ``ehra reproduce``."""
-    study = load_study(args.study)
-    changes: dict[str, Any] = {}
-    if args.seed is not None:
-        changes["seed"] = args.seed
-    if args.duration is not None:
-        changes["duration"] = args.duration
-    if changes:
-        study = study.replace(**changes)
-    jobs = args.jobs if args.jobs is not None else max(1, min(os.cpu_count() or 1, 4))
-    cache = False if args.no_cache else (args.cache_dir or default_cache_dir())
-    t0 = time.perf_counter()
-    summary = reproduce(study, args.out, jobs=jobs, progress=not args.quiet, save_signals=args.save_signals, cache_dir=cache,
-                        gains=None if args.gains == "none" else args.gains, seeds=args.seeds)
-    if not args.quiet:
-        print((Path(args.out) / "table1.md").read_text())
-        if summary["tuned"] is not None:
-            print((Path(args.out) / "table1_tuned.md").read_text())
-        for n in summary["notes"]:
-            print("-", n)
-        c = summary["claims"]
-        print(f"claim 1 ({c['claim_1']['text']}): met strictly = {c['claim_1']['met_strict']}, "
-              f"excluding load steps = {c['claim_1']['met_excluding_load_steps']}")
-        print(f"claim 2 ({c['claim_2']['text']}): met = {c['claim_2']['met']}")
-        for n in c["notes"]:
-            print("note:", n)
-        print(f"wrote {len(summary['files'])} files to {args.out} in {time.perf_counter() - t0:.1f} s "
-              f"(open {Path(args.out) / 'report.html'})")
-    if summary["provenance"]["failed_runs"]:
-        print("ehra reproduce: some runs failed: " + "; ".join(summary["provenance"]["failed_runs"]), file=sys.stderr)
-        return 1
-    return 0

@@ -47,6 +47,7 @@ from ..scenario import DEFAULTS as SCENARIO_DEFAULTS
 from ..scenario import REFERENCES, build_disturbance, build_reference, parse_scenario
 
 __all__ = [
+    "ReproductionStudy",
     "Study",
     "CaseSpec",
     "ClaimSpec",
@@ -147,7 +148,7 @@ class ClaimSpec:
 
 
 @dataclass(frozen=True)
-class Study:
+class ReproductionStudy:
     """A resolved, validated study (see the module docstring for the file layout).
 
     Attributes
@@ -230,7 +231,7 @@ class Study:
         seeds = scenario_seeds(self.seed, len(self.cases))
         return {c.name: int(s) for c, s in zip(self.cases, seeds)}
 
-    def replace(self, **changes) -> "Study":
+    def replace(self, **changes) -> "ReproductionStudy":
         """A copy with fields replaced (``duration``, ``seed``, ...), re-validated."""
         data = self.to_dict()
         mapping = {"rig_preset": "preset", "rig_overrides": "rig"}
@@ -283,6 +284,10 @@ class Study:
         return out
 
 
+#: The name before issue 21 (two classes shared it); use :class:`ReproductionStudy`.
+Study = ReproductionStudy
+
+
 # ---------------------------------------------------------------------------
 # Loading and validation
 # ---------------------------------------------------------------------------
@@ -319,7 +324,7 @@ def study_path(study_id: str) -> Path:
     return Path(str(p))
 
 
-def load_study(path_or_id: str | Path = "ehra-paper-v1") -> Study:
+def load_study(path_or_id: str | Path = "ehra-paper-v1") -> ReproductionStudy:
     """Load and validate a study from a TOML file path or a packaged study id.
 
     Raises
@@ -423,8 +428,8 @@ def _base(raw) -> dict:
     return base
 
 
-def parse_study(data: dict[str, Any], source: str = "") -> Study:
-    """Validate a study given as a dict (the parsed TOML) and return a :class:`Study`."""
+def parse_study(data: dict[str, Any], source: str = "") -> ReproductionStudy:
+    """Validate a study given as a dict (the parsed TOML) and return a :class:`ReproductionStudy`."""
     if not isinstance(data, dict):
         raise ConfigError(f"study: expected a table, got {data!r}")
     for k, instead in _OLD_TOP.items():
@@ -492,7 +497,7 @@ def parse_study(data: dict[str, Any], source: str = "") -> Study:
             if not (isinstance(pair, list) and len(pair) == 2):
                 raise ConfigError(f"paper_table1.{case}.{ctrl} = {pair!r}: expected [rmse_rad, are_pct]")
             paper_t[case][ctrl] = tuple(_number(x, f"paper_table1.{case}.{ctrl}") for x in pair)
-    study = Study(
+    study = ReproductionStudy(
         id=sid,
         version=version,
         title=title,

@@ -61,12 +61,13 @@ a scenario whose drawn parameters are invalid is ``failed`` for every controller
 from .execute import DASK_CONNECT_TIMEOUT_S, run_chunk, run_study
 from .parse import list_studies, load_study, parse_study
 from .scenarios import Chunk, build_scenario, plan_chunks, scenario_table
-from .spec import BASE_DEFAULTS, DISTS, FIXED_COLUMNS, OPS, STATUS_FAILED, STATUS_OK, Axis, Distribution, Study
+from .spec import BASE_DEFAULTS, DISTS, FIXED_COLUMNS, OPS, STATUS_FAILED, STATUS_OK, Axis, Distribution, Study, SweepStudy
 from .store import CHUNK_META_KEY, chunk_problem, read_results, study_lock
 
 __all__ = [
     "Axis",
     "Distribution",
+    "SweepStudy",
     "Study",
     "Chunk",
     "load_study",

@@ -12,12 +12,15 @@ import os
 import sys
 import time
 import warnings
+from concurrent.futures.process import BrokenProcessPool
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from ..._pool import run_tasks
 from ...errors import ConfigError, EhraError, short
-from .spec import STATUS_FAILED, STATUS_OK, Study
+from .spec import STATUS_FAILED, STATUS_OK, SweepStudy
 from .scenarios import Chunk, build_scenario, plan_chunks, scenario_table
 from .store import (
     _chunk_file,
@@ -45,7 +48,7 @@ def _clean(v):
     return v
 
 
-def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
+def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
     """Run one chunk and return its result rows (one per scenario).
 
     Runs whose state became non-finite, whose scores are not finite, or whose max |e|
@@ -185,12 +188,6 @@ class _Progress:
             self.bar.close()
 
 
-def _local_executor(jobs):
-    from ..._pool import process_pool
-
-    return process_pool(jobs, _worker_init)
-
-
 DASK_CONNECT_TIMEOUT_S = 10
 
 
@@ -251,7 +248,7 @@ def _dask_client(address: str):
 
 
 def run_study(
-    study: Study,
+    study: SweepStudy,
     out,
     *,
     jobs: int | None = None,
@@ -264,7 +261,7 @@ def run_study(
 
     Parameters
     ----------
-    study : Study
+    study : SweepStudy
     out : path
         Output directory: ``study.json``, ``scenarios.parquet``, ``results/`` (one
         Parquet file per finished chunk, recording the study hash, ehra version and a
@@ -386,33 +383,20 @@ def _run_locked(study, out, table, chunks, client, jobs, progress, retries, log,
 
 
 def _run_pool(study, todo, jobs, finished, errors, retries, log):
-    from concurrent.futures import as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    from ..._pool import stop_pool
-
+    """The chunks on the process pool (:func:`ehra._pool.run_tasks`); a pool whose worker
+    died is restarted for the unfinished chunks, up to ``retries`` times."""
     pending = list(todo)
     attempt = 0
     while pending:
-        ex = _local_executor(min(jobs, len(pending)))
         broken = []
-        try:
-            futures = {ex.submit(run_chunk, study, c): c for c in pending}
-            for fut in as_completed(futures):
-                chunk = futures[fut]
-                try:
-                    rows = fut.result()
-                except BrokenProcessPool:
-                    broken.append(chunk)
-                    continue
-                except Exception as exc:  # not a scenario failure (those are rows): retry on a rerun
-                    errors[chunk.id] = f"{type(exc).__name__}: {exc}"
-                    continue
+        for chunk, rows in run_tasks(partial(run_chunk, study), pending, min(jobs, len(pending)),
+                                     initializer=_worker_init, catch=True):
+            if isinstance(rows, BrokenProcessPool):
+                broken.append(chunk)
+            elif isinstance(rows, Exception):  # not a scenario failure (those are rows): retry on a rerun
+                errors[chunk.id] = f"{type(rows).__name__}: {rows}"
+            else:
                 finished(chunk, rows)
-        except BaseException:  # Ctrl-C, SIGTERM, a write error: stop every worker now
-            stop_pool(ex)
-            raise
-        ex.shutdown(wait=True)
         pending = broken
         if pending:
             attempt += 1

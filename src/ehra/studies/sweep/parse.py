@@ -19,7 +19,7 @@ from .spec import (
     Distribution,
     FIXED_COLUMNS,
     OPS,
-    Study,
+    SweepStudy,
     _BASE_KEYS,
     _DIST_OPTIONAL,
     _TOP_KEYS,
@@ -146,8 +146,8 @@ def _parse_item(table, where, is_axis, controllers):
     return Distribution(name=name, path=path, op=op, dist=dist, args=tuple(sorted(args.items())), clip=clip)
 
 
-def parse_study(data: dict, source: str = "<study>", check_controllers: bool = True) -> Study:
-    """Validate a study table (as read from TOML) and return a :class:`Study`.
+def parse_study(data: dict, source: str = "<study>", check_controllers: bool = True) -> SweepStudy:
+    """Validate a study table (as read from TOML) and return a :class:`SweepStudy`.
 
     Parameters
     ----------
@@ -259,7 +259,7 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     lst = float(_number(lst, "load_step_time", 0.0, duration))
     fail = data.get("fail_error_rad", 0.5 * float(rig.actuator.theta_max - rig.actuator.theta_min))
     fail = float(_number(fail, "fail_error_rad", 0.0))
-    study = Study(
+    study = SweepStudy(
         name=name, description=description, kind=kind, seed=int(seed), preset=preset, plant=plant,
         controllers=tuple(ctrls), duration=duration, chunk_size=int(chunk_size),
         n_draws=int(repeats if kind == "sweep" else n), delay_steps=int(delay), fail_error_rad=fail,
@@ -269,7 +269,7 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     return study
 
 
-def _validate_values(study: Study, check_controllers: bool) -> None:
+def _validate_values(study: SweepStudy, check_controllers: bool) -> None:
     """Build every axis value and every distribution extreme alone on the base scenario."""
     from ...references import check_feasible
 
@@ -311,7 +311,7 @@ def list_studies() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
-def load_study(path, check_controllers: bool = True) -> Study:
+def load_study(path, check_controllers: bool = True) -> SweepStudy:
     """Read and validate a study file, or a shipped study by name (``paper-robustness``).
 
     Raises

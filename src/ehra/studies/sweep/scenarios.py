@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from ...errors import ConfigError, EhraError
-from .spec import Axis, Distribution, Study
+from .spec import Axis, Distribution, SweepStudy
 
 
 def _get_path(obj, path):
@@ -41,12 +41,12 @@ def _apply(op, base, v):
     return base + v
 
 
-def build_scenario(study: Study, values: dict, only=None) -> dict:
+def build_scenario(study: SweepStudy, values: dict, only=None) -> dict:
     """The objects of one scenario.
 
     Parameters
     ----------
-    study : Study
+    study : SweepStudy
     values : dict
         Parameter name -> value (of the study's axes and params; missing ones keep
         their base value).
@@ -120,7 +120,7 @@ def build_scenario(study: Study, values: dict, only=None) -> dict:
     }
 
 
-def scenario_table(study: Study):
+def scenario_table(study: SweepStudy):
     """The scenarios of ``study`` as a :class:`pandas.DataFrame`.
 
     Columns: ``scenario``, ``draw``, ``grid``, ``seed`` (of the noise), one column per
@@ -176,7 +176,7 @@ class Chunk:
     shape: int
 
 
-def _structure_key(study: Study, ctrl: str, row: dict, cache: dict) -> str:
+def _structure_key(study: SweepStudy, ctrl: str, row: dict, cache: dict) -> str:
     """Pytree structure of the controller parameters of a scenario (static fields such as
     a learning memory sized by the reference period differ between scenarios that
     cannot share a compiled program)."""
@@ -196,7 +196,7 @@ def _structure_key(study: Study, ctrl: str, row: dict, cache: dict) -> str:
     return cache[sig]
 
 
-def plan_chunks(study: Study, table) -> list[Chunk]:
+def plan_chunks(study: SweepStudy, table) -> list[Chunk]:
     """Cut the scenario table into chunks.
 
     Scenarios are grouped per controller by delay and by the static structure of the

@@ -1,4 +1,4 @@
-"""The study model: axes, distributions, the validated :class:`Study` (and the
+"""The study model: axes, distributions, the validated :class:`SweepStudy` (and the
 helpers that check a study table).
 
 Part of :mod:`ehra.studies.sweep` (see its docstring for the study layout).
@@ -146,7 +146,7 @@ class Distribution:
 
 
 @dataclass(frozen=True)
-class Study:
+class SweepStudy:
     """A validated study (see the module docstring and ``docs/robustness.md``).
 
     Attributes
@@ -241,7 +241,7 @@ class Study:
         """Axes then random parameters, in file order."""
         return tuple(self.axes) + tuple(self.params)
 
-    def with_draws(self, n: int) -> "Study":
+    def with_draws(self, n: int) -> "SweepStudy":
         """This study with ``n`` draws (``--n`` of ``ehra montecarlo``)."""
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ConfigError(f"n = {n!r}: expected a positive integer number of draws")
@@ -260,6 +260,10 @@ class Study:
         """SHA-256 of the canonical configuration (hex, 16 characters)."""
         blob = json.dumps(self.canonical(), sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
+
+
+#: The name before issue 21 (two classes shared it); use :class:`SweepStudy`.
+Study = SweepStudy
 
 
 def _err(where: str, msg: str) -> ConfigError:

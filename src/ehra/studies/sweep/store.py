@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 
 from ...errors import ConfigError, short
-from .spec import Study
+from .spec import SweepStudy
 from .scenarios import Chunk
 
 
@@ -137,7 +137,7 @@ def study_lock(out: Path):
         fh.close()
 
 
-def _study_info(study: Study) -> dict:
+def _study_info(study: SweepStudy) -> dict:
     from ... import __version__
 
     return {
@@ -155,7 +155,7 @@ def _study_info(study: Study) -> dict:
     }
 
 
-def _prepare_out(study: Study, out: Path, table) -> None:
+def _prepare_out(study: SweepStudy, out: Path, table) -> None:
     """Check ``out/study.json`` against ``study`` (or write it), and delete temporary
     files of dead processes. Called with the study lock held."""
     from ..._atomic import pid_alive, write_json
@@ -192,7 +192,7 @@ def _prepare_out(study: Study, out: Path, table) -> None:
                 stale.unlink()
 
 
-def _columns(study: Study) -> list[str]:
+def _columns(study: SweepStudy) -> list[str]:
     from ...metrics import METRIC_NAMES
 
     names = [it.name for it in study.items]
