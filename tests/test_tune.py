@@ -229,7 +229,7 @@ def test_tuning_beats_the_default_on_held_out_seeds(tuned, rig):
     assert held[held.gains == "tuned"].passes.all()  # constraints hold on the held-out runs too
     # the chosen gains are a feasible row of the history, and the best one
     controller, gains = read_gains(tuned / "gains.toml")
-    row = hist[hist.kp == gains["kp"]]
+    row = hist[np.isclose(hist.kp, gains["kp"], rtol=1e-11, atol=0)]  # the file rounds to 12 digits
     assert controller == "pid" and len(row) == 1 and bool(row.feasible.iloc[0])
     acc = pd.read_parquet(tuned / "acceptance.parquet")  # the long-horizon check: the first that passes
     assert acc.passes.iloc[-1] and not acc.passes.iloc[:-1].any() and summary["accept_tried"] == len(acc)
@@ -263,7 +263,8 @@ def test_interrupted_tuning_resumes_to_the_same_result(tuned, tmp_path):
     assert sorted(pd.read_parquet(out / "history.parquet").generation.unique()) == [-1, 0]
     res = tune("pid", settings=settings, out=out, progress=False)
     _, gains = read_gains(tuned / "gains.toml")
-    assert dataclasses.asdict(res.gains) == gains  # same final gains as the uninterrupted CLI run
+    for k, v in dataclasses.asdict(res.gains).items():  # same final gains as the uninterrupted CLI run
+        assert v == (pytest.approx(gains[k], rel=1e-11, abs=0) if isinstance(v, float) else gains[k]), k
     pd.testing.assert_frame_equal(
         res.history.drop(columns="generation_wall_s"),
         pd.read_parquet(tuned / "history.parquet").drop(columns="generation_wall_s"),
@@ -366,3 +367,202 @@ def test_acceptance_says_so_when_no_candidate_passes(rig, monkeypatch):
     assert len(acc) == int(exc.value.result.history.feasible.sum()) and not acc.passes.any()
     with pytest.raises(ConfigError, match="accept_duration"):
         TuneSettings(accept_duration=-1.0)
+
+
+# --- the search space derived from the rig (issue 22, item 1) -------------------
+
+
+def _space(name, rig):
+    from ehra.tune.rigspace import rig_space
+
+    spec = get_controller(name)
+    g = resolved_gains(spec, rig, make_gains(spec), 2.0)
+    return spec, g, tunable_fields(spec.gains_cls, start=g, space=rig_space(spec, rig, g))
+
+
+def test_rig_space_kp_bound_is_the_design_models_stability_limit(rig):
+    # kp_hi = KP_HEADROOM x the proportional gain at which the sampled design model with
+    # the drive lag loses stability (the closed loop's poles, not the margin formula)
+    from ehra.margins import margins
+    from ehra.tune.rigspace import KP_HEADROOM, rig_figures
+
+    spec, g, fields = _space("pid", rig)
+    kp_stab = rig_figures(rig, "pid", g)["kp_stab"]
+    assert {f.name: f for f in fields}["kp"].hi == pytest.approx(KP_HEADROOM * kp_stab)
+    p_only = {"ki": 0.0, "kd": 0.0, "tf": float(g.tf)}
+    assert margins(rig, "pid", {**p_only, "kp": 0.97 * kp_stab}, plant="design+drive")["stable"]
+    assert not margins(rig, "pid", {**p_only, "kp": 1.03 * kp_stab}, plant="design+drive")["stable"]
+
+
+@pytest.mark.parametrize("rig_name", ["ehra-rig-v1", "heavy-soft", "light-stiff"])
+def test_every_point_of_the_fpid_space_is_a_valid_controller(rig_name):
+    # FPID requires dkp <= kp (and dki <= ki, dkd <= kd): the rig space tunes them as
+    # fractions of their base gains, so no candidate of the box is refused
+    from scipy.stats import qmc
+
+    from rig_family import family_rig
+    from ehra.tune.objective import _valid_gains
+
+    rig = get_preset("ehra-rig-v1") if rig_name == "ehra-rig-v1" else family_rig(rig_name)
+    spec, g, fields = _space("fpid", rig)
+    assert {f.name: f.of for f in fields if f.of} == {"dkp": "kp", "dki": "ki", "dkd": "kd"}
+    pts = np.vstack([qmc.LatinHypercube(d=len(fields), seed=1).random(64), np.zeros(len(fields)), np.ones(len(fields))])
+    for z in pts:
+        vals = decode(fields, z, g)
+        assert vals["dkp"] <= vals["kp"] and vals["dki"] <= vals["ki"] and vals["dkd"] <= vals["kd"]
+        gains, why = _valid_gains(spec, rig, g, vals, {2.0})
+        assert why == "", (z, why)
+    # the declared box (ehra 0.1) does produce refused candidates: the test can fail
+    declared = tunable_fields(spec.gains_cls, start=g)
+    bad = [z for z in pts if _valid_gains(spec, rig, g, decode(declared, z), {2.0})[1]]
+    assert bad
+    np.testing.assert_allclose(encode(fields, make_gains(spec, decode(fields, pts[3], g), base=g)), pts[3], atol=1e-12)
+
+
+def test_rig_space_covers_the_defaults_and_the_wider_integral_range():
+    # the heavy rig of the issue: the box now reaches ki ~ 2e4 (the 0.1 box stopped at
+    # 3000 x a rule ki of 1.5 there; the rule changed since), and holds the default
+    from rig_family import family_rig
+
+    rig = family_rig("heavy-soft")
+    for name in ("pid", "pidff", "fpid"):
+        spec, g, fields = _space(name, rig)
+        for f in fields:
+            v = float(getattr(g, f.name)) / (float(getattr(g, f.of)) if f.of else 1.0)
+            assert f.lo <= v <= f.hi, (name, f)
+    ki = {f.name: f for f in _space("pid", rig)[2]}["ki"]
+    assert ki.scale == "log" and ki.hi >= 2e4
+
+
+def test_fpid_tuning_has_no_invalid_candidates(rig):
+    settings = TuneSettings(budget=8, popsize=8, train_scenarios=1, train_duration=0.3, seed=0, accept_duration=0.0,
+                            optimiser="random")
+    res = tune("fpid", rig, settings, progress=False)
+    assert res.invalid == 0 and res.evaluations == 8
+    old = tune("fpid", rig, dataclasses.replace(settings, space="declared"), progress=False)
+    assert old.invalid > 0  # the declared box: some of the same budget refused
+
+
+def test_lhs_cmaes_starts_with_a_space_filling_design_and_resumes(rig, tmp_path):
+    settings = TuneSettings(budget=16, popsize=4, train_scenarios=1, train_duration=0.3, seed=0, accept_duration=0.0,
+                            optimiser="lhs-cmaes")
+    assert settings.init_generations == 1
+    res = tune("pid", rig, settings, progress=False)
+    z = res.history[res.history.generation == 0][[f"z_{f.name}" for f in res.fields]].to_numpy()
+    # a Latin hypercube: each coordinate's 4 points fall in 4 different quarters
+    for j in range(z.shape[1]):
+        assert sorted(np.floor(z[:, j] * 4).astype(int)) == [0, 1, 2, 3]
+
+    def stop(gen, ev):
+        if gen == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune("pid", rig, settings, out=tmp_path / "r", progress=False, callback=stop)
+    again = tune("pid", rig, settings, out=tmp_path / "r", progress=False)
+    pd.testing.assert_frame_equal(again.history.drop(columns="generation_wall_s"),
+                                  res.history.drop(columns="generation_wall_s"))
+
+
+# --- gains bound to their rig (issue 22, item 5) --------------------------------
+
+
+def test_gains_file_records_its_rig_and_run_refuses_another(tmp_path, capsys, rig):
+    from ehra.tune.gainsfile import read_gains_file, rig_hash
+
+    g = resolved_gains(get_controller("ibsc"), rig, make_gains(get_controller("ibsc")), 2.0)
+    path = write_gains(tmp_path / "g.toml", "ibsc", g, preset="ehra-rig-v1", rig=rig,
+                       training=training_set(rig, 2, 1.0, 0))
+    table = read_gains_file(path)
+    assert table["rig_sha256"] == rig_hash(rig) and len(table["training"]) == 2
+    assert table["units"]["k1"] == "1/s"
+    for v in table["gains"].values():  # 12 significant digits: no float noise like 99.99999999999997
+        if isinstance(v, float):
+            assert float(f"{v:.12g}") == v
+    base = ["run", "--gains", str(path), "--duration", "0.05", "--no-plots"]
+    assert cli_main(base + ["--out", str(tmp_path / "same")]) == 0  # its own rig: no complaint
+    assert "another rig" not in capsys.readouterr().err
+    other = base + ["--set", "rig.actuator.inertia=0.2", "--set", "rig.load.torque=50"]
+    assert cli_main(other + ["--out", str(tmp_path / "other")]) == 2
+    err = capsys.readouterr().err
+    assert "tuned on another rig" in err and "actuator.inertia" in err and "load.torque" in err
+    assert "--allow-other-rig" in err and not (tmp_path / "other").exists()
+    with pytest.warns(UserWarning, match="actuator.inertia"):
+        assert cli_main(other + ["--allow-other-rig", "--out", str(tmp_path / "allowed")]) == 0
+
+
+# --- ehra tune's options checked before any work (issue 27) ---------------------
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--refine-steps", "-3"], "--refine-steps -3"),
+    (["--train-scenarios", "0"], "--train-scenarios 0"),
+    (["--eval-cases", "nosuch"], "--eval-cases 'nosuch'"),
+    (["--eval-duration", "0"], "--eval-duration 0"),
+])
+def test_tune_rejects_bad_options_before_any_work(tmp_path, capsys, extra, match):
+    out = tmp_path / "t"
+    assert cli_main(["tune", "--controller", "pid", "--out", str(out), "--no-progress"] + extra) == 2
+    err = capsys.readouterr().err
+    assert match in err and "accept_scenarios" not in err
+    assert not out.exists()  # nothing was started
+
+
+def test_tune_out_over_a_file_or_damaged_records(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert cli_main(["tune", "--controller", "pid", "--out", str(f)]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    small = ["tune", "--controller", "pid", "--budget", "4", "--popsize", "4", "--train-scenarios", "1",
+             "--train-duration", "0.3", "--accept-duration", "0", "--eval-seeds", "0", "--no-progress"]
+    out = tmp_path / "t"
+    assert cli_main(small + ["--out", str(out)]) == 0
+    capsys.readouterr()
+    hist = out / "history.parquet"
+    hist.write_bytes(hist.read_bytes()[: hist.stat().st_size // 2])  # truncated
+    assert cli_main(small + ["--out", str(out)]) == 2
+    assert "history.parquet is not a readable tuning history" in capsys.readouterr().err
+    (out / "tune.json").write_text('{"controller": "pid", ')  # corrupt
+    assert cli_main(small + ["--out", str(out)]) == 2
+    assert "tune.json is not a readable tuning record" in capsys.readouterr().err
+
+
+def test_reproduce_line_of_the_gains_file_redoes_the_tuning(tmp_path, capsys):
+    import shlex
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[rig.actuator]\ninertia = 0.12\n')
+    argv = ["tune", "--controller", "pid", "--config", str(cfg), "--budget", "8", "--popsize", "4",
+            "--train-scenarios", "1", "--train-duration", "0.3", "--accept-duration", "0.5", "--eval-seeds", "0",
+            "--seed", "3", "--optimiser", "random", "--bound", "kp=5:500:log", "--no-progress"]
+    assert cli_main(argv + ["--out", str(tmp_path / "a")]) == 0
+    text = (tmp_path / "a" / "gains.toml").read_text()
+    line = next(ln for ln in text.splitlines() if ln.startswith("# reproduce: "))[len("# reproduce: "):]
+    cmd = shlex.split(line)
+    assert cmd[:2] == ["ehra", "tune"] and cmd[-2:] == ["--out", "DIR"]
+    for opt in ("--config", "--seed", "--optimiser", "--bound", "--budget", "--popsize", "--train-scenarios",
+                "--train-duration", "--accept-duration", "--eval-seeds"):
+        assert opt in cmd, opt
+    assert cli_main(cmd[1:-1] + [str(tmp_path / "b"), "--no-progress"]) == 0
+    assert read_gains(tmp_path / "a" / "gains.toml") == read_gains(tmp_path / "b" / "gains.toml")
+
+
+def test_tune_says_when_nothing_beat_the_defaults(tmp_path, capsys, monkeypatch):
+    import ehra.tune.optimise as opt
+
+    real = opt.evaluate_population
+
+    def worse(spec, candidates, scenarios, rig, **kw):  # every candidate infeasible
+        ev = real(spec, candidates, scenarios, rig, **kw)
+        if all(c == {} for c in candidates):
+            return ev
+        return ev._replace(feasible=np.zeros_like(ev.feasible), fitness=ev.fitness + 20.0,
+                           reason=["status unstable (forced)"] * len(candidates))
+
+    monkeypatch.setattr(opt, "evaluate_population", worse)
+    argv = ["tune", "--controller", "pid", "--budget", "4", "--popsize", "4", "--train-scenarios", "1",
+            "--train-duration", "0.3", "--accept-duration", "0", "--eval-seeds", "0", "--no-progress",
+            "--out", str(tmp_path / "t")]
+    assert cli_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "no candidate beat the defaults" in out and "raise --budget" in out

@@ -29,6 +29,7 @@ COMMANDS = {
     "excite": ("ehra.cli.excite", "excitation signals (multisine, PRBS, chirp, steps) within the rig's limits"),
     "identify": ("ehra.cli.identify", "fit rig parameters to logged data (grey-box output error): rig.toml, report"),
     "ablation": ("ehra.cli.ablation", "IBSOC ablation: each part removed and added alone, equally tuned, over seeds"),
+    "compare": ("ehra.cli.compare", "tune every controller the same way on your rig and compare them, with intervals"),
 }
 
 

@@ -35,6 +35,8 @@ def configure(p):
     p.add_argument("--plant", choices=plant_names(), help=f"plant model (default {DEFAULTS['plant']})")
     p.add_argument("--config", help="TOML configuration file (see docs/cli.md)")
     p.add_argument("--gains", help="gains file written by ehra tune (sets the controller and its [gains])")
+    p.add_argument("--allow-other-rig", action="store_true",
+                   help="run --gains on a rig other than the one they were tuned on (a warning instead of an error)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (repeatable)")
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float, help="simulated time [s]")
@@ -110,6 +112,10 @@ def main(args) -> int:
         table["fmu"] = fmu
         table["plant"] = "fmu"
     rc = resolve(table)
+    if getattr(args, "gains", None):  # gains are bound to the rig they were tuned on
+        from ..tune.gainsfile import check_gains_rig
+
+        check_gains_rig(args.gains, rc.rig, allow=args.allow_other_rig)
     t0 = time.perf_counter()
     if fmu is not None:
         from ..interop.fmu_plant import simulate_fmu

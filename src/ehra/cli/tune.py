@@ -1,27 +1,36 @@
 """``ehra tune``: equal-budget tuning of a controller's gains (see docs/tuning.md).
 
-Writes into ``--out DIR``: ``gains.toml`` (accepted by ``ehra run --gains``),
-``history.parquet`` (every evaluated gain set), ``acceptance.parquet`` (the candidates
-re-run on the long acceptance scenario), ``tune.json`` (the settings, used to
-resume), ``convergence.png``, ``heldout.csv`` (default vs tuned on the held-out
-scenarios) and ``summary.json``. Running the same command again on an unfinished
-``DIR`` resumes it.
+Writes into ``--out DIR``: ``gains.toml`` (accepted by ``ehra run --gains``; it records
+the resolved rig, its hash and the training scenarios), ``history.parquet`` (every
+evaluated gain set), ``acceptance.parquet`` (the candidates re-run on the long
+acceptance scenario), ``tune.json`` (the settings, used to resume), ``convergence.png``,
+``heldout.csv`` (default vs tuned on the held-out scenarios) and ``summary.json``.
+Running the same command again on an unfinished ``DIR`` resumes it. Every option is
+checked before any work.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import shlex
 import time
 from pathlib import Path
 
 
 def configure(p):
+    from ..tune.optimise import OPTIMISERS
+    from ..tune.rigspace import SPACES
+
     p.add_argument("--controller", required=True, help="controller to tune (pid, fpid, fsmc, ibsc, ibsoc or a registered one)")
     p.add_argument("--config", help="run configuration TOML: the rig (preset + [rig.*]), plant and start [gains]")
     p.add_argument("--budget", type=int, default=160, help="closed-loop evaluations (candidate gain sets; default 160)")
     p.add_argument("--out", required=True, help="output folder (an unfinished tuning there is resumed)")
     p.add_argument("--seed", type=int, default=0, help="seed of the optimiser and of the scenarios (default 0)")
-    p.add_argument("--optimiser", choices=["cmaes", "random"], default="cmaes", help="CMA-ES (default) or uniform random search")
+    p.add_argument("--optimiser", choices=list(OPTIMISERS), default="cmaes",
+                   help="CMA-ES from the defaults (default), a Latin-hypercube design then CMA-ES, or uniform random search")
+    p.add_argument("--space", choices=list(SPACES), default="rig",
+                   help="search space: derived from the rig (default; docs/tuning.md) or the gains classes' declarations")
     p.add_argument("--popsize", type=int, default=8, help="CMA-ES population per generation (default 8)")
     p.add_argument("--train-scenarios", type=int, default=6, help="training scenarios (default 6)")
     p.add_argument("--train-duration", type=float, default=5.0, help="length of a training run [s] (default 5)")
@@ -36,16 +45,68 @@ def configure(p):
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+#: options that do not change the result (left out of the ``# reproduce:`` line)
+_NOT_REPRODUCED = ("out", "no_progress", "command", "_entry")
+
+
+def reproduce_command(args) -> str:
+    """The ``ehra tune`` command line that redoes this tuning: every option whose value
+    differs from its default (``--out`` left to the user)."""
+    p = argparse.ArgumentParser()
+    configure(p)
+    parts = ["ehra", "tune"]
+    for action in p._actions:
+        dest = action.dest
+        if dest in _NOT_REPRODUCED or dest == "help" or not action.option_strings:
+            continue
+        value = getattr(args, dest, action.default)
+        if value == action.default and not action.required:
+            continue
+        flag = action.option_strings[-1]
+        values = value if isinstance(value, list) else [value]
+        for v in values:
+            parts += [flag, shlex.quote(str(v))]
+    return " ".join(parts + ["--out", "DIR"])
+
+
+def _cases(text: str):
+    from ..errors import ConfigError
+    from ..references import CASES
+
+    cases = tuple(c.strip() for c in text.split(",") if c.strip())
+    unknown = [c for c in cases if c not in CASES]
+    if unknown or not cases:
+        raise ConfigError(f"--eval-cases {text!r}: unknown case(s) {unknown}: expected names from {list(CASES)}")
+    return cases
+
+
+def check_args(args) -> None:
+    """Every option of ``ehra tune`` that the library does not check, before any work."""
+    from ..errors import ConfigError
+
+    for opt, v in (("--refine-steps", args.refine_steps), ("--eval-seeds", args.eval_seeds)):
+        if v < 0:
+            raise ConfigError(f"{opt} {v}: expected a non-negative integer")
+    if args.train_scenarios < 1:
+        raise ConfigError(f"--train-scenarios {args.train_scenarios}: expected a positive integer")
+    if not args.eval_duration > 0:
+        raise ConfigError(f"--eval-duration {args.eval_duration}: expected a positive number of seconds")
+    if args.eval_seeds > 0:
+        _cases(args.eval_cases)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {args.out}: exists and is not a folder: expected a folder (new, or of a tuning to resume)")
+
+
 def main(args) -> int:
     from .. import __version__
     from ..config import load_toml, resolve
-    from ..errors import ConfigError
-    from ..references import CASES
     from ..tune import TuneSettings, evaluate_heldout, evaluation_set, training_set, check_disjoint, tune, write_gains
     from ..tune.figure import plot_convergence
     from ..tune.optimise import acceptance_scenarios
     from ..tune.space import parse_bound
 
+    check_args(args)
     table = load_toml(args.config) if args.config else {}
     if table.get("controller", args.controller) != args.controller:
         table.pop("gains", None)  # start gains of another controller do not apply
@@ -55,6 +116,7 @@ def main(args) -> int:
         budget=args.budget,
         popsize=args.popsize,
         optimiser=args.optimiser,
+        space=args.space,
         seed=args.seed,
         train_scenarios=args.train_scenarios,
         train_duration=args.train_duration,
@@ -63,9 +125,15 @@ def main(args) -> int:
         fields=tuple(s.strip() for s in args.fields.split(",") if s.strip()) if args.fields else None,
         bounds=tuple(parse_bound(b) for b in args.bound),
     )
-    if args.eval_seeds < 0:
-        raise ConfigError(f"--eval-seeds {args.eval_seeds}: expected a non-negative integer")
     out = Path(args.out)
+    train = training_set(rc.rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
+                         settings.train_amplitude)
+    ev = None
+    if args.eval_seeds > 0:  # built and checked disjoint before the tuning
+        ev = evaluation_set(rc.rig, args.eval_seeds, args.eval_duration, settings.seed, _cases(args.eval_cases))
+        check_disjoint(train, ev)
+        if settings.accept_duration > 0:
+            check_disjoint(acceptance_scenarios(rc.rig, settings), ev)
     res = tune(rc.controller, rc.rig, settings, base_gains=rc.gains, out=out, progress=not args.no_progress)
     gains, refine_info = res.gains, None
     if args.refine_steps > 0:
@@ -82,7 +150,9 @@ def main(args) -> int:
         "controller": rc.controller,
         "budget": settings.budget,
         "optimiser": settings.optimiser,
+        "space": settings.space,
         "evaluations": res.evaluations,
+        "invalid_candidates": res.invalid,
         "seed": settings.seed,
         "train_objective_default_rad": res.default_objective,
         "train_objective_tuned_rad": res.objective,
@@ -92,22 +162,14 @@ def main(args) -> int:
         "accept_tried": res.accept_rank,
         "tuned": {f.name: float(getattr(gains, f.name)) for f in res.fields},
         "default": {f.name: float(getattr(res.default_gains, f.name)) for f in res.fields},
+        "bounds": {f.name: [f.lo, f.hi, f.scale] + ([f"of {f.of}"] if f.of else []) for f in res.fields},
     }
     if refine_info is not None:
         summary["refine"] = refine_info
         if refine_info["accepted"]:
             summary["train_objective_refined_rad"] = refine_info["final_objective_rad"]
-    if args.eval_seeds > 0:
+    if ev is not None:
         t0 = time.perf_counter()
-        cases = tuple(c.strip() for c in args.eval_cases.split(",") if c.strip())
-        unknown = [c for c in cases if c not in CASES]
-        if unknown or not cases:
-            raise ConfigError(f"--eval-cases {args.eval_cases!r}: expected names from {list(CASES)}")
-        ev = evaluation_set(rc.rig, args.eval_seeds, args.eval_duration, settings.seed, cases)
-        check_disjoint(training_set(rc.rig, settings.train_scenarios, settings.train_duration, settings.seed,
-                                    settings.train_frequency), ev)
-        if settings.accept_duration > 0:
-            check_disjoint(acceptance_scenarios(rc.rig, settings), ev)
         df = evaluate_heldout(rc.controller, {"default": res.default_gains, "tuned": gains}, ev, rc.rig,
                               plant=rc.plant, duration=args.eval_duration, constraints=settings.constraints)
         df.to_csv(out / "heldout.csv", index=False)
@@ -121,13 +183,18 @@ def main(args) -> int:
         out / "gains.toml", rc.controller, gains, preset=rc.rig.preset,
         tuning={k: v for k, v in summary.items() if not isinstance(v, dict)},
         header=(f"ehra {__version__} tuned gains; use: ehra run --gains THIS ...\n"
-                f"reproduce: ehra tune --controller {rc.controller} --budget {settings.budget} --seed {settings.seed}"
-                + (f" --optimiser {settings.optimiser}" if settings.optimiser != "cmaes" else "")
-                + (f" --config {args.config}" if args.config else "")),
+                f"reproduce: {reproduce_command(args)}"),
+        rig=rc.rig, training=train,
     )
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(
         f"{rc.controller}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad "
-        f"({100 * res.improvement:.1f} % lower) in {res.evaluations} evaluations, {res.wall_s:.1f} s; wrote {out}/gains.toml"
+        f"({100 * res.improvement:.1f} % lower) in {res.evaluations} evaluations "
+        f"({res.invalid} invalid), {res.wall_s:.1f} s; wrote {out}/gains.toml"
     )
+    if res.objective >= res.default_objective:
+        n_feas = int(res.history[res.history.generation >= 0].feasible.sum())
+        print(f"{rc.controller}: no candidate beat the defaults ({n_feas} of {res.evaluations} feasible"
+              f"{', the better ones failed the acceptance check' if (res.accept_rank or 1) > 1 else ''}): "
+              f"the gains file holds the defaults; raise --budget (now {settings.budget}) or try --optimiser lhs-cmaes")
     return 0

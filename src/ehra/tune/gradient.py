@@ -119,7 +119,10 @@ def loss_and_grad(controller, rig, fields, base_gains, scenarios, *, plant="hifi
     periods = [None if getattr(s.reference, "period", None) is None else float(s.reference.period) for s in scenarios]
 
     def loss(z):
-        values = {f.name: _unit_to_value(f, z[i]) for i, f in enumerate(fields)}
+        values = {}
+        for i, f in enumerate(fields):  # in order: a fraction field follows its parent
+            v = _unit_to_value(f, z[i])
+            values[f.name] = v * (values[f.of] if f.of in values else getattr(base_gains, f.of)) if f.of else v
         g = dataclasses.replace(base_gains, **values)
         cp = _tree_stack([spec.make_params(rig, g, p) for p in periods])
         out = jax.vmap(lambda *a: outcome(cfg, *a))(
@@ -150,11 +153,12 @@ def refine(controller, rig, settings, fields, start_gains, *, steps: int = 20, l
 
     t0 = time.perf_counter()
     spec = get_controller(controller)
-    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency)
+    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
+                        settings.train_amplitude)
     z = jnp.asarray(encode(fields, start_gains))
     common = dict(base_gains=start_gains, plant=settings.plant, duration=settings.train_duration,
                   constraints=settings.constraints)
-    start_ev = evaluate_population(spec, [decode(fields, np.asarray(z))] * settings.popsize, scen, rig, **common)
+    start_ev = evaluate_population(spec, [decode(fields, np.asarray(z), start_gains)] * settings.popsize, scen, rig, **common)
     start_obj = float(start_ev.objective[0])
     try:
         f = loss_and_grad(spec, surrogate_rig(rig), fields, start_gains, scen, plant=settings.plant,
@@ -179,7 +183,7 @@ def refine(controller, rig, settings, fields, start_gains, *, steps: int = 20, l
             break
         upd, state = opt.update(grad, state, z)
         z = jnp.clip(optax.apply_updates(z, upd), 0.0, 1.0)
-    values = decode(fields, np.asarray(best_z))
+    values = decode(fields, np.asarray(best_z), start_gains)
     ev = evaluate_population(spec, [values] * settings.popsize, scen, rig, **common)
     final = float(ev.objective[0])
     accepted = bool(ev.feasible[0]) and final < start_obj

@@ -31,7 +31,6 @@ resumed tuning ends with the same gains as an uninterrupted one.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -52,7 +51,10 @@ from .space import TunableField, decode, encode, tunable_fields
 
 __all__ = ["TuneSettings", "TuneResult", "TuningRejected", "tune", "OPTIMISERS"]
 
-OPTIMISERS = ("cmaes", "random")
+OPTIMISERS = ("cmaes", "lhs-cmaes", "random")
+
+INIT_SHARE = 0.25
+"""``lhs-cmaes``: the share of the budget spent on the space-filling initial design."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,11 +77,21 @@ class TuneSettings:
         Length of each training run [s].
     train_frequency : float
         Frequency of the training sines [Hz].
+    train_amplitude : (float, float)
+        Range of the training sines' amplitudes [rad] (``ehra compare`` derives it from
+        the rig file's reference).
     plant : {'hifi', 'design'}
     constraints : Constraints
-    optimiser : {'cmaes', 'random'}
-        CMA-ES (default), or uniform random search in the normalised box (the baseline
+    optimiser : {'cmaes', 'lhs-cmaes', 'random'}
+        CMA-ES started at the defaults; ``lhs-cmaes``: a space-filling Latin hypercube
+        design (``scipy.stats.qmc``, :data:`INIT_SHARE` of the budget, at least one
+        generation) and then CMA-ES started at the best feasible point seen (the
+        defaults included); or uniform random search in the normalised box (the baseline
         of docs/tuning.md; generation ``g`` draws from ``SeedSequence(seed, spawn_key=(3, g))``).
+    space : {'rig', 'declared'}
+        ``rig``: the search space derived from the rig (:mod:`ehra.tune.rigspace`) for
+        the gains it covers, the class declarations for the others; ``declared``: the
+        gains classes' declarations only (the space of ehra 0.1).
     fields : tuple of str, optional
         Tune only these gains (default: every declared tunable gain).
     bounds : tuple of (str, (lo, hi, scale)), optional
@@ -99,9 +111,11 @@ class TuneSettings:
     train_scenarios: int = 6
     train_duration: float = 5.0
     train_frequency: float = 0.5
+    train_amplitude: tuple = (0.2, 1.0)
     plant: str = "hifi"
     constraints: Constraints = Constraints()
     optimiser: str = "cmaes"
+    space: str = "rig"
     fields: tuple | None = None
     bounds: tuple = ()
     accept_duration: float = 100.0
@@ -116,8 +130,18 @@ class TuneSettings:
             )
         if self.optimiser not in OPTIMISERS:
             raise ConfigError(f"optimiser = {self.optimiser!r}: expected one of {list(OPTIMISERS)}")
+        from .rigspace import SPACES
+
+        if self.space not in SPACES:
+            raise ConfigError(f"space = {self.space!r}: expected one of {list(SPACES)}")
+        if not isinstance(self.train_scenarios, int) or self.train_scenarios < 1:
+            raise ConfigError(f"train_scenarios = {self.train_scenarios!r}: expected a positive integer")
         if not (isinstance(self.sigma0, (int, float)) and 0 < self.sigma0 <= 1):
             raise ConfigError(f"sigma0 = {self.sigma0!r}: expected a number in (0, 1]")
+        a = self.train_amplitude
+        if not (isinstance(a, (tuple, list)) and len(a) == 2 and all(isinstance(x, (int, float)) for x in a)
+                and 0 < a[0] <= a[1] and math.isfinite(a[1])):
+            raise ConfigError(f"train_amplitude = {a!r} rad: expected (lo, hi) with 0 < lo <= hi")
         if not (isinstance(self.train_duration, (int, float)) and self.train_duration > 0):
             raise ConfigError(f"train_duration = {self.train_duration!r} s: expected a positive number")
         if not (isinstance(self.accept_duration, (int, float)) and math.isfinite(self.accept_duration)
@@ -126,6 +150,13 @@ class TuneSettings:
         if not (isinstance(self.accept_scenarios, int) and 1 <= self.accept_scenarios <= self.train_scenarios):
             raise ConfigError(f"accept_scenarios = {self.accept_scenarios!r}: expected an integer in "
                               f"[1, train_scenarios = {self.train_scenarios}]")
+
+    @property
+    def init_generations(self) -> int:
+        """Generations of the space-filling initial design (``lhs-cmaes``; 0 otherwise)."""
+        if self.optimiser != "lhs-cmaes":
+            return 0
+        return max(1, int(round(INIT_SHARE * self.generations)))
 
     @property
     def generations(self) -> int:
@@ -180,6 +211,13 @@ class TuneResult:
         """Relative reduction of the training objective, ``1 - objective / default``."""
         return 1.0 - self.objective / self.default_objective
 
+    @property
+    def invalid(self) -> int:
+        """Candidates of the budget the controller refused ("invalid gains"): 0 when
+        every point of the search space is a valid controller."""
+        h = self.history
+        return int(((h.generation >= 0) & h.reason.astype(str).str.startswith("invalid gains")).sum())
+
 
 class TuningRejected(EhraError):
     """No feasible candidate of a tuning passed the long-horizon acceptance check.
@@ -207,8 +245,9 @@ def _fingerprint(spec, fields, settings, rig, base) -> dict:
         "settings": json.loads(json.dumps(st, default=str)),
         "base_gains": to_dict(base),
     }
-    rig_json = json.dumps(to_dict(rig), sort_keys=True, default=str)
-    body["rig_sha256"] = hashlib.sha256(rig_json.encode()).hexdigest()
+    from .gainsfile import rig_hash
+
+    body["rig_sha256"] = rig_hash(rig)
     return body
 
 
@@ -249,7 +288,13 @@ def _load_history(out: Path, fp: dict):
     fp_path, hist_path = out / "tune.json", out / "history.parquet"
     if not fp_path.is_file():
         return []
-    old = json.loads(fp_path.read_text())
+    try:
+        old = json.loads(fp_path.read_text())
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is a ValueError
+        raise ConfigError(f"{fp_path} is not a readable tuning record ({type(exc).__name__}: {exc}): "
+                          "remove the folder or use another --out") from None
+    if not isinstance(old, dict):
+        raise ConfigError(f"{fp_path} is not a tuning record (a {type(old).__name__}): remove the folder or use another --out")
     if old != json.loads(json.dumps(fp)):
         diff = sorted(k for k in set(old) | set(fp) if old.get(k) != json.loads(json.dumps(fp)).get(k))
         raise ConfigError(
@@ -257,29 +302,60 @@ def _load_history(out: Path, fp: dict):
         )
     if not hist_path.is_file():
         return []
-    return pd.read_parquet(hist_path).to_dict("records")
+    try:
+        rows = pd.read_parquet(hist_path).to_dict("records")
+    except Exception as exc:  # noqa: BLE001 - pyarrow's errors (ArrowInvalid, OSError) on a damaged file
+        raise ConfigError(f"{hist_path} is not a readable tuning history ({type(exc).__name__}: {exc}): "
+                          "remove the folder (or only this file, to start the tuning again) or use another --out") from None
+    need = {"generation", "index", "fitness", "objective", "feasible"}
+    if rows and not need <= set(rows[0]):
+        raise ConfigError(f"{hist_path} lacks the columns {sorted(need - set(rows[0]))}: remove it or use another --out")
+    return rows
 
 
 class _Optimiser:
-    """Ask a generation, tell its fitness: CMA-ES (``cmaes``) or uniform random search."""
+    """Ask a generation, tell its fitness: CMA-ES (``cmaes``), a Latin hypercube design
+    then CMA-ES (``lhs-cmaes``) or uniform random search. Deterministic given the seed
+    and the fitness told (a resume replays the history through it)."""
 
     def __init__(self, z0, settings: TuneSettings):
         self.settings, self.d, self.gen = settings, len(z0), 0
+        self.cma = None
+        self.seen: list[tuple[np.ndarray, float]] = []  # (z, fitness) told so far
         if settings.optimiser == "cmaes":
-            from cmaes import CMA
+            self.cma = self._cma(z0)
+        elif settings.optimiser == "lhs-cmaes":
+            from scipy.stats import qmc
 
-            self.cma = CMA(mean=np.clip(z0, 1e-9, 1 - 1e-9), sigma=settings.sigma0, bounds=np.tile([0.0, 1.0], (self.d, 1)),
-                           seed=settings.seed, population_size=settings.popsize)
+            n = settings.init_generations * settings.popsize
+            rng = np.random.default_rng(np.random.SeedSequence(settings.seed, spawn_key=(4,)))
+            self.design = qmc.LatinHypercube(d=self.d, seed=rng).random(n)
+
+    def _cma(self, mean):
+        from cmaes import CMA
+
+        s = self.settings
+        return CMA(mean=np.clip(mean, 1e-9, 1 - 1e-9), sigma=s.sigma0, bounds=np.tile([0.0, 1.0], (self.d, 1)),
+                   seed=s.seed, population_size=s.popsize)
+
+    def note(self, z, fitness):
+        """A point scored outside the generations (the defaults)."""
+        self.seen.append((np.asarray(z, float), float(fitness)))
 
     def ask(self) -> list[np.ndarray]:
-        P = self.settings.popsize
-        if self.settings.optimiser == "cmaes":
-            return [self.cma.ask() for _ in range(P)]
-        rng = np.random.default_rng(np.random.SeedSequence(self.settings.seed, spawn_key=(3, self.gen)))
-        return list(rng.uniform(size=(P, self.d)))
+        s, P = self.settings, self.settings.popsize
+        if s.optimiser == "random":
+            rng = np.random.default_rng(np.random.SeedSequence(s.seed, spawn_key=(3, self.gen)))
+            return list(rng.uniform(size=(P, self.d)))
+        if s.optimiser == "lhs-cmaes" and self.gen < s.init_generations:
+            return list(self.design[self.gen * P:(self.gen + 1) * P])
+        if self.cma is None:  # lhs-cmaes after its design: start at the best point seen
+            self.cma = self._cma(min(self.seen, key=lambda p: p[1])[0])
+        return [self.cma.ask() for _ in range(P)]
 
     def tell(self, zs, fitness):
-        if self.settings.optimiser == "cmaes":
+        self.seen += [(np.asarray(z, float), float(f)) for z, f in zip(zs, fitness)]
+        if self.cma is not None:
             self.cma.tell([(z, float(f)) for z, f in zip(zs, fitness)])
         self.gen += 1
 
@@ -361,15 +437,23 @@ def tune(
     spec = get_controller(controller)
     rig = _resolve_rig(rig)
     base = make_gains(spec, base_gains) if not dataclasses.is_dataclass(base_gains) else base_gains
-    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency)
+    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
+                        settings.train_amplitude)
     # the start point is the defaults resolved on *this* rig (gains left None follow the
     # rig: ehra.controllers.design); relative bounds are factors of these values
     base = resolved_gains(spec, rig, base, getattr(scen[0].reference, "period", None))
+    space = {}
+    if settings.space == "rig":
+        from .rigspace import rig_space
+
+        space = rig_space(spec, rig, base)
     fields: list[TunableField] = tunable_fields(
-        spec.gains_cls, settings.fields, dict(settings.bounds) or None, start=base
+        spec.gains_cls, settings.fields, dict(settings.bounds) or None, start=base, space=space
     )
     for f in fields:
         v = float(getattr(base, f.name))
+        if f.of:
+            v = v / float(getattr(base, f.of)) if float(getattr(base, f.of)) > 0 else f.lo
         if not f.lo <= v <= f.hi:
             warnings.warn(f"start value {spec.name}.{f.name} = {v!r} lies outside [{f.lo!r}, {f.hi!r}]: clipped", stacklevel=2)
     common = dict(base_gains=base, plant=settings.plant, duration=settings.train_duration, constraints=settings.constraints)
@@ -379,6 +463,8 @@ def tune(
     hist_path = None
     if out is not None:
         out = Path(out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out}: exists and is not a folder: expected a folder (new or of a tuning)")
         out.mkdir(parents=True, exist_ok=True)
         rows = _load_history(out, fp)
         (out / "tune.json").write_text(json.dumps(fp, indent=2))
@@ -387,6 +473,17 @@ def tune(
     d, P = len(fields), settings.popsize
     z0 = encode(fields, base)
     opt = _Optimiser(z0, settings)
+    if not any(int(r["generation"]) < 0 for r in rows):
+        t0 = time.perf_counter()
+        # the defaults (as given, even outside the bounds) in a batch of the population's
+        # size: the generations' compiled program
+        ev = evaluate_population(spec, [{}] * P, scen, rig, **common)
+        ev = type(ev)(*(x[:1] for x in ev))
+        rows = _rows(-1, 0, fields, [z0], ev, time.perf_counter() - t0,
+                     values=[{f.name: float(getattr(base, f.name)) for f in fields}]) + rows
+        if hist_path is not None:
+            _write_parquet(rows, hist_path)
+    opt.note(z0, next(float(r["fitness"]) for r in rows if int(r["generation"]) < 0))
     done = sorted({int(r["generation"]) for r in rows if int(r["generation"]) >= 0})
     if done != list(range(len(done))):
         raise ConfigError(f"{hist_path}: generations {done} are not consecutive")
@@ -401,22 +498,13 @@ def tune(
         opt.tell(asked, [float(r["fitness"]) for r in recorded])
 
     bar = progress_bar(settings.budget, f"tune {spec.name}", unit="eval", initial=len(done) * P, enabled=progress)
-    if not any(int(r["generation"]) < 0 for r in rows):
-        t0 = time.perf_counter()
-        # the defaults (as given, even outside the bounds) in a batch of the population's
-        # size: the generations' compiled program
-        ev = evaluate_population(spec, [{}] * P, scen, rig, **common)
-        ev = type(ev)(*(x[:1] for x in ev))
-        rows += _rows(-1, 0, fields, [z0], ev, time.perf_counter() - t0,
-                      values=[{f.name: float(getattr(base, f.name)) for f in fields}])
-        if hist_path is not None:
-            _write_parquet(rows, hist_path)
     for g in range(len(done), settings.generations):
         t0 = time.perf_counter()
         zs = opt.ask()
-        ev = evaluate_population(spec, [decode(fields, z) for z in zs], scen, rig, **common)
+        values = [decode(fields, z, base) for z in zs]
+        ev = evaluate_population(spec, values, scen, rig, **common)
         opt.tell(zs, ev.fitness)
-        rows += _rows(g, 1 + g * P, fields, zs, ev, time.perf_counter() - t0)
+        rows += _rows(g, 1 + g * P, fields, zs, ev, time.perf_counter() - t0, values=values)
         if hist_path is not None:
             _write_parquet(rows, hist_path)
         best = min((r["objective"] for r in rows if r["feasible"]), default=math.nan)
@@ -477,7 +565,7 @@ def acceptance_scenarios(rig, settings: TuneSettings) -> list:
     disturbance draws, the load steps and leakage drift stretched over the longer run;
     disjoint from :func:`ehra.tune.scenarios.evaluation_set` like the training set)."""
     return training_set(rig, settings.train_scenarios, float(settings.accept_duration), settings.seed,
-                        settings.train_frequency)[: settings.accept_scenarios]
+                        settings.train_frequency, settings.train_amplitude)[: settings.accept_scenarios]
 
 
 def _accept(spec, rig, settings: TuneSettings, base, fields, feas, progress: bool):
@@ -513,9 +601,12 @@ def _accept(spec, rig, settings: TuneSettings, base, fields, feas, progress: boo
             bar.update(n)
         for j, r in enumerate(chunk):
             if ev.feasible[j]:
-                if bar is not None:
-                    bar.close()
                 k = i + j + 1
+                if bar is not None:  # the check ends at the first pass: the bar ends full
+                    bar.total = k
+                    bar.n = k
+                    bar.refresh()
+                    bar.close()
                 return r, pd.DataFrame(out[:k]), k
         i += n
     if bar is not None:

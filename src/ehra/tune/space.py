@@ -16,6 +16,14 @@ A gains class that declares nothing still gets tuning: every non-static float fi
 with a positive default (or a positive rig-resolved start value, for a ``None`` default)
 is tuned on a log scale over ``[start / 10, 10 start]`` (:data:`FALLBACK_FACTOR`).
 
+A declaration ``(lo, hi, scale, "of", parent)`` makes the field a **fraction of another
+gain**: the coordinate gives ``q`` in ``[lo, hi]`` and the gain is ``q * parent``. This is
+how a structural constraint ``a <= b`` is re-parametrised so that every point of the box
+is a valid controller (FPID's ``dkp <= kp``: ``dkp`` as a fraction ``[0, 1]`` of ``kp``).
+
+The rig-derived search space of the built-in controllers (``TuneSettings.space = "rig"``,
+the default) is :mod:`ehra.tune.rigspace`; it replaces these declarations field by field.
+
 The optimiser works in normalised coordinates ``z`` in ``[0, 1]^d``: a ``linear`` field
 maps ``z`` to ``lo + z (hi - lo)``, a ``log`` field to ``lo (hi / lo)^z``.
 """
@@ -46,12 +54,16 @@ class TunableField(NamedTuple):
     lo, hi : float
         Bounds, in the field's own unit (``0 < lo < hi`` for ``log``).
     scale : {'log', 'linear'}
+    of : str
+        ``''``: ``lo, hi`` bound the gain itself; a gain's name: ``lo, hi`` bound the
+        fraction ``value / of`` (the gain is that fraction of the other one).
     """
 
     name: str
     lo: float
     hi: float
     scale: str
+    of: str = ""
 
     def to_unit(self, value) -> np.ndarray:
         """Value(s) -> normalised coordinate(s) in [0, 1] (clipped)."""
@@ -72,11 +84,16 @@ class TunableField(NamedTuple):
 
 def _check(cls_name: str, name: str, decl, start=None) -> TunableField:
     where = f"{cls_name}.{name}"
-    if not (isinstance(decl, (tuple, list)) and (len(decl) == 3 or (len(decl) == 4 and decl[3] == "relative"))):
+    if isinstance(decl, TunableField):
+        decl = (decl.lo, decl.hi, decl.scale) + (("of", decl.of) if decl.of else ())
+    if not (isinstance(decl, (tuple, list)) and (len(decl) == 3 or (len(decl) == 4 and decl[3] == "relative")
+                                                  or (len(decl) == 5 and decl[3] == "of" and isinstance(decl[4], str)))):
         raise ConfigError(
-            f"tunable declaration of {where} = {decl!r}: expected (lo, hi, 'log' or 'linear'[, 'relative'])"
+            f"tunable declaration of {where} = {decl!r}: expected (lo, hi, 'log' or 'linear'[, 'relative']) "
+            "or (lo, hi, scale, 'of', OTHER_GAIN)"
         )
     lo, hi, scale = decl[:3]
+    of = decl[4] if len(decl) == 5 else ""
     if len(decl) == 4:  # factors of the start value
         v = None if start is None else getattr(start, name, None)
         if v is None or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -98,7 +115,9 @@ def _check(cls_name: str, name: str, decl, start=None) -> TunableField:
         raise ConfigError(f"tunable bounds of {where} = ({lo!r}, {hi!r}): expected finite lo < hi")
     if scale == "log" and lo <= 0:
         raise ConfigError(f"tunable bounds of {where} = ({lo!r}, {hi!r}) on a log scale: expected lo > 0")
-    return TunableField(name, lo, hi, scale)
+    if of and lo < 0:
+        raise ConfigError(f"tunable fraction of {where} = ({lo!r}, {hi!r}) of {of!r}: expected lo >= 0")
+    return TunableField(name, lo, hi, scale, of)
 
 
 def _float_fields(gains_cls) -> dict[str, dataclasses.Field]:
@@ -116,7 +135,7 @@ def _float_fields(gains_cls) -> dict[str, dataclasses.Field]:
 
 
 def tunable_fields(
-    gains_cls, names: Sequence[str] | None = None, bounds: dict | None = None, start=None
+    gains_cls, names: Sequence[str] | None = None, bounds: dict | None = None, start=None, space: dict | None = None
 ) -> list[TunableField]:
     """The tunable fields of a gains dataclass (see module docstring).
 
@@ -131,6 +150,9 @@ def tunable_fields(
     start : gains dataclass, optional
         The start values (the rig-resolved defaults): needed by relative declarations
         and by the fallback for gains whose class default is ``None``.
+    space : dict of str -> declaration, optional
+        Declarations that replace the class's own field by field (the rig-derived space
+        of :func:`ehra.tune.rigspace.rig_space`); ``bounds`` still override them.
 
     Returns
     -------
@@ -150,6 +172,8 @@ def tunable_fields(
             v = f.default if f.default is not None else (None if start is None else getattr(start, n, None))
             if isinstance(v, (int, float)) and math.isfinite(v) and float(v) > 0:
                 decls[n] = (float(v) / FALLBACK_FACTOR, float(v) * FALLBACK_FACTOR, "log")
+    for n, decl in (space or {}).items():
+        decls[n] = decl
     for n, decl in (bounds or {}).items():
         decls[n] = decl
     for n in list(decls) + list(names or []):
@@ -163,18 +187,48 @@ def tunable_fields(
     fields = [_check(cls_name, n, d, start) for n, d in decls.items()]
     if not fields:
         raise ConfigError(f"{cls_name} has no tunable field: declare TUNABLE or give fields with bounds")
+    # a fraction follows its parent gain: the parent first (decode resolves in order)
+    order = {f.name: i for i, f in enumerate(fields)}
+    for f in fields:
+        if f.of and f.of not in floats:
+            raise ConfigError(f"tunable field {cls_name}.{f.name} is a fraction of {f.of!r}: expected one of the float gains {sorted(floats)}")
+        if f.of and f.of in order and fields[order[f.of]].of:
+            raise ConfigError(f"tunable field {cls_name}.{f.name} is a fraction of {f.of!r}, itself a fraction: expected a plain gain")
+    fields.sort(key=lambda f: (order[f.of] + 0.5) if f.of in order else order[f.name])
     return fields
+
+
+def _parent(f: TunableField, values: dict, base):
+    if f.of in values:
+        return values[f.of]
+    if base is None:
+        raise ConfigError(f"gain {f.name} is a fraction of {f.of}, which is not tuned: pass the base gains")
+    return float(getattr(base, f.of))
 
 
 def encode(fields: Sequence[TunableField], gains) -> np.ndarray:
     """Gains dataclass -> normalised vector ``z``, shape (d,)."""
-    return np.array([float(f.to_unit(getattr(gains, f.name))) for f in fields])
+    out = []
+    for f in fields:
+        v = float(getattr(gains, f.name))
+        if f.of:
+            p = float(getattr(gains, f.of))
+            v = v / p if p > 0 else f.lo
+        out.append(float(f.to_unit(v)))
+    return np.array(out)
 
 
-def decode(fields: Sequence[TunableField], z) -> dict[str, float]:
-    """Normalised vector ``z`` (d,) -> ``{name: value}`` in the fields' units."""
+def decode(fields: Sequence[TunableField], z, base=None) -> dict[str, float]:
+    """Normalised vector ``z`` (d,) -> ``{name: value}`` in the fields' units.
+
+    ``base`` (gains dataclass) gives the value of an untuned parent of a fraction field.
+    """
     z = np.asarray(z, float)
-    return {f.name: float(f.from_unit(z[i])) for i, f in enumerate(fields)}
+    out: dict[str, float] = {}
+    for i, f in enumerate(fields):
+        v = float(f.from_unit(z[i]))
+        out[f.name] = v * _parent(f, out, base) if f.of else v
+    return out
 
 
 def parse_bound(text: str) -> tuple[str, tuple]:
