@@ -35,7 +35,9 @@ SHIPPED_CONTROLLERS = ("pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff")
 def _default_settings():
     from .optimise import TuneSettings
 
-    return TuneSettings(budget=160, seed=0)
+    # the shipped files were tuned in the gains classes' declared space (before the
+    # rig-derived one, ehra.tune.rigspace): kept so that this command reproduces them
+    return TuneSettings(budget=160, seed=0, space="declared")
 
 
 #: settings of the shipped tunings (those of ``ehra tune``'s defaults)
