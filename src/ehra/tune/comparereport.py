@@ -111,7 +111,7 @@ def write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_
             margins_rows.append({"controller": c, "gm_db": math.nan, "pm_deg": math.nan, "dm_s": math.nan,
                                  "stable": None, "note": f"{type(exc).__name__}: {exc}"})
     margins_df = pd.DataFrame(margins_rows)
-    cfg = config_path or "RIG.toml"
+    cfg = config_path or ""
     with atomic_dir(out, "--out", owned=REPORT_FILES) as tmp:
         (tmp / "gains").mkdir()
         (tmp / "replay").mkdir()
