@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from ehra.disturbances import paper_disturbance
+from ehra.disturbances import Disturbance, paper_disturbance
 from ehra.errors import ConfigError
 from ehra.params import to_dict
 from ehra.references import paper_case
@@ -37,7 +37,9 @@ def test_parse_defaults_and_the_papers_numbers_in_one_place():
     sc, cfg = parse_scenario({"duration": 4.0})
     assert sc.controller == "pid" and sc.plant == "hifi" and cfg["preset"] == "ehra-rig-v1"
     assert sc.reference == paper_case("sinusoidal")
-    assert to_dict(sc.disturbance) == to_dict(paper_disturbance(40.0, 4.0))  # the ramp spans the run
+    assert to_dict(sc.disturbance) == to_dict(Disturbance())  # the default: nominal load only
+    named, _ = parse_scenario({"duration": 4.0, "disturbance": "paper"})
+    assert to_dict(named.disturbance) == to_dict(paper_disturbance(40.0, 4.0))  # the ramp spans the run
     # a table over the paper's disturbance, and a whole reference of the registry's spelling
     sc2, _ = parse_scenario({"disturbance": {"base": "paper", "noise_std": 2.0},
                              "reference": {"kind": "Chirp", "amplitude": 0.3}})

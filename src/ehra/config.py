@@ -124,7 +124,7 @@ def apply_override(cfg: dict, path: list[str], value) -> dict:
     """Set ``cfg[path[0]][path[1]]... = value`` (creating tables), returning ``cfg``.
 
     ``disturbance.<field>`` changes one field of the disturbance in force (the named
-    preset, ``"paper"`` by default: it becomes ``{base = "paper", <field> = value}``);
+    preset, ``"none"`` by default, :data:`ehra.scenario.DEFAULTS`: it becomes ``{base = "none", <field> = value}``);
     ``reference.<field>`` changes one field of the case's reference (see :func:`resolve`).
     """
     node = cfg

@@ -13,7 +13,7 @@ study, ``ehra identify``'s ``rig.toml``)::
     store_every = 1
     delay_steps = 0
     allow_infeasible = false
-    disturbance = "paper"         # a registered disturbance (DISTURBANCES), or a table:
+    disturbance = "none"          # a registered disturbance (DISTURBANCES), or a table:
     [disturbance]                 #   base = "paper" | "none" (default "none") + fields
     base = "paper"
     noise_std = 2.0
@@ -104,7 +104,10 @@ DEFAULTS: dict[str, Any] = {
     "store_every": 1,
     "delay_steps": 0,
     "allow_infeasible": False,
-    "disturbance": "paper",
+    # "none" (nominal load only), the one default of every entry point (``ehra run``,
+    # simulate(), scenario files): the paper's protocol ("paper") is a 100-s one (load
+    # steps at 30 s and 70 s), run by the study and named where a run wants it.
+    "disturbance": "none",
     "rig": {},
     "gains": {},
 }
@@ -329,11 +332,12 @@ def resolve_reference(reference):
 
 def resolve_disturbance(disturbance, rig, duration: float):
     """``disturbance`` as a :class:`ehra.disturbances.Disturbance`: one, a name of
-    :data:`DISTURBANCES` (built on ``rig`` over ``duration`` s), or None (none)."""
+    :data:`DISTURBANCES` (built on ``rig`` over ``duration`` s), or None (the default,
+    ``DEFAULTS["disturbance"]``)."""
     from .disturbances import Disturbance
 
     if disturbance is None:
-        return _no_disturbance()
+        disturbance = DEFAULTS["disturbance"]
     if isinstance(disturbance, str):
         if disturbance not in DISTURBANCES:
             raise ConfigError(

@@ -1,0 +1,33 @@
+"""What a first run sees: the defaults of ``ehra run`` and of ``simulate()`` are one
+(``ehra.scenario.DEFAULTS``), and a default run does not warn about its own defaults."""
+
+import json
+import warnings
+
+import numpy as np
+import pandas as pd
+
+from ehra.cli import main
+from ehra.scenario import DEFAULTS, DISTURBANCES, resolve_disturbance
+from ehra.sim import simulate
+
+
+def test_default_disturbance_is_one_and_fits_the_default_run(rig):
+    assert DEFAULTS["disturbance"] in DISTURBANCES
+    d = resolve_disturbance(None, rig, DEFAULTS["duration"])
+    assert d == resolve_disturbance(DEFAULTS["disturbance"], rig, DEFAULTS["duration"])
+    # every load step of the default acts within the default run
+    assert np.all(np.asarray(d.step_times, float) < DEFAULTS["duration"])
+
+
+def test_cli_default_run_equals_simulate_default_and_does_not_warn(tmp_path):
+    out = tmp_path / "x"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        assert main(["run", "--out", str(out), "--no-plots"]) == 0
+        res = simulate()
+    df = pd.read_csv(out / "timeseries.csv")
+    assert len(df) == len(res.signals["theta"])
+    np.testing.assert_allclose(df["theta"].to_numpy(), np.asarray(res.signals["theta"]), rtol=0, atol=1e-12)
+    m = json.loads((out / "metrics.json").read_text())
+    assert abs(m["rmse_rad"] - res.metrics["rmse_rad"]) <= 1e-12
