@@ -29,7 +29,7 @@ def test_run_writes_files_and_replays(tmp_path):
     assert df.columns[0] == "time"
     units = json.loads((out / "timeseries.units.json").read_text())
     assert list(units) == list(df.columns)
-    assert units["time"] == "s" and units["pump_speed"] == "rad/s" and units["p1"] == "Pa" and units["load_torque"] == "N m"
+    assert units["time"] == "s" and units["pump_speed"] == "rad/s" and units["p1"] == "Pa" and units["load_torque"] == "N.m"
     m1 = json.loads((out / "metrics.json").read_text())
     assert m1["success"] and m1["rmse_rad"] > 0
     out2 = tmp_path / "y"

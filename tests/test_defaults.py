@@ -31,3 +31,18 @@ def test_cli_default_run_equals_simulate_default_and_does_not_warn(tmp_path):
     np.testing.assert_allclose(df["theta"].to_numpy(), np.asarray(res.signals["theta"]), rtol=0, atol=1e-12)
     m = json.loads((out / "metrics.json").read_text())
     assert abs(m["rmse_rad"] - res.metrics["rmse_rad"]) <= 1e-12
+
+
+def test_units_sidecar_has_one_spelling_and_no_null(tmp_path):
+    """timeseries.units.json speaks the exported FMU's unit spelling (N.m, 1) and states
+    a unit for every column of a built-in controller, internals included."""
+    from ehra.sim.result import DIAGNOSTIC_UNITS
+
+    for controller in ("pid", "fpid", "ibsoc"):
+        out = tmp_path / controller
+        assert main(["run", "--controller", controller, "--out", str(out), "--no-plots", "--duration", "0.2"]) == 0
+        units = json.loads((out / "timeseries.units.json").read_text())
+        assert list(units) == list(pd.read_csv(out / "timeseries.csv", nrows=1).columns)
+        assert all(isinstance(u, str) and u for u in units.values()), units
+        assert {c for c in units if c.startswith("ctrl_")} == {f"ctrl_{k}" for k in DIAGNOSTIC_UNITS[controller]}
+        assert units["load_torque"] == "N.m" and units["leakage_factor"] == "1" and units["pump_speed"] == "rad/s"

@@ -641,6 +641,7 @@ FMU_MAP = {
 def test_fmu_members_with_absolute_paths_or_a_huge_size_are_refused(tmp_path, monkeypatch):
     import zipfile
 
+    pytest.importorskip("fmpy", reason="FMPy is not installed (extra ehra[fmi])")
     from ehra.interop.fmu_plant import FmuError
 
     def inspect_fmu(path, _):

@@ -260,7 +260,7 @@ def test_map_that_does_not_fit_the_fmu(design_fmu):
     assert "start.p1: FMU variable 'p1' (causality 'output'" in msg
     assert "start.no_such: FMU variable 'no_such' not found" in msg
     # the declared units say the same: an angle [rad] is no torque, a torque [N.m] no speed
-    assert "inputs.load_torque: FMU variable 'theta' is in 'rad', which does not convert to ehra's 'N m'" in msg
+    assert "inputs.load_torque: FMU variable 'theta' is in 'rad', which does not convert to ehra's 'N.m'" in msg
     assert "outputs.omega: FMU variable 'load_torque' is in 'N.m', which does not convert to ehra's 'rad/s'" in msg
     assert len(exc.value.problems) == 7
 
@@ -468,29 +468,32 @@ def test_exported_model_description_states_units_experiment_and_structure(export
     assert (md.defaultExperiment.startTime, md.defaultExperiment.stepSize) == ("0.0", "0.001")
     units = {v.name: v.unit for v in md.modelVariables}
     assert units == {"pump_speed": "rad/s", "load_torque": "N.m", "leakage_factor": "1", "theta": "rad",
-                     "omega": "rad/s", "p1": "Pa", "p2": "Pa", "motor_speed": "rad/s", "theta0": "rad"}
+                     "omega": "rad/s", "p1": "Pa", "p2": "Pa", "motor_speed": "rad/s", "theta0": "rad",
+                     "load_torque0": "N.m"}
     defs = {u.name: u.baseUnit for u in md.unitDefinitions}
     assert (defs["N.m"].kg, defs["N.m"].m, defs["N.m"].s) == (1, 2, -2) and defs["rad/s"].rad == 1
     index = {v.name: i for i, v in enumerate(md.modelVariables)}
     outs = {u.variable.name: u.dependencies for u in md.outputs}
     assert outs == {n: [] for n in ("theta", "omega", "p1", "p2", "motor_speed")}
     init = {u.variable.name: sorted(index[d.name] for d in u.dependencies) for u in md.initialUnknowns}
-    assert init["p1"] == sorted([index["load_torque"], index["theta0"]]) and init["omega"] == []
+    assert init["p1"] == sorted([index["load_torque0"], index["theta0"]]) and init["omega"] == []
     assert all(v.initial == "calculated" and v.start is None for v in md.modelVariables if v.causality == "output")
     # ehra's map reads these units: scale 1 everywhere
     info = inspect_fmu(exported_fmu, HIFI_MAP)
     assert all(v.scale == 1.0 for v in [*info.fmu_map.inputs.values(), *info.fmu_map.outputs.values()])
 
 
-def test_exported_fmu_starts_at_the_rigs_equilibrium_for_its_inputs(exported_fmu):
-    """The outputs at t = 0 are ehra's hifi equilibrium for the load and theta0 given."""
+def test_exported_fmu_starts_at_the_rigs_equilibrium_for_its_start_values(exported_fmu):
+    """The outputs at t = 0 are ehra's hifi equilibrium for the load_torque0 and theta0
+    given (the load input at t = 0 does not move the start state)."""
     import fmpy
     import jax.numpy as jnp
 
     from ehra.plant import PlantInput, get_plant
 
     out = fmpy.simulate_fmu(str(exported_fmu), stop_time=0.001, output_interval=0.001,
-                            start_values={"load_torque": 15.0, "theta0": 0.4}, output=["theta", "p1", "p2"])
+                            start_values={"load_torque0": 15.0, "load_torque": 30.0, "theta0": 0.4},
+                            output=["theta", "p1", "p2"])
     rig = ehra.get_preset("ehra-rig-v1")
     hifi = get_plant("hifi")
     y = hifi.outputs(hifi.initial_state(rig, 0.4, 15.0), PlantInput(0.0, 15.0, 1.0), rig)
@@ -498,6 +501,25 @@ def test_exported_fmu_starts_at_the_rigs_equilibrium_for_its_inputs(exported_fmu
     assert out["p1"][0] == pytest.approx(float(y["p1"]), rel=1e-12)
     assert out["p2"][0] == pytest.approx(float(y["p2"]), rel=1e-12)
     assert out["p1"][0] - out["p2"][0] == pytest.approx(15.0 / float(rig.actuator.displacement), rel=1e-9)
+
+
+def test_timeseries_csv_of_a_noisy_run_replays_through_the_exported_fmu_in_plain_fmpy(exported_fmu, tmp_path):
+    """ehra run's timeseries.csv (the paper's noisy load: row 0 holds 40 N m + noise) as
+    plain FMPy input to the exported FMU, theta0 from row 0: the native angle to 1e-6 rad."""
+    import fmpy
+    from fmpy.util import read_csv
+
+    from ehra.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "--out", str(out), "--no-plots", "--duration", "0.3", "--seed", "3",
+                 "--set", "disturbance=paper"]) == 0
+    signals = read_csv(out / "timeseries.csv")
+    assert abs(signals["load_torque"][0] - 40.0) > 0.1  # the noisy first sample the issue tripped on
+    res = fmpy.simulate_fmu(str(exported_fmu), stop_time=0.299, output_interval=1e-3, input=signals,
+                            start_values={"theta0": float(signals["theta"][0])}, output=["theta"])
+    assert len(res) == 300 and np.ptp(res["theta"]) > 0.05
+    np.testing.assert_allclose(res["theta"], signals["theta"][:300], rtol=0, atol=1e-6)
 
 
 def _libpython():
@@ -538,13 +560,14 @@ def test_exported_fmu_in_a_minimal_c_host_runs_and_exits_cleanly(exported_fmu, t
                           capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     first, last = (np.array(line.split(), float) for line in proc.stdout.split("\n")[:2])
-    # ehra's own hifi plant: 20 control periods of 30 rad/s against a 20 N m load
+    # ehra's own hifi plant: 20 control periods of 30 rad/s against a 20 N m load, from
+    # the start state holding load_torque0 (the rig's nominal load; the host sets inputs only)
     rig = ehra.get_preset("ehra-rig-v1")
     from ehra.plant import PlantInput, get_plant
     from ehra.sim.integrators import integrate
 
     hifi = get_plant("hifi")
-    x = hifi.initial_state(rig, 0.0, 20.0)
+    x = hifi.initial_state(rig, 0.0, float(rig.load.torque))
     inp = PlantInput(30.0, 20.0, 1.0)
     assert first[2] == pytest.approx(float(hifi.outputs(x, inp, rig)["p1"]), rel=1e-12)
     for k in range(20):

@@ -4,11 +4,14 @@ import numpy as np
 import pytest
 
 import ehra  # noqa: F401
-from ehra.controllers import design
-from ehra.margins import margins
-from ehra.params import replace_path
-from ehra.presets import get_preset
-from rig_family import FAMILY, family_rig
+
+pytest.importorskip("control", reason="python-control is not installed (extra ehra[control])")
+
+from ehra.controllers import design  # noqa: E402
+from ehra.margins import margins  # noqa: E402
+from ehra.params import replace_path  # noqa: E402
+from ehra.presets import get_preset  # noqa: E402
+from rig_family import FAMILY, family_rig  # noqa: E402
 
 
 @pytest.mark.parametrize("name", list(FAMILY))

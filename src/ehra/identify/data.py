@@ -38,7 +38,7 @@ UNITS = {
     "rad": ("rad", 1.0), "mrad": ("rad", 1e-3), "deg": ("rad", np.pi / 180.0),
     "rad/s": ("rad/s", 1.0), "rpm": ("rad/s", 2.0 * np.pi / 60.0), "deg/s": ("rad/s", np.pi / 180.0),
     "Pa": ("Pa", 1.0), "kPa": ("Pa", 1e3), "MPa": ("Pa", 1e6), "bar": ("Pa", 1e5), "psi": ("Pa", 6894.757293168),
-    "N m": ("N m", 1.0), "Nm": ("N m", 1.0), "N*m": ("N m", 1.0), "kN m": ("N m", 1e3),
+    "N m": ("N m", 1.0), "N.m": ("N m", 1.0), "Nm": ("N m", 1.0), "N*m": ("N m", 1.0), "kN m": ("N m", 1e3),
 }
 
 #: role -> (SI unit, required, default column names tried in order)

@@ -15,14 +15,21 @@ FMU variables (SI units):
 name           causality   unit       meaning
 ============== =========== ========== ====================================================
 pump_speed     input       rad/s      pump speed command (held over a step)
-load_torque    input       N m        load torque, positive acts in -theta
-leakage_factor input       -          cross-vane leakage multiplier
+load_torque    input       N.m        load torque, positive acts in -theta
+leakage_factor input       1          cross-vane leakage multiplier
 theta          output      rad        angle
 omega          output      rad/s      speed
 p1, p2         output      Pa         chamber pressures (gauge)
 motor_speed    output      rad/s      actual pump shaft speed (drive lag)
-theta0         parameter   rad        initial angle (at rest, holding the load input)
+theta0         parameter   rad        initial angle (at rest, holding load_torque0)
+load_torque0   parameter   N.m        load the start state holds (default: the rig's
+                                      nominal load, where ehra's runs start)
 ============== =========== ========== ====================================================
+
+The start state holds ``load_torque0``, not the ``load_torque`` input at t = 0: ehra's
+runs start in equilibrium with the nominal load and log the load of each sample, noise
+included, so ``timeseries.csv`` replayed as FMPy input (``theta0`` = its row 0's
+``theta``) starts where the native run started (tested to 1e-6 rad).
 
 ``fmi2DoStep(t, h)`` takes ``ceil(h / (sample_time / substeps))`` equal steps, so a
 step of one control period integrates exactly as ``ehra.sim.simulate`` does (tested).
@@ -42,6 +49,7 @@ from pathlib import Path
 from ..errors import ConfigError, EhraError
 from ..params import to_dict
 from ..presets import get_preset, list_presets
+from ..sim.result import SIGNAL_UNITS, column_units
 
 __all__ = ["export_fmu", "configure_parser", "main", "SLAVE_TEMPLATE", "ExportError", "model_name",
            "finish_model_description", "VARIABLE_UNITS"]
@@ -74,7 +82,11 @@ class {class_name}(Fmi2Slave):
         self.load_torque = float(self._rig_dict["load"]["torque"])
         self.leakage_factor = 1.0
         self.theta0 = 0.0
-        dp = self.load_torque / float(self._rig_dict["actuator"]["displacement"])
+        # the load the start state holds: the rig's nominal load, as ehra's own runs start
+        # (not the load input at t = 0, so that a replay of ehra's timeseries.csv, whose
+        # row 0 holds the first sample's noisy load, starts where the native run started)
+        self.load_torque0 = self.load_torque
+        dp = self.load_torque0 / float(self._rig_dict["actuator"]["displacement"])
         pc = float(self._rig_dict["valves"]["charge_pressure"])
         self.theta = 0.0
         self.omega = 0.0
@@ -84,19 +96,22 @@ class {class_name}(Fmi2Slave):
         inp, out = Fmi2Causality.input, Fmi2Causality.output
         cont = Fmi2Variability.continuous
         for name, desc in (("pump_speed", "pump speed command [rad/s]"),
-                           ("load_torque", "load torque [N m], positive acts in -theta"),
-                           ("leakage_factor", "cross-vane leakage multiplier [-]")):
+                           ("load_torque", "load torque [N.m], positive acts in -theta"),
+                           ("leakage_factor", "cross-vane leakage multiplier [1]")):
             self.register_variable(Real(name, causality=inp, variability=cont, description=desc))
         for name, desc in (("theta", "angle [rad]"), ("omega", "speed [rad/s]"),
                            ("p1", "chamber-1 pressure, gauge [Pa]"), ("p2", "chamber-2 pressure, gauge [Pa]"),
                            ("motor_speed", "pump shaft speed [rad/s]")):
             # initial="calculated": the outputs are the rig's equilibrium at rest for the
-            # theta0 and load_torque given before initialisation (InitialUnknowns, added by
+            # theta0 and load_torque0 given before initialisation (InitialUnknowns, added by
             # ehra's export after pythonfmu's build)
             self.register_variable(Real(name, causality=out, variability=cont, initial=Fmi2Initial.calculated,
                                         description=desc))
         self.register_variable(Real("theta0", causality=Fmi2Causality.parameter,
                                     variability=Fmi2Variability.fixed, description="initial angle [rad]"))
+        self.register_variable(Real("load_torque0", causality=Fmi2Causality.parameter,
+                                    variability=Fmi2Variability.fixed,
+                                    description="load torque [N.m] the start state holds (default: the rig's nominal load)"))
 
     def _load(self):
         import jax
@@ -136,7 +151,7 @@ class {class_name}(Fmi2Slave):
             self._load()
             self._model = True
         jnp = self._jnp
-        self._x = self._plant.initial_state(self._rig, float(self.theta0), float(self.load_torque))
+        self._x = self._plant.initial_state(self._rig, float(self.theta0), float(self.load_torque0))
         u = self._PlantInput(float(self.pump_speed), float(self.load_torque), float(self.leakage_factor))
         self._set_outputs(self._plant.outputs(self._x, u, self._rig))
 
@@ -172,9 +187,12 @@ def _release_jax():
 
 
 #: Unit of each FMU variable and the FMI 2.0 base-unit exponents of each unit.
+#: The units are those of ehra's own tables (:func:`ehra.sim.result.column_units`: one
+#: spelling for the FMU, ``timeseries.units.json`` and the FMU maps).
 VARIABLE_UNITS = {
-    "pump_speed": "rad/s", "load_torque": "N.m", "leakage_factor": "1", "theta": "rad", "omega": "rad/s",
-    "p1": "Pa", "p2": "Pa", "motor_speed": "rad/s", "theta0": "rad",
+    **column_units(["pump_speed", "load_torque", "leakage_factor", "theta", "omega", "p1", "p2", "motor_speed"]),
+    "theta0": "rad",
+    "load_torque0": SIGNAL_UNITS["load_torque"],
 }
 UNIT_DEFINITIONS = {
     "rad": {"rad": "1"},
@@ -187,8 +205,8 @@ UNIT_DEFINITIONS = {
 INITIAL_DEPENDENCIES = {
     "theta": ("theta0",),
     "omega": (),
-    "p1": ("load_torque", "theta0"),
-    "p2": ("load_torque", "theta0"),
+    "p1": ("theta0", "load_torque0"),
+    "p2": ("theta0", "load_torque0"),
     "motor_speed": (),
 }
 

@@ -65,7 +65,7 @@ __all__ = [
 ]
 
 #: input roles -> (required, unit)
-INPUT_ROLES = {"pump_speed": (True, "rad/s"), "load_torque": (False, "N m"), "leakage_factor": (False, "-")}
+INPUT_ROLES = {"pump_speed": (True, "rad/s"), "load_torque": (False, "N.m"), "leakage_factor": (False, "1")}
 #: output roles -> (required, unit)
 OUTPUT_ROLES = {
     "theta": (True, "rad"),
@@ -83,17 +83,17 @@ _VAR_KEYS = ("name", "scale", "offset", "unit")
 _DIMENSION = {
     "rad": (0, 0, 0, 0, 0, 0, 0, 1),
     "rad/s": (0, 0, -1, 0, 0, 0, 0, 1),
-    "N m": (1, 2, -2, 0, 0, 0, 0, 0),
+    "N.m": (1, 2, -2, 0, 0, 0, 0, 0),
     "Pa": (1, -1, -2, 0, 0, 0, 0, 0),
-    "-": (0, 0, 0, 0, 0, 0, 0, 0),
+    "1": (0, 0, 0, 0, 0, 0, 0, 0),
 }
 #: Spellings of ehra's own units in FMUs (converted with scale 1).
 SI_SPELLINGS = {
     "rad": ("rad",),
     "rad/s": ("rad/s", "rad.s-1", "1/s", "s-1"),
-    "N m": ("N.m", "N m", "Nm", "N*m", "N·m", "J/rad"),
+    "N.m": ("N.m", "N m", "Nm", "N*m", "N·m", "J/rad"),
     "Pa": ("Pa", "N/m2", "N.m-2"),
-    "-": ("1", "-", ""),
+    "1": ("1", "-", ""),
 }
 #: Common non-SI units an FMU may declare without a unit definition:
 #: name -> (ehra unit, factor, offset) with ``ehra_value = factor * fmu_value + offset``.
@@ -103,7 +103,7 @@ KNOWN_UNITS = {
     "rpm": ("rad/s", 0.10471975511965977, 0.0),
     "1/min": ("rad/s", 0.10471975511965977, 0.0),
     "rev/min": ("rad/s", 0.10471975511965977, 0.0),
-    "kN.m": ("N m", 1e3, 0.0),
+    "kN.m": ("N.m", 1e3, 0.0),
     "bar": ("Pa", 1e5, 0.0),
     "mbar": ("Pa", 1e2, 0.0),
     "kPa": ("Pa", 1e3, 0.0),

@@ -19,8 +19,8 @@ SIGNAL_UNITS = {
     "p2": "Pa",
     "motor_speed": "rad/s",
     "u": "rad/s",
-    "load_torque": "N m",
-    "leakage_factor": "-",
+    "load_torque": "N.m",
+    "leakage_factor": "1",
     "meas_theta": "rad",
     "meas_omega": "rad/s",
     "meas_p1": "Pa",
@@ -34,10 +34,29 @@ SIGNAL_UNITS = {
 COLUMN_NAMES = {"t": "time", "u": "pump_speed"}
 
 
-def column_units(columns) -> dict:
-    """Unit of each table column (``None`` for a controller internal ``ctrl_*``)."""
+#: Units of the built-in controllers' internals (``ctrl_<name>`` columns), read from each
+#: controller's state: controller -> diagnostic -> unit. A name may differ in unit between
+#: controllers (PID's ``integral`` integrates the error, FPID's ``ki e``).
+DIAGNOSTIC_UNITS = {
+    "pid": {"integral": "rad.s"},
+    "pidff": {"integral": "rad.s", "u_ff": "rad/s"},
+    "fpid": {"integral": "rad/s", "kp": "s-1", "ki": "s-2", "kd": "1"},
+    "fsmc": {"s": "rad/s2", "s_dot": "rad/s3", "x3": "rad/s2", "d_hat": "rad/s2"},
+    **{name: {"theta_hat": "rad", "omega_hat": "rad/s", "a34_hat": "rad/s2", "d_hat": "rad/s2",
+              "kl_hat": "m3.s/rad", "u_ff": "rad/s", "u_fb": "rad/s", "z1": "rad", "z2": "rad/s",
+              "z3": "rad/s2"} for name in ("ibsc", "ibsoc")},
+}
+
+
+def column_units(columns, controller: str | None = None) -> dict:
+    """Unit of each table column, in the FMI / UCUM spelling of ehra's FMU (``N.m``,
+    ``1`` for a number, ``rad/s2``). A controller internal ``ctrl_<name>`` has the unit of
+    :data:`DIAGNOSTIC_UNITS` for ``controller``; one it does not declare (a user's
+    controller) is ``""``, FMI's spelling of "no unit stated"."""
     by_column = {COLUMN_NAMES.get(k, k): v for k, v in SIGNAL_UNITS.items()}
-    return {c: ("-" if c == "run" else by_column.get(c)) for c in columns}
+    by_column["run"] = "1"
+    diag = DIAGNOSTIC_UNITS.get(controller or "", {})
+    return {c: by_column.get(c, diag.get(c.removeprefix("ctrl_"), "")) for c in columns}
 
 
 @dataclass
@@ -183,7 +202,7 @@ class Result:
         df = self.to_pandas()
         df.to_csv(path, index=False, float_format="%.17g")
         units = path.with_name(path.stem + ".units.json")
-        units.write_text(json.dumps(column_units(df.columns), indent=1) + "\n")
+        units.write_text(json.dumps(column_units(df.columns, self.meta.get("controller")), indent=1) + "\n")
         return path, units
 
     def plot(self, path=None, title: str | None = None):
