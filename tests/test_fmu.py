@@ -224,15 +224,18 @@ theta0 = "zero"
     for needle in (
         "fmu.interface = 'cosim'",
         "unknown key fmu.'stepsize'",
-        "unknown key inputs.'pump'",
+        "unknown key inputs.'pump' (did you mean 'pump_speed'?)",
         "inputs.pump_speed is missing",
         "outputs.theta.scale = 0",
-        "unknown key outputs.p1.'units'",
+        "unknown key outputs.p1.'units' (did you mean 'unit'?)",
         "start.theta0 = 'zero'",
     ):
         assert needle in msg, (needle, msg)
+    assert "unknown key fmu.'stepsize' (did you mean" not in msg  # no close key: no guess
     assert len(exc.value.problems) == 7
-    assert isinstance(exc.value, ehra.ConfigError)
+    # one error class and format for maps and FMUs: a map error is an FmuError (and a ConfigError)
+    assert isinstance(exc.value, ehra.ConfigError) and isinstance(exc.value, FmuError)
+    assert msg.startswith(f"{p}: 7 problems:\n  - ")
 
 
 def test_map_not_toml_and_missing(tmp_path):
@@ -316,6 +319,9 @@ def test_fmu_validation_strict_by_default_or_warn(design_fmu, tmp_path):
     with pytest.raises(FmuError, match="--fmu-validation warn") as exc:
         inspect_fmu(fmu, MAP)
     assert any("modelDescription.xml" in p for p in exc.value.problems)
+    # the hint is said once, on its own line, and is not counted as a problem
+    assert all("--fmu-validation" not in p for p in exc.value.problems)
+    assert str(exc.value).endswith("\n" + exc.value.hint) and "--fmu-validation warn" in exc.value.hint
     with pytest.warns(UserWarning, match="FMPy's validation found"):
         info = inspect_fmu(fmu, MAP, validation="warn")
     assert info.interface == "co-simulation"
@@ -632,3 +638,47 @@ def test_scenario_drives_the_fmu_as_the_arguments_do(design_fmu, map_file):
     assert a.meta["seed"] == b.meta["seed"] == 3 and a.meta["duration"] == 0.5
     for name in ("theta", "u", "load_torque", "meas_p1"):
         np.testing.assert_array_equal(a.signals[name], b.signals[name])
+
+
+def test_exported_fmu_gets_sets_and_serialises_its_state(exported_fmu):
+    """canGetAndSetFMUstate / canSerializeFMUstate: a co-simulation master's rollback.
+    Steps after restoring a saved state repeat the steps after saving it, bit for bit."""
+    import fmpy
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.model_description import read_model_description
+
+    md = read_model_description(str(exported_fmu))
+    assert md.coSimulation.canGetAndSetFMUstate and md.coSimulation.canSerializeFMUstate
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    unz = fmpy.extract(str(exported_fmu))
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unz, modelIdentifier=md.coSimulation.modelIdentifier,
+                    instanceName="rollback")
+    fmu.instantiate()
+    fmu.setupExperiment(startTime=0.0)
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
+    out = [vr[n] for n in ("theta", "omega", "p1", "p2", "motor_speed")]
+
+    def steps(t0, speeds):
+        rows = []
+        for k, w in enumerate(speeds):
+            fmu.setReal([vr["pump_speed"]], [w])
+            fmu.doStep(t0 + k * 1e-3, 1e-3)
+            rows.append(fmu.getReal(out))
+        return np.array(rows)
+
+    steps(0.0, [40.0] * 20)
+    saved = fmu.getFMUstate()
+    blob = fmu.serializeFMUstate(saved)
+    first = steps(0.02, [-30.0] * 10 + [60.0] * 10)
+    assert np.ptp(first[:, 0]) > 1e-4  # it moved
+    fmu.setFMUstate(saved)
+    again = steps(0.02, [-30.0] * 10 + [60.0] * 10)
+    np.testing.assert_array_equal(again, first)
+    restored = fmu.deSerializeFMUstate(blob)
+    fmu.setFMUstate(restored)
+    np.testing.assert_array_equal(steps(0.02, [-30.0] * 10 + [60.0] * 10), first)
+    fmu.freeFMUstate(saved)
+    fmu.freeFMUstate(restored)
+    fmu.terminate()
+    fmu.freeInstance()

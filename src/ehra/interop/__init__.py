@@ -10,8 +10,8 @@ The Gymnasium environments are in :mod:`ehra.gym`, the python-control bridge in
 :mod:`ehra.control`. FMPy is imported only when an FMU is used (extra ``ehra[fmi]``).
 """
 
-from .fmu_map import FmuMap, FmuMapError, VariableMap, check_map, load_map, parse_map
-from .fmu_plant import FmuError, FmuInfo, inspect_fmu, simulate_fmu
+from .fmu_map import FmuError, FmuMap, FmuMapError, VariableMap, check_map, load_map, parse_map
+from .fmu_plant import FmuInfo, inspect_fmu, simulate_fmu
 
 __all__ = [
     "simulate_fmu",

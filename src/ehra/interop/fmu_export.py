@@ -169,6 +169,21 @@ class {class_name}(Fmi2Slave):
         self.theta, self.omega, self.p1, self.p2, self.motor_speed = y
         return True
 
+    # fmi2GetFMUstate / fmi2SetFMUstate (and their serialisation, JSON: lossless for
+    # float64): pythonfmu's state is the value of every variable; the plant's state
+    # vector, held in JAX, comes on top, so a master can roll a step back exactly.
+    def _get_fmu_state(self):
+        state = super()._get_fmu_state()
+        state["_x"] = None if getattr(self, "_x", None) is None else [float(v) for v in self._x]
+        return state
+
+    def _set_fmu_state(self, state):
+        state = dict(state)
+        x = state.pop("_x", None)
+        super()._set_fmu_state(state)
+        if x is not None:
+            self._x = self._jnp.asarray(x, dtype=float)
+
     def terminate(self):
         _release_jax()
 
@@ -315,7 +330,8 @@ def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
         rig_json.write_text(json.dumps(_drop_none(to_dict(rig)), indent=1))
         try:
             built = Path(FmuBuilder.build_FMU(script, dest=Path(tmp) / f"{class_name}.fmu", project_files=[rig_json],
-                                              needsExecutionTool="true"))
+                                              needsExecutionTool="true", canGetAndSetFMUstate="true",
+                                              canSerializeFMUstate="true"))
         except Exception as exc:
             raise ExportError(f"pythonfmu failed to build {out}: {type(exc).__name__}: {exc}") from None
         _rewrite_model_description(built)

@@ -24,7 +24,7 @@ correspond to ehra's plant signals. Example (the test-fixture FMU)::
     theta0 = 0.0
 
 Units: for every mapped variable ``ehra_value = scale * fmu_value + offset`` in ehra's SI
-units (rad, rad/s, N m, Pa gauge, -). Inputs are converted the other way,
+units (rad, rad/s, N.m, Pa gauge, 1). Inputs are converted the other way,
 ``fmu_value = (ehra_value - offset) / scale``. The units the FMU *declares* in its
 ``modelDescription.xml`` (a variable's ``unit`` or that of its ``declaredType``) are
 read and checked by :func:`check_map`:
@@ -57,10 +57,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError
+from ..errors import ConfigError, SimulationError
 
 __all__ = [
-    "VariableMap", "FmuMap", "FmuMapError", "load_map", "parse_map", "check_map", "resolve_units",
+    "VariableMap", "FmuMap", "FmuError", "FmuMapError", "format_problems", "load_map", "parse_map", "check_map", "resolve_units",
     "declared_unit", "unit_conversion", "INPUT_ROLES", "OUTPUT_ROLES", "KNOWN_UNITS",
 ]
 
@@ -112,14 +112,40 @@ KNOWN_UNITS = {
 }
 
 
-class FmuMapError(ConfigError):
-    """A map file is malformed or does not fit the FMU; ``problems`` lists every problem."""
+def format_problems(source: str, problems: list[str], hint: str | None = None) -> str:
+    """The one format of FMU and map errors: ``source: problem`` for one problem, else
+    ``source: N problems:`` and one ``  - problem`` line each; ``hint`` (what to do about
+    them, not a problem) on a line of its own."""
+    if len(problems) == 1:
+        text = f"{source}: {problems[0]}"
+    else:
+        text = f"{source}: {len(problems)} problems:\n" + "\n".join(f"  - {p}" for p in problems)
+    return text + (f"\n{hint}" if hint else "")
 
-    def __init__(self, source: str, problems: list[str]):
-        self.source = source
-        self.problems = list(problems)
-        lines = "\n".join(f"  - {p}" for p in self.problems)
-        super().__init__(f"{source}: {len(self.problems)} problem(s):\n{lines}")
+
+class FmuError(SimulationError):
+    """An FMU or its map cannot be used, or the FMU failed during a run: ``problems`` lists
+    every problem, ``hint`` says what to do (not counted as a problem), ``source`` (also
+    ``fmu``) names the file. :class:`FmuMapError` is the map file's case."""
+
+    def __init__(self, source, problems, hint: str | None = None):
+        self.source = self.fmu = str(source)
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        self.hint = hint
+        super().__init__(format_problems(self.source, self.problems, hint))
+
+
+class FmuMapError(FmuError, ConfigError):
+    """A map file is malformed (an :class:`FmuError`, and a :class:`ConfigError`: the
+    user's configuration is wrong)."""
+
+
+def _unknown(what: str, key, choices, prefix: str = "") -> str:
+    """``unknown <what> <prefix>'key': expected one of [...]``, with "did you mean"
+    (difflib) when a choice is close."""
+    close = difflib.get_close_matches(str(key), list(choices), n=1, cutoff=0.5)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"unknown {what} {prefix}{key!r}{hint}: expected one of {list(choices)}"
 
 
 @dataclass(frozen=True)
@@ -166,7 +192,7 @@ def _parse_var(section: str, role: str, value, problems: list[str]) -> VariableM
     ok = True
     for key in value:
         if key not in _VAR_KEYS:
-            problems.append(f"unknown key {path}.{key!r}: expected one of {list(_VAR_KEYS)}")
+            problems.append(_unknown("key", key, _VAR_KEYS, f"{path}."))
             ok = False
     name = value.get("name")
     if not isinstance(name, str) or not name:
@@ -202,7 +228,7 @@ def parse_map(data: dict[str, Any], source: str = "<map>") -> FmuMap:
         raise FmuMapError(source, [f"expected a TOML table, got {type(data).__name__}"])
     for key in data:
         if key not in _SECTIONS:
-            problems.append(f"unknown section {key!r}: expected one of {list(_SECTIONS)}")
+            problems.append(_unknown("section", key, _SECTIONS))
     opts = data.get("fmu", {})
     interface, steps, tol = "auto", 1, 1e-8
     if not isinstance(opts, dict):
@@ -210,7 +236,7 @@ def parse_map(data: dict[str, Any], source: str = "<map>") -> FmuMap:
         opts = {}
     for key in opts:
         if key not in _FMU_KEYS:
-            problems.append(f"unknown key fmu.{key!r}: expected one of {list(_FMU_KEYS)}")
+            problems.append(_unknown("key", key, _FMU_KEYS, "fmu."))
     if "interface" in opts:
         interface = opts["interface"]
         if interface not in INTERFACES:
@@ -235,7 +261,7 @@ def parse_map(data: dict[str, Any], source: str = "<map>") -> FmuMap:
             table = {}
         for role, value in table.items():
             if role not in roles:
-                problems.append(f"unknown key {section}.{role!r}: expected one of {list(roles)}")
+                problems.append(_unknown("key", role, roles, f"{section}."))
                 continue
             var = _parse_var(section, role, value, problems)
             if var is not None:
@@ -321,7 +347,7 @@ def unit_conversion(fmu_unit: str, ehra_unit: str, unit_definitions=()) -> tuple
     fmu_unit : str
         The unit the FMU declares.
     ehra_unit : str
-        ehra's SI unit of the role (``rad``, ``rad/s``, ``N m``, ``Pa``, ``-``).
+        ehra's SI unit of the role (``rad``, ``rad/s``, ``N.m``, ``Pa``, ``1``).
     unit_definitions : list of fmpy Unit
         The FMU's ``<UnitDefinitions>``: a definition whose base-unit exponents equal
         ehra's unit gives its ``factor`` and ``offset``.

@@ -56,28 +56,17 @@ import numpy as np
 
 from .. import disturbances as dist_mod
 from .. import metrics as met
-from ..errors import ConfigError, SimulationError
+from ..errors import ConfigError
 from ..sensors import sensor_init
 from ..sim import step as S
 from ..sim.loop import TreeStructure
-from .fmu_map import FmuMap, load_map, parse_map, resolve_units
+from .fmu_map import FmuError, FmuMap, load_map, parse_map, resolve_units  # noqa: F401  (FmuError: re-exported)
 
 __all__ = ["simulate_fmu", "inspect_fmu", "FmuError", "FmuInfo"]
 
 _OUTPUT_ORDER = ("theta", "omega", "p1", "p2", "motor_speed")
 
 
-class FmuError(SimulationError):
-    """An FMU cannot be used or failed during a run; ``problems`` lists every problem."""
-
-    def __init__(self, fmu: str, problems):
-        self.fmu = fmu
-        self.problems = [problems] if isinstance(problems, str) else list(problems)
-        if len(self.problems) == 1:
-            msg = f"{fmu}: {self.problems[0]}"
-        else:
-            msg = f"{fmu}: {len(self.problems)} problems:\n" + "\n".join(f"  - {p}" for p in self.problems)
-        super().__init__(msg)
 
 
 @dataclass(frozen=True)
@@ -184,7 +173,7 @@ def inspect_fmu(fmu_path, fmu_map, validation: str = "strict") -> FmuInfo:
         raise FmuError(path, "not an FMU: the archive has no modelDescription.xml")
     problems = [f"modelDescription.xml: {p}" for p in validate_fmu(path)]
     if problems and validation == "strict":
-        raise FmuError(path, problems + ["(FMPy's validation; pass --fmu-validation warn / validation='warn' to run anyway)"])
+        raise FmuError(path, problems, hint="(FMPy's validation; pass --fmu-validation warn / validation='warn' to run anyway)")
     if problems:
         warnings.warn(f"{path}: FMPy's validation found {len(problems)} problem(s), running anyway "
                       f"(validation='warn'):\n" + "\n".join(f"  - {p}" for p in problems), stacklevel=2)
