@@ -46,3 +46,13 @@ def test_units_sidecar_has_one_spelling_and_no_null(tmp_path):
         assert all(isinstance(u, str) and u for u in units.values()), units
         assert {c for c in units if c.startswith("ctrl_")} == {f"ctrl_{k}" for k in DIAGNOSTIC_UNITS[controller]}
         assert units["load_torque"] == "N.m" and units["leakage_factor"] == "1" and units["pump_speed"] == "rad/s"
+
+
+def test_progress_bar_says_the_time_left(capsys):
+    from ehra._pool import progress_bar
+
+    bar = progress_bar(4, "reproduce")
+    bar.update(2)
+    bar.close()
+    err = capsys.readouterr().err
+    assert "2/4 run" in err and "ETA " in err and "elapsed" in err
