@@ -318,7 +318,10 @@ def test_reproduce_writes_every_file_with_a_complete_finite_table(runs):
     for case in CASES:
         assert f"| {case} | defaults |" in both and f"| {case} | tuned |" in both
     assert man["provenance"]["tuned_gains"] == "tuned"
-    assert "Table 1 with equal-budget tuned gains" in (out / "report.html").read_text(encoding="utf-8")
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert "Table 1 with the tuned gains" in page and "Default against equal-budget tuned gains" in page
+    # the defaults' claims come before the tuned gains' (each under its own heading)
+    assert page.index("The paper's claims with the default gains") < page.index("The paper's claims with the tuned gains")
     if missing:
         pytest.skip(f"ran with {list(study.controllers)}; not written yet: {missing}")
 
@@ -342,7 +345,8 @@ def test_report_is_self_contained_html(runs):
     p.feed(text)
     p.close()
     assert p.tags[0] == "html" and "body" in p.tags
-    imgs = [a["src"] for t, a in p.attrs if t == "img"]
+    # every figure file embedded; the default-vs-tuned comparison is drawn into the page only
+    imgs = [a["src"] for t, a in p.attrs if t == "img" and not a.get("alt", "").startswith("RMSE with the default")]
     pngs = sorted(f.name for f in out.glob("*.png"))
     assert len(imgs) == len(pngs) > 0
     embedded = set()
@@ -414,3 +418,34 @@ def test_same_seed_reproduces_table_exactly(runs):
     assert (a / "table1.csv").read_bytes() == (b / "table1.csv").read_bytes()
     assert (a / "table1_tuned.csv").read_bytes() == (b / "table1_tuned.csv").read_bytes()
     assert json.loads((a / "claims.json").read_text()) == json.loads((b / "claims.json").read_text())
+
+
+def test_report_reads_as_a_page_not_as_source(runs):
+    """No raw Markdown or JSON text in report.html: tables are tables, provenance a
+    table, the title said once, legends with the controllers' display names."""
+    from ehra.report.html import markdown_html
+
+    out, _, study = runs
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert "<pre>" not in page and "|---" not in page and "**" not in page
+    assert "{&quot;" not in page and '{"' not in page.split("<body>", 1)[1]
+    assert page.count(f"<h1>{study.title or study.id}</h1>") == 1 and "ehra reproduce: " not in page
+    assert "ARE [%]" not in page and "does not state" in page
+    html_table = markdown_html("# T\n\n| a | b |\n|---|---|\n| x | **y** `z` |\n\nnote")
+    assert html_table.count("<table>") == 1 and "<b>y</b>" in html_table and "<code>z</code>" in html_table
+    assert "|" not in html_table and "<p>note</p>" in html_table
+
+
+def test_report_renders_within_1400_px_in_headless_chromium(runs):
+    """scripts/check_report.py: Chromium lays the page out no wider than 1400 px, with no
+    raw Markdown or JSON in what a reader sees (skipped without Chromium)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("check_report", Path(__file__).parents[1] / "scripts" / "check_report.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    if mod.chromium() is None:
+        pytest.skip("no Chromium on PATH (apt-get install chromium): the rendered page is not checked")
+    out, _, _ = runs
+    assert mod.check(out / "report.html", 1400, out.parent / "report-1400.png") == []
+    assert (out.parent / "report-1400.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

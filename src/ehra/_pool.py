@@ -113,6 +113,6 @@ def progress_bar(total: int, desc: str, *, unit: str = "run", initial: int = 0, 
     from tqdm import tqdm
 
     # the time left is said as such ("ETA"): tqdm's default writes it as a bare "<04:12"
-    fmt = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} {unit} [{elapsed} elapsed, ETA {remaining}, {rate_fmt}]"
+    fmt = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} {unit} [{elapsed} elapsed, ETA {remaining}, {rate_fmt}{postfix}]"
     return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True,
                 disable=None if terminal_only else False, smoothing=0.1 if terminal_only else 0.3, bar_format=fmt)

@@ -26,17 +26,53 @@ STYLES = {
     "fsmc": ("#8e44ad", (0, (7, 2, 1.2, 2, 1.2, 2)), "FSMC"),
     "ibsc": ("#1f5fbf", (0, (7, 2, 1.2, 2)), "IBSC"),
     "ibsoc": ("#d62728", (0, (5, 2)), "IBSOC"),
+    "pidff": ("#ff7f0e", (0, (1, 1.5)), "PIDFF"),
 }
 _FALLBACK = ["#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f", "#17becf"]
+
+
+def display_name(name: str) -> str:
+    """The name a controller is shown by in figures and tables (``pidff`` -> ``PIDFF``)."""
+    return STYLES[name][2] if name in STYLES else name.upper()
 
 
 def style_of(name: str, i: int = 0) -> dict:
     """Matplotlib keyword arguments (color, linestyle, label) of controller ``name``."""
     if name in STYLES:
-        c, ls, lab = STYLES[name]
+        c, ls, _ = STYLES[name]
     else:
-        c, ls, lab = _FALLBACK[i % len(_FALLBACK)], "-", name
-    return {"color": c, "linestyle": ls, "label": lab, "linewidth": 1.3}
+        c, ls = _FALLBACK[i % len(_FALLBACK)], "-"
+    return {"color": c, "linestyle": ls, "label": display_name(name), "linewidth": 1.3}
+
+
+def tuned_comparison_png(rows, rows_tuned) -> bytes:
+    """PNG of the RMSE with the default and with the tuned gains: one panel per case,
+    a pair of bars per controller (log scale). ``rows``: rows of table1.csv."""
+    import io
+
+    plt = _plt()
+    cases = list(dict.fromkeys(r["case"] for r in rows))
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    d = {(r["case"], r["controller"]): r["rmse_rad"] for r in rows}
+    t = {(r["case"], r["controller"]): r["rmse_rad"] for r in rows_tuned}
+    fig, axes = plt.subplots(1, len(cases), figsize=(2.6 * len(cases) + 1, 3.6), layout="constrained", squeeze=False)
+    x = np.arange(len(ctrls))
+    for ax, case in zip(axes[0], cases):
+        colours = [style_of(c, i)["color"] for i, c in enumerate(ctrls)]
+        ax.bar(x - 0.2, [d.get((case, c), np.nan) for c in ctrls], 0.4, color=colours, alpha=0.35,
+               edgecolor="0.3", label="defaults")
+        ax.bar(x + 0.2, [t.get((case, c), np.nan) for c in ctrls], 0.4, color=colours, edgecolor="0.3",
+               label="tuned")
+        ax.set_yscale("log")
+        ax.set_xticks(x, [display_name(c) for c in ctrls], rotation=45, fontsize=8)
+        ax.set_title(case, fontsize=10)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("RMSE [rad]")
+    axes[0][0].legend(fontsize=8, title="light: defaults, dark: tuned", title_fontsize=7)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def _plt():

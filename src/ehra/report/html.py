@@ -9,18 +9,20 @@ claims, figures, every score, rig and study parameters, provenance.
 from __future__ import annotations
 
 import base64
-import json
 import math
+import re
 from html import escape
 from pathlib import Path
 
-__all__ = ["render", "data_uri"]
+from .figures import display_name, tuned_comparison_png
+
+__all__ = ["render", "data_uri", "markdown_html"]
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1100px;
 color:#222;line-height:1.45;padding:0 1em}
 h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:2em}
-table{border-collapse:collapse;margin:.8em 0;font-size:.88em}
+table{border-collapse:collapse;margin:.8em 0;font-size:.88em;display:block;overflow-x:auto;max-width:100%}
 th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right}
 th{background:#f3f3f3}td.l,th.l{text-align:left}
 tr.paper td{color:#666;background:#fafafa}
@@ -29,6 +31,8 @@ tr.paper td{color:#666;background:#fafafa}
 figure{margin:1.2em 0}figure img{max-width:100%;border:1px solid #ddd}
 figcaption{font-size:.88em;color:#444}
 pre{background:#f6f6f6;padding:.8em;overflow:auto;font-size:.8em;max-height:30em}
+.scroll{overflow-x:auto;max-width:100%}
+h3.sub{margin-top:1.4em}
 .note{background:#fff8e1;border-left:4px solid #f0b400;padding:.5em .8em;margin:.5em 0}
 """
 
@@ -57,7 +61,7 @@ def _met(flag: bool) -> str:
 def _table1(study, rows) -> str:
     ctrls = list(study.controllers)
     h = ['<table><tr><th class="l">case</th><th class="l">source</th>']
-    h += [f"<th>{escape(c.upper())}</th>" for c in ctrls] + ["<th>best</th></tr>"]
+    h += [f"<th>{escape(display_name(c))}</th>" for c in ctrls] + ["<th>best</th></tr>"]
     for case in study.case_names:
         group = {r["controller"]: r for r in rows if r["case"] == case}
         best = min(group.values(), key=lambda r: r["rank_rmse"])["controller"]
@@ -90,7 +94,16 @@ def _all_scores(rows) -> str:
         h += [f"<td>{_fmt(r[c])}</td>" for c in cols]
         h.append("</tr>")
     h.append("</table>")
-    return "".join(h)
+    return '<div class="scroll">' + "".join(h) + "</div>"
+
+
+def _plain(x) -> str:
+    """``x`` (nested dicts and lists) in words: ``key: value; ...``, lists comma-joined."""
+    if isinstance(x, dict):
+        return "; ".join(f"{k}: {_plain(v)}" for k, v in x.items())
+    if isinstance(x, (list, tuple)):
+        return ", ".join(_plain(v) for v in x)
+    return str(x)
 
 
 def _claims(claims) -> str:
@@ -128,7 +141,7 @@ def _claims(claims) -> str:
     if c2.get("missing_estimates"):
         h.append(
             '<p class="note">Estimates not recorded by the controller: '
-            + escape(json.dumps(c2["missing_estimates"]))
+            + escape(_plain(c2["missing_estimates"]))
             + " (counted as not met).</p>"
         )
     states = sorted({s for v in c2["cases"].values() for s in v["states"]})
@@ -167,13 +180,59 @@ def _figures(figures, out: Path) -> str:
 
 
 def _kv(d: dict) -> str:
+    """A key / value table; a nested table is a table in its cell, a list of scalars its
+    values joined by commas (no JSON text in the page)."""
     h = ["<table>"]
     for k, v in d.items():
-        if isinstance(v, (dict, list)):
-            v = json.dumps(v, sort_keys=True)
-        h.append(f'<tr><th class="l">{escape(str(k))}</th><td class="l">{_fmt(v)}</td></tr>')
+        if isinstance(v, dict):
+            cell = _kv(v) if v else "none"
+        elif isinstance(v, (list, tuple)):
+            if all(not isinstance(x, (dict, list, tuple)) for x in v):
+                cell = ", ".join(_fmt(x) for x in v) if v else "none"
+            else:
+                cell = "".join(_kv(x) if isinstance(x, dict) else f"<div>{_fmt(x)}</div>" for x in v)
+        else:
+            cell = _fmt(v)
+        h.append(f'<tr><th class="l">{escape(str(k))}</th><td class="l">{cell}</td></tr>')
     h.append("</table>")
     return "".join(h)
+
+
+def _inline(text: str) -> str:
+    """Escaped text with Markdown's ``**bold**`` and `` `code` `` as HTML."""
+    out = escape(text)
+    out = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", out)
+    return re.sub(r"`(.+?)`", r"<code>\1</code>", out)
+
+
+def markdown_html(md: str, heading: str = "h3") -> str:
+    """The Markdown ehra writes (``table1_tuned.md``, ``stats.md``, ``table1.md``: ``#``
+    headings, pipe tables, paragraphs) as HTML: tables as ``<table>`` in a scrolling
+    container, never raw Markdown in the page."""
+    h, table = [], []
+
+    def flush():
+        if table:
+            rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table
+                    if not re.fullmatch(r"\|?[\s:|-]+\|?", line.strip())]
+            head, body = rows[0], rows[1:]
+            cells = ["<tr>" + "".join(f'<th class="l">{_inline(c)}</th>' for c in head) + "</tr>"]
+            cells += ["<tr>" + "".join(('<td class="l">' if j < 2 else "<td>") + f"{_inline(c)}</td>" for j, c in enumerate(r))
+                      + "</tr>" for r in body]
+            h.append('<div class="scroll"><table>' + "".join(cells) + "</table></div>")
+            table.clear()
+
+    for line in md.splitlines():
+        if line.strip().startswith("|"):
+            table.append(line)
+            continue
+        flush()
+        if line.startswith("#"):
+            h.append(f'<{heading} class="sub">{_inline(line.lstrip("#").strip())}</{heading}>')
+        elif line.strip():
+            h.append(f"<p>{_inline(line.strip())}</p>")
+    flush()
+    return "\n".join(h)
 
 
 def render(*, study, rows, claims, figures, notes, provenance, out, table_md="", tuned=None, stats_md="") -> str:
@@ -222,9 +281,9 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="",
     parts = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>ehra reproduce: {escape(study.id)}</title>",
+        f"<title>{escape(study.title or study.id)} (ehra reproduce)</title>",
         f"<style>{_CSS}</style></head><body>",
-        f"<h1>ehra reproduce: {escape(study.title or study.id)}</h1>",
+        f"<h1>{escape(study.title or study.id)}</h1>",
         f"<p>Study <b>{escape(study.id)}</b> (version {study.version}): {len(study.controllers)} controllers x "
         f"{len(study.cases)} references, {study.duration:g} s each, plant <code>{escape(study.plant)}</code>, rig "
         f"<code>{escape(rig.get('preset', study.rig_preset))}</code>, the same seeded disturbances and sensor noise "
@@ -232,34 +291,44 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="",
     ]
     if prov.get("failed_runs"):
         parts.append('<p class="note">Failed runs: ' + escape("; ".join(prov["failed_runs"])) + "</p>")
-    parts += [
-        "<h2>Table 1: RMSE [rad] / ARE [%] (rank by RMSE)</h2>",
+    are_note = (
         "<p>Ours beside the paper's values (the paper's rig is different: absolute values do not carry over, "
-        "ranks do). ARE (eq. 45) excludes samples where |r| is below 1 % of the peak; see the fraction excluded "
-        "in the full score table.</p>",
+        "ranks do). Our ARE (eq. 45) is in % and excludes samples where |r| is below 1 % of the peak (the "
+        "fraction excluded is in the full score table); the paper's row gives its ARE as printed, whose scale "
+        "the paper does not state (<code>docs/results.md</code>), so the two ARE columns do not compare.</p>"
+    )
+    parts += [
+        "<h2>Table 1 with the default gains: RMSE [rad] / ARE (rank by RMSE)</h2>",
+        are_note,
         _table1(study, rows),
+        "<h2>The paper's claims with the default gains</h2>",
+        _claims(claims),
     ]
     if tuned is not None:
+        side = tuned["md"].split("\n\n# Table 1 with")[0]
         parts += [
-            "<h2>Table 1 with equal-budget tuned gains</h2>",
+            "<h2>Default against equal-budget tuned gains</h2>",
             f"<p>Every controller with its gains tuned by <code>ehra tune</code> (same budget, same training "
-            f"scenarios, disjoint from these cases; source <code>{escape(tuned['source'])}</code>). Defaults beside "
-            "tuned (RMSE mrad / nARE %):</p>",
-            f"<pre>{escape(tuned['md'].split(chr(10) + chr(10) + '# Table 1 with')[0])}</pre>",
+            f"scenarios, disjoint from these cases; source <code>{escape(tuned['source'])}</code>).</p>",
+            markdown_html(side),
+            f'<figure><img alt="RMSE with the default and the tuned gains" '
+            f'src="data:image/png;base64,{base64.b64encode(tuned_comparison_png(rows, tuned["rows"])).decode("ascii")}">'
+            "<figcaption><b>RMSE with the default and with the tuned gains</b>, every controller and case "
+            "(logarithmic scale).</figcaption></figure>",
+            "<h2>Table 1 with the tuned gains: RMSE [rad] / ARE (rank by RMSE)</h2>",
+            are_note,
             _table1(tuned["study"], tuned["rows"]),
-            "<h3>Claims with the tuned gains</h3>",
+            "<h2>The paper's claims with the tuned gains</h2>",
             _claims(tuned["claims"]),
         ]
     if stats_md:
-        parts += ["<h2>Over seeds: means with bootstrap CIs, paired win rates</h2>", f"<pre>{escape(stats_md)}</pre>"]
+        parts += ["<h2>Over seeds: means with bootstrap CIs, paired win rates</h2>", markdown_html(stats_md)]
     parts += ["<h2>Who wins, and why</h2><ul>"]
     parts += [f"<li>{escape(n)}</li>" for n in notes]
     if tuned is not None:
         parts += [f"<li>(tuned gains) {escape(n)}</li>" for n in tuned["notes"]]
     parts += [
         "</ul>",
-        "<h2>The paper's claims</h2>",
-        _claims(claims),
         "<h2>Figures</h2>",
         _figures(figures, out),
         "<h2>Every score</h2>",
@@ -282,6 +351,6 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="",
         _kv(per_run),
     ]
     if table_md:
-        parts += ["<h2>table1.md</h2>", f"<pre>{escape(table_md)}</pre>"]
+        parts += ["<h2>table1.md</h2>", markdown_html(table_md)]
     parts.append("</body></html>")
     return "\n".join(parts)
