@@ -430,7 +430,7 @@ def test_report_reads_as_a_page_not_as_source(runs):
     assert "<pre>" not in page and "|---" not in page and "**" not in page
     assert "{&quot;" not in page and '{"' not in page.split("<body>", 1)[1]
     assert page.count(f"<h1>{study.title or study.id}</h1>") == 1 and "ehra reproduce: " not in page
-    assert "ARE [%]" not in page and "does not state" in page
+    assert "RMSE [rad] / ARE [%]" not in page and "does not state" in page  # the paper's ARE scale
     html_table = markdown_html("# T\n\n| a | b |\n|---|---|\n| x | **y** `z` |\n\nnote")
     assert html_table.count("<table>") == 1 and "<b>y</b>" in html_table and "<code>z</code>" in html_table
     assert "|" not in html_table and "<p>note</p>" in html_table

@@ -2,8 +2,13 @@
 
 One file, no external resources: styles inline, every figure embedded as a
 ``data:image/png;base64`` URI, no scripts, no links. It opens offline in any browser.
-Sections: summary, Table 1 (ours beside the paper's), who wins and why, the paper's
-claims, figures, every score, rig and study parameters, provenance.
+Sections: summary; Table 1 with the default gains (ours beside the paper's) and the
+paper's claims with them; with tuned gains: the default-vs-tuned table and figure, Table 1
+and the claims with the tuned gains; statistics over seeds; who wins and why; figures;
+every score; rig and study parameters; provenance. Every table is an HTML table (the
+Markdown files beside the report are converted, :func:`markdown_html`) that scrolls in
+itself, so the page fits its window (``scripts/check_report.py`` checks it in headless
+Chromium at 1400 px).
 """
 
 from __future__ import annotations
@@ -252,6 +257,9 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="",
     provenance : dict
     out : path
         Folder holding the figure files.
+    table_md : str
+        ``table1.md``: not shown (Table 1 above has its numbers; the file is beside the
+        report, and its header's ``ARE [%]`` would mislabel the paper's row).
     tuned : dict, optional
         The equal-budget table (:func:`ehra.studies.fair.write_tuned`): shown beside Table 1.
     stats_md : str
@@ -350,7 +358,5 @@ def render(*, study, rows, claims, figures, notes, provenance, out, table_md="",
         "<h3>Wall time per run [s] (compile + simulate, in its worker)</h3>",
         _kv(per_run),
     ]
-    if table_md:
-        parts += ["<h2>table1.md</h2>", markdown_html(table_md)]
     parts.append("</body></html>")
     return "\n".join(parts)
