@@ -31,10 +31,10 @@ class Resolved(NamedTuple):
 def resolve_export(controller, rig, gains=None, period=None, rig_name: str = "") -> Resolved:
     """Controller params as :func:`ehra.sim.prepare.prepare` builds them (``make_params(rig,
     gains, period)``; ``period`` sizes the learning memory), and the traced controller side."""
-    from ..sim.prepare import _gains_for
+    from ..sim.prepare import gains_for
 
     spec = get_controller(controller)
-    g = _gains_for(spec, gains)
+    g = gains_for(spec, gains)
     if period is not None and not (isinstance(period, (int, float)) and period > 0):
         raise ConfigError(f"period = {period!r} s: expected a positive number or None")
     cparams = spec.make_params(rig, g, None if period is None else float(period))

@@ -126,7 +126,7 @@ def simulate_controller_fmu(scenario, fmu_path) -> Result:
     disturbance, duration, seed, delay) with the controller FMU at ``fmu_path`` in place
     of the scenario's controller. Signals and scores as :func:`ehra.simulate`
     (full rate; no ``ctrl_*`` diagnostics)."""
-    from ..sim import _meta
+    from ..sim import run_meta
     from ..sim.prepare import prepare
 
     pr = prepare(scenario)
@@ -167,7 +167,7 @@ def simulate_controller_fmu(scenario, fmu_path) -> Result:
     power = float(rig.pump.displacement) * (signals["p1"] - signals["p2"]) * signals["motor_speed"]
     metrics = {k: float(v) for k, v in met.from_signals(
         times, signals["ref"], signals["theta"], us, power, float(rig.drive.speed_limit), dt, float(sc.duration)).items()}
-    meta = _meta(rig, pr.spec, pr.gains, plant, sc.reference, sc.disturbance, sc.duration, dt, 1, sc.delay_steps,
+    meta = run_meta(rig, pr.spec, pr.gains, plant, sc.reference, sc.disturbance, sc.duration, dt, 1, sc.delay_steps,
                  seed=int(sc.seed))
     meta["controller"] = f"fmu:{ctrl.md.modelName}"
     meta["controller_fmu"] = {"path": str(Path(fmu_path).resolve()), "model_name": ctrl.md.modelName,

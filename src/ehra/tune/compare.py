@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from .comparereport import write_report
 
 __all__ = ["CompareSettings", "compare", "training_settings", "heldout_set", "rank", "CONTROLLERS"]
 
@@ -415,9 +416,8 @@ def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=Non
     wall = time.perf_counter() - t0
     runs = pd.concat([pd.read_csv(work / "cells" / f"{_cell_name(c, r)}.csv") for c, r in cells], ignore_index=True)
     infos = {_cell_name(c, r): json.loads((work / "cells" / f"{_cell_name(c, r)}.json").read_text()) for c, r in cells}
-    from .comparereport import write_report
-
-    ranking = write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_out, config_path, wall)
+    ranking = write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_out, config_path, wall,
+                           ranking=rank(runs, "tuned"), ranking_default=rank(runs, "default"), owned=REPORT_FILES)
     if not explicit_work:
         import shutil
 

@@ -82,17 +82,15 @@ def _plot(curves, path, title):
     plt.close(fig)
 
 
-def write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_out, config_path, wall):
+def write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_out, config_path, wall, *,
+                 ranking, ranking_default, owned):
     """Write the report folder atomically; returns the tuned ranking (DataFrame)."""
     import pandas as pd
 
     from .. import __version__
     from .._atomic import atomic_dir, write_manifest, write_text
     from ..config import dump_toml
-    from .compare import REPORT_FILES, rank
 
-    ranking = rank(runs, "tuned")
-    ranking_default = rank(runs, "default")
     cells = pd.DataFrame([{k: v for k, v in i.items() if k not in ("curve", "gains", "default_gains", "bounds")}
                           for i in infos.values()])
     curves = _curves(infos, settings)
@@ -112,7 +110,7 @@ def write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_
                                  "stable": None, "note": f"{type(exc).__name__}: {exc}"})
     margins_df = pd.DataFrame(margins_rows)
     cfg = config_path or ""
-    with atomic_dir(out, "--out", owned=REPORT_FILES) as tmp:
+    with atomic_dir(out, "--out", owned=owned) as tmp:
         (tmp / "gains").mkdir()
         (tmp / "replay").mkdir()
         for name in infos:
