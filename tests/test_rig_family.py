@@ -58,3 +58,20 @@ def test_the_defaults_follow_the_rig(family):
     spec = get_controller("ibsoc")
     k1 = {n: float(spec.make_params(family_rig(n), make_gains(spec), None).gains.k1) for n in names}
     assert k1["heavy-soft"] < 0.5 * k1["default"] and k1["light-stiff"] == pytest.approx(100.0)
+
+
+def test_a_rig_the_rules_cannot_resolve_is_a_config_error(tmp_path):
+    """Issue 27: an inertia of 1e308 makes the design model's hydraulic frequency underflow
+    to 0; the rules say so (naming the inertia) instead of dividing by zero."""
+    from ehra.cli import main
+    from ehra.controllers import design
+    from ehra.errors import ConfigError
+    from ehra.params import replace_path
+    from ehra.presets import get_preset
+
+    rig = replace_path(get_preset("ehra-rig-v1"), "actuator.inertia", 1e308)
+    with pytest.raises(ConfigError, match=r"actuator\.inertia = 1e\+308"):
+        design.rig_numbers(rig)
+    rc = main(["run", "--controller", "pid", "--duration", "0.1", "--out", str(tmp_path / "o"), "--no-plots",
+               "--set", "rig.actuator.inertia=1e308"])
+    assert rc == 2 and not (tmp_path / "o").exists()

@@ -47,7 +47,7 @@ import numpy as np
 
 __all__ = [
     "MetricState", "init", "update", "add_du", "finalize", "from_signals", "METRIC_NAMES", "final_window",
-    "HealthState", "health_init", "health_update", "health_finalize", "health_limits", "health_from_signals",
+    "HealthState", "health_init", "pressure_limit", "health_update", "health_finalize", "health_limits", "health_from_signals",
 ]
 
 _HIST_LO, _HIST_HI, _HIST_BINS = 1e-6, 1e4, 1000
@@ -267,6 +267,7 @@ class HealthState(NamedTuple):
     seg_br2: jax.Array  # sum of band-passed reference command^2 per segment
     seg_e2: jax.Array  # sum of e^2 per segment
     seg_bu_max: jax.Array  # max |band-passed u| per segment
+    rs2: jax.Array  # sum of (r - theta_first)^2: the reference's motion from the start angle
 
 
 def health_init() -> HealthState:
@@ -279,16 +280,31 @@ def health_init() -> HealthState:
         th_min=jnp.asarray(jnp.inf), th_max=jnp.asarray(-jnp.inf), th_first=jnp.asarray(jnp.nan), t_th_out=m,
         e_max=z, t_e_max=m, r_min=jnp.asarray(jnp.inf), r_max=jnp.asarray(-jnp.inf), u2=z,
         filt_u=jnp.zeros(3), filt_r=jnp.zeros(3), prev=jnp.full(2, jnp.nan),
-        seg_n=zs, seg_bu2=zs, seg_br2=zs, seg_e2=zs, seg_bu_max=zs,
+        seg_n=zs, seg_bu2=zs, seg_br2=zs, seg_e2=zs, seg_bu_max=zs, rs2=z,
     )
+
+
+def pressure_limit(rig):
+    """The one pressure limit of ``rig`` [Pa]: ``charge_pressure + relief_crack``.
+
+    The cross-port relief valves open when ``|p1 - p2|`` exceeds ``relief_crack``; the low
+    chamber is held at or above the charge pressure by the check valves, so a true chamber
+    pressure above ``charge_pressure + relief_crack`` means the relief has (nearly) opened:
+    the actuator's torque is then limited by a safety valve, not by the controller, and the
+    pump's flow is dumped as heat. The crack, not the full-flow pressure
+    (``+ relief_range``, the limit of the verdict before issue 23), because a control loop
+    that needs the safety valve is not working as designed. Used by the verdict
+    (``overpressure``), the tuner's constraint (:func:`ehra.tune.objective.violations`),
+    the reports and the docs.
+    """
+    return rig.valves.charge_pressure + rig.valves.relief_crack
 
 
 def health_limits(rig) -> dict:
     """Thresholds the health figures are taken against, from ``rig`` (scalars, SI):
 
-    ``p_limit`` [Pa] the charge pressure plus the relief setting at full flow
-    (``relief_crack + relief_range``): above it the relief valve can no longer hold the
-    chamber; ``u_limit`` [rad/s] the drive speed limit; ``stroke`` [rad] and its ends;
+    ``p_limit`` [Pa] the rig's pressure limit (:func:`pressure_limit`: charge pressure +
+    relief crack); ``u_limit`` [rad/s] the drive speed limit; ``stroke`` [rad] and its ends;
     ``w_h`` [rad/s] the design model's hydraulic natural frequency at mid stroke
     ``sqrt(beta D_a^2 (1/V01 + 1/V02) / J)``; ``f_lo``, ``f_hi`` [Hz] the oscillation
     band (:data:`BAND_LO_FRACTION` ``w_h / 2 pi`` .. :data:`BAND_HI_HZ_DT` ``/ dt``);
@@ -297,7 +313,7 @@ def health_limits(rig) -> dict:
     d = rig.design()
     w_h = jnp.sqrt(d.bulk_modulus * d.displacement**2 * (1.0 / d.volume_1 + 1.0 / d.volume_2) / d.inertia)
     return {
-        "p_limit": rig.valves.charge_pressure + rig.valves.relief_crack + rig.valves.relief_range,
+        "p_limit": pressure_limit(rig),
         "u_limit": rig.drive.speed_limit,
         "theta_min": rig.actuator.theta_min,
         "theta_max": rig.actuator.theta_max,
@@ -351,6 +367,7 @@ def health_update(h: HealthState, t, e, r, r1, theta, u, p1, p2, rig, duration) 
     tau_lp = 1.0 / (2.0 * jnp.pi * lim["f_hi"])
     a_hp = tau_hp / (tau_hp + dt)
     a_lp = dt / (tau_lp + dt)
+    th0 = jnp.where(first, theta, h.th_first)
     u_prev = jnp.where(first, u, h.prev[0])
     r_prev = jnp.where(first, u_r, h.prev[1])
     fu, bu = _band(h.filt_u, u, u_prev, a_hp, a_lp)
@@ -371,7 +388,7 @@ def health_update(h: HealthState, t, e, r, r1, theta, u, p1, p2, rig, duration) 
         t_sat=jnp.where(sat & (h.t_sat < 0), t, h.t_sat),
         th_min=jnp.minimum(h.th_min, theta),
         th_max=jnp.maximum(h.th_max, theta),
-        th_first=jnp.where(first, theta, h.th_first),
+        th_first=th0,
         t_th_out=jnp.where(out, t, h.t_th_out),
         e_max=jnp.where(e_new, ae, h.e_max),
         t_e_max=jnp.where(e_new, t, h.t_e_max),
@@ -386,6 +403,7 @@ def health_update(h: HealthState, t, e, r, r1, theta, u, p1, p2, rig, duration) 
         seg_br2=seg_add(h.seg_br2, br * br),
         seg_e2=seg_add(h.seg_e2, e * e),
         seg_bu_max=seg_add(h.seg_bu_max, jnp.abs(bu), jnp.maximum),
+        rs2=h.rs2 + (r - th0) ** 2,
     )
 
 
@@ -413,6 +431,8 @@ def health_finalize(h: HealthState, rig) -> dict:
         "seg_band_ref_rms": jnp.sqrt(h.seg_br2 / sn),
         "seg_e_rms": jnp.sqrt(h.seg_e2 / sn),
         "seg_band_u_max": h.seg_bu_max,
+        "e_rms": jnp.sqrt(jnp.sum(h.seg_e2) / n),
+        "r_rms_from_start": jnp.sqrt(h.rs2 / n),
     }
     lim = health_limits(rig)
     out.update({k: jnp.asarray(v, float) for k, v in lim.items()})

@@ -1,5 +1,5 @@
-"""The verdict of a run: ``ok`` only when the run is finite, stable, within pressure and
-not pinned at the command limit.
+"""The verdict of a run: ``ok`` only when the run is finite, stable, within pressure, not
+pinned at the command limit **and tracks its reference**.
 
 :func:`judge` reads the streaming health figures that every closed loop accumulates
 (:func:`ehra.metrics.health_update`, on the *true* plant signals and every sample, so a
@@ -23,13 +23,30 @@ frozen        the true angle did not move at all (range <= :data:`FROZEN_RANGE_R
               speed limit: a broken or locked plant
 unstable      the command carries oscillation power the reference does not need
               (below)
-overpressure  a true chamber pressure exceeded the charge pressure + relief setting at
-              full flow (``relief_crack + relief_range``): more than the relief valve
-              can hold (the design model has no relief: any such pressure counts)
+overpressure  a true chamber pressure exceeded the rig's one pressure limit,
+              :func:`ehra.metrics.pressure_limit` = charge pressure + relief crack
+              (the relief valve opens: the loop leans on a safety valve; the design
+              model has no relief: any such pressure counts)
 saturated     the command sat at the drive speed limit more than
               :data:`SATURATED_FRACTION` of the run
-ok            none of the above
+poor_tracking the run is healthy but does not track: ``RMSE / S`` exceeds
+              :data:`POOR_TRACKING_RATIO`, ``S`` the RMS of the reference's motion from
+              the start angle, ``sqrt(mean (r - theta_0)^2)``, at least
+              :data:`TRACKING_FLOOR_FRACTION` of the stroke (a regulation run)
+ok            none of the above: healthy **and** tracking
 ============= ===========================================================================
+
+Health and tracking. ``poor_tracking`` is a status of its own, the last in precedence:
+``ok`` means healthy *and* tracking, so every reader of the status (``ehra run``'s exit
+code, the tuner's constraint and held-out check, ``ehra reproduce``'s tables, sweeps)
+gets the tracking judgement without a second rule. :attr:`Verdict.healthy` says whether
+the run is healthy regardless of tracking (its only finding, if any, is
+``poor_tracking``); :attr:`Verdict.tracking_ratio` is ``RMSE / S``. ``RMSE / S = 1`` is
+what an actuator that never moves from ``theta_0`` scores on a reference that starts
+there; a pure lag ``phi`` on a sinusoid scores ``2 sin(phi / 2)``, so the threshold 0.3
+is a lag of about 17 deg or an amplitude error of 30 %. Measured on the rig family (0.5-rad
+0.5-Hz sinusoid, 3 s, ``tests/test_rig_family.py``): the pre-issue-23 default PID scored
+0.29-1.36 (RMSE 0.10-0.48 rad on ``S = 0.354`` rad), the default PIDFF 0.006-0.1.
 
 Instability. The command ``u`` and the command the reference needs,
 ``u_r = (D_a/D_p) r'``, pass through the same band-pass: two first-order high-passes at
@@ -59,6 +76,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .metrics import pressure_limit
+
 __all__ = [
     "Finding",
     "Verdict",
@@ -67,13 +86,16 @@ __all__ = [
     "STATUSES",
     "EXIT_CODES",
     "SATURATED_FRACTION",
+    "POOR_TRACKING_RATIO",
+    "TRACKING_FLOOR_FRACTION",
+    "pressure_limit",
     "BAND_REFERENCE_FACTOR",
     "BAND_FLOOR_FRACTION",
     "SUSTAINED_SEGMENTS",
     "GROWTH_FACTOR",
 ]
 
-STATUSES = ("ok", "nonfinite", "diverged", "frozen", "unstable", "overpressure", "saturated")
+STATUSES = ("ok", "nonfinite", "diverged", "frozen", "unstable", "overpressure", "saturated", "poor_tracking")
 """Every status, ``ok`` first, then the failures in the order of precedence."""
 
 EXIT_CODES = {
@@ -84,6 +106,7 @@ EXIT_CODES = {
     "unstable": 5,
     "overpressure": 6,
     "saturated": 7,
+    "poor_tracking": 8,
 }
 """Exit code of ``ehra run`` per status (2 is the CLI's configuration error)."""
 
@@ -96,6 +119,8 @@ DIVERGED_STROKE_FRACTION = 0.5
 ABSURD_ERROR_FACTOR = 10.0
 FROZEN_RANGE_RAD = 1e-9
 FROZEN_COMMAND_FRACTION = 1e-3
+POOR_TRACKING_RATIO = 0.3
+TRACKING_FLOOR_FRACTION = 0.01
 
 
 @dataclass(frozen=True)
@@ -137,9 +162,17 @@ class Verdict:
     status: str
     findings: tuple = field(default_factory=tuple)
 
+    tracking_ratio: float = float("nan")
+
     @property
     def ok(self) -> bool:
+        """Healthy and tracking."""
         return self.status == "ok"
+
+    @property
+    def healthy(self) -> bool:
+        """No finding other than ``poor_tracking`` (finite, stable, within pressure, not pinned)."""
+        return all(f.status == "poor_tracking" for f in self.findings)
 
     @property
     def message(self) -> str:
@@ -148,7 +181,8 @@ class Verdict:
         return "; ".join(f.text for f in self.findings)
 
     def to_dict(self) -> dict:
-        return {"status": self.status, "message": self.message, "findings": [f.to_dict() for f in self.findings]}
+        return {"status": self.status, "message": self.message, "healthy": self.healthy,
+                "tracking_ratio": self.tracking_ratio, "findings": [f.to_dict() for f in self.findings]}
 
 
 def _f(x) -> float:
@@ -191,6 +225,26 @@ def _unstable(h: dict) -> Finding | None:
     return None
 
 
+def _tracking(h: dict) -> tuple[float, Finding | None]:
+    """``RMSE / S`` (module docstring) and the ``poor_tracking`` finding if it fails."""
+    if "e_rms" not in h or "r_rms_from_start" not in h:
+        return float("nan"), None
+    stroke = _f(h["theta_max"]) - _f(h["theta_min"])
+    scale = max(_f(h["r_rms_from_start"]), TRACKING_FLOOR_FRACTION * stroke)
+    ratio = _f(h["e_rms"]) / scale
+    if not ratio > POOR_TRACKING_RATIO:
+        return ratio, None
+    seg = np.asarray(h["seg_e_rms"], float)
+    duration = _f(h["n"]) * _f(h.get("sample_time", np.nan))
+    bad = np.nonzero(seg > POOR_TRACKING_RATIO * scale)[0]
+    t0 = (int(bad[0]) if bad.size else 0) * duration / len(seg)
+    return ratio, Finding(
+        "poor_tracking", t0, "error", ratio, POOR_TRACKING_RATIO,
+        f"poor_tracking: RMSE {_f(h['e_rms']):.4g} rad is {ratio:.3g} x the reference's RMS motion from the start "
+        f"angle ({scale:.4g} rad; limit {POOR_TRACKING_RATIO:g} x), first over it in the segment from t = {t0:.3g} s",
+    )
+
+
 def judge(health: dict | None, first_bad_step: int = -1, sample_time: float = float("nan")) -> Verdict:
     """Verdict of one run.
 
@@ -209,6 +263,7 @@ def judge(health: dict | None, first_bad_step: int = -1, sample_time: float = fl
     Verdict
     """
     found: list[Finding] = []
+    ratio = float("nan")
     k = int(first_bad_step)
     if k >= 0:
         t = k * sample_time
@@ -249,7 +304,8 @@ def judge(health: dict | None, first_bad_step: int = -1, sample_time: float = fl
             found.append(Finding(
                 "overpressure", _f(h["t_p_over"]), "p1/p2 (true)", _f(h["p_max"]), _f(h["p_limit"]),
                 f"overpressure: true chamber pressure reached {_f(h['p_max']) / 1e6:.4g} MPa (at t = "
-                f"{_f(h['t_p_max']):.6g} s), above the relief's full-flow pressure {_f(h['p_limit']) / 1e6:.4g} MPa "
+                f"{_f(h['t_p_max']):.6g} s), above the pressure limit (charge + relief crack) "
+                f"{_f(h['p_limit']) / 1e6:.4g} MPa "
                 f"first at t = {_f(h['t_p_over']):.6g} s",
             ))
         if _f(h["saturated_frac"]) > SATURATED_FRACTION:
@@ -259,8 +315,11 @@ def judge(health: dict | None, first_bad_step: int = -1, sample_time: float = fl
                 f"{100 * _f(h['saturated_frac']):.3g} % of the time (limit {100 * SATURATED_FRACTION:g} %), "
                 f"first at t = {_f(h['t_sat']):.6g} s",
             ))
+        ratio, tr = _tracking(h)
+        if tr is not None:
+            found.append(tr)
     found.sort(key=lambda f: STATUSES.index(f.status))
-    return Verdict(found[0].status if found else "ok", tuple(found))
+    return Verdict(found[0].status if found else "ok", tuple(found), ratio)
 
 
 def judge_batch(health: dict | None, first_bad_step, sample_time: float) -> list[Verdict]:

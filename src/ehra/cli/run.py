@@ -11,7 +11,8 @@ written as a temporary sibling and swapped into place when complete (:mod:`ehra.
 an interrupted or failed run leaves the previous output, never a mix. ``--out`` is checked
 before anything runs. Exit code: the verdict's
 (:data:`ehra.verdict.EXIT_CODES`: 0 ok, 1 nonfinite, 3 diverged, 4 frozen, 5 unstable,
-6 overpressure, 7 saturated; 2 a configuration error).
+6 overpressure, 7 saturated, 8 poor_tracking -- healthy but not tracking; 2 a configuration
+error). The summary line gives the status and the tracking ratio ``RMSE / S`` of the verdict.
 """
 
 from __future__ import annotations
@@ -153,7 +154,8 @@ def main(args) -> int:
         write_manifest(tmp, {"ehra_output": "run", "ehra_version": __version__, "status": res.message})
     print(
         f"{rc.controller} on {rc.plant} ({rc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "
-        f"max |e| {res.metrics['max_abs_err_rad']:.6g} rad, status {res.message}; wrote {out}"
+        f"max |e| {res.metrics['max_abs_err_rad']:.6g} rad, tracking ratio {res.verdict.tracking_ratio:.3g}, "
+        f"status {res.message}; wrote {out}"
     )
     from ..verdict import EXIT_CODES
 

@@ -78,7 +78,17 @@ def rig_numbers(rig) -> dict:
     b = _f(d.viscous) / _f(d.inertia)
     c = f0 * _f(d.k_l)
     wh2 = b * c + f0 * _f(d.displacement)
-    w_h = math.sqrt(wh2)
+    w_h = math.sqrt(wh2) if wh2 >= 0 else float("nan")
+    if not (math.isfinite(w_h) and w_h > 0 and math.isfinite(b + c)):
+        from ..errors import ConfigError
+
+        raise ConfigError(
+            f"rig: the design model's hydraulic natural frequency w_h = sqrt((B/J) f k_l + f D_a) = {w_h!r} rad/s "
+            f"(actuator.inertia = {_f(d.inertia)!r} kg m^2, actuator.displacement = {_f(d.displacement)!r} m^3/rad, "
+            f"design bulk modulus = {_f(d.bulk_modulus)!r} Pa, volumes {_f(d.volume_1)!r}, {_f(d.volume_2)!r} m^3): "
+            "expected a finite positive value -- the rig's values are outside what float64 can resolve, "
+            "so no default gain can follow it (give every gain explicitly, or a physical rig)"
+        )
     dt = _f(rig.control.sample_time)
     return {
         "beta_design": _f(rig.design_bulk_modulus()),

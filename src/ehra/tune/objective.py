@@ -7,7 +7,8 @@ the mean RMSE [rad] over the training scenarios. It is **feasible** when every r
 * the run's status is ``ok`` (:func:`run_status`: the result's verdict where the
   simulator gives one, else "every state stayed finite");
 * the command is at the drive's speed limit at most ``max_saturated_frac`` of the time;
-* the true chamber pressures stay below the relief valves' cracking pressure;
+* the true chamber pressures stay at or below the rig's pressure limit
+  (:func:`ehra.metrics.pressure_limit`: charge pressure + relief crack, the verdict's);
 * the 99th percentile of the per-sample command change is at most
   ``max_chatter_frac`` of the drive's speed limit;
 * with one extra sample of transport delay (``delay_steps=1``) the candidate passes the
@@ -30,7 +31,9 @@ import numpy as np
 
 from ..controllers import get_controller, make_gains
 from ..errors import EhraError
+from ..metrics import pressure_limit
 from ..sim import simulate_batch
+from ..verdict import POOR_TRACKING_RATIO
 
 __all__ = ["Constraints", "Evaluation", "run_status", "violations", "evaluate_population", "PENALTY"]
 
@@ -129,6 +132,17 @@ def _max_pressure(result) -> np.ndarray:
     return np.max(np.maximum(p1, p2), axis=-1)
 
 
+def _status_excess(result, status: str, i: int) -> float:
+    """1 for a failed status; for ``poor_tracking`` (healthy, not tracking) the graded excess
+    of the verdict's tracking ratio over its limit, so a population that tracks poorly still
+    gives the optimiser a slope."""
+    if status != "poor_tracking":
+        return 1.0
+    v = result.verdict
+    ratio = (v[i] if isinstance(v, list) else v).tracking_ratio
+    return float(ratio / POOR_TRACKING_RATIO - 1.0) if np.isfinite(ratio) else 1.0
+
+
 def violations(result, rig, constraints: Constraints) -> tuple[list[str], np.ndarray]:
     """Check every run of ``result`` against ``constraints`` on ``rig``.
 
@@ -145,19 +159,19 @@ def violations(result, rig, constraints: Constraints) -> tuple[list[str], np.nda
     sat = np.atleast_1d(np.asarray(m["saturated_frac"], float))
     chat = np.atleast_1d(np.asarray(m["chatter_p99_rad_s"], float))
     pmax = _max_pressure(result)
-    relief = float(np.max(np.asarray(rig.valves.relief_crack)))
+    relief = float(np.max(np.asarray(pressure_limit(rig))))  # the verdict's limit (ehra.metrics)
     chat_max = constraints.max_chatter_frac * float(np.max(np.asarray(rig.drive.speed_limit)))
     reasons, excess = [], np.zeros(len(status))
     for i in range(len(status)):
         r = []
         if status[i] != "ok":
             r.append(f"status {status[i]}")
-            excess[i] += 1.0
+            excess[i] += _status_excess(result, status[i], i)
         if not sat[i] <= constraints.max_saturated_frac:
             r.append(f"saturated {sat[i]:.3g} > {constraints.max_saturated_frac:g}")
             excess[i] += (sat[i] / constraints.max_saturated_frac - 1.0) if np.isfinite(sat[i]) else 1.0
-        if not pmax[i] < relief:
-            r.append(f"pressure {pmax[i]:.4g} Pa >= relief {relief:.4g} Pa")
+        if not pmax[i] <= relief:
+            r.append(f"pressure {pmax[i]:.4g} Pa > limit {relief:.4g} Pa")
             excess[i] += (pmax[i] / relief - 1.0) if np.isfinite(pmax[i]) else 1.0
         if not chat[i] <= chat_max:
             r.append(f"chatter p99 {chat[i]:.4g} > {chat_max:.4g} rad/s")
