@@ -1,6 +1,9 @@
 """Every controller's default on every rig of the family (tests/rig_family.py): ``ok`` with a
-tracking error within a stated factor of the rig's best, or a clear failed verdict; never
-``ok`` while saturated or over pressure."""
+tracking error within 3x of the same controller tuned on that rig (stored references,
+``tests/data/tuned_family.txt``), or a failed verdict that says why; never ``ok`` while
+saturated, over pressure or not tracking."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,16 +11,39 @@ import pytest
 import ehra  # noqa: F401
 from ehra.references import Sine
 from ehra.sim import simulate_batch
-from ehra.verdict import SATURATED_FRACTION
+from ehra.verdict import POOR_TRACKING_RATIO, SATURATED_FRACTION
 from rig_family import FAMILY, family_rig
 
 DUR = 3.0
-#: an ok run's RMSE may be at most this many times the rig's best ok RMSE. The PID (no
-#: pressure feedback, no feed-forward) is bandwidth-limited by the hydraulic damping
-#: (loop gain ~ 2 zeta_h w_h / 3.2, docs/controllers.md): measured 26-168x; the others 1-12x.
-FACTOR = {"pid": 300.0}
+#: the issue's factor: a default that is ok tracks within this many times the tuned RMSE
+TUNED_FACTOR = 3.0
+#: controllers without a stored tuned reference: an ok run within this many times the
+#: rig's best ok default
 FACTOR_OTHERS = 20.0
 BUILTIN = ("pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff")
+TUNED_FILE = Path(__file__).parent / "data" / "tuned_family.txt"
+#: (rig, controller) whose default is ok (healthy and tracking) but more than 3x its tuned
+#: reference: the open gaps of issue 23, each with why (docs/controllers.md, "Defaults
+#: against tuned"). The test fails when one closes, so the list cannot go stale.
+KNOWN_GAPS = {
+    ("light-stiff", "pid"): "PI at the design model's 7-dB margin: K is bounded by the resonance's damping "
+                            "(zeta_h 0.033); the tuned PID leans on damping only the hifi plant has",
+    ("high-leakage", "pid"): "as light-stiff: the tuned PID's integral corner sits far above its crossover",
+    ("light-stiff", "fpid"): "the rule's phase-margin test binds, not the gain margin (kp equal at 7 and 10 dB)",
+    ("slow-drive", "fpid"): "25-ms drive: the sampled model with drive lag limits K; the tuned FPID runs at "
+                            "margins the model does not confirm",
+}
+
+
+def tuned_references() -> dict:
+    """{(rig, controller): tuned RMSE [rad]} from :data:`TUNED_FILE` (``#`` lines are its
+    header: settings and the command that regenerates it)."""
+    out = {}
+    for line in TUNED_FILE.read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            rig, c, rmse = line.split()[:3]
+            out[(rig, c)] = float(rmse)
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -31,33 +57,52 @@ def family():
     return names, out
 
 
-def test_every_default_is_ok_near_the_best_or_fails_clearly(family):
+def test_the_tuned_references_cover_the_family():
+    ref = tuned_references()
+    for rig in FAMILY:
+        for c in ("pid", "pidff", "fpid", "ibsoc"):
+            assert (rig, c) in ref and ref[(rig, c)] > 0, (rig, c)
+
+
+def test_every_default_is_ok_within_3x_of_tuned_or_fails_clearly(family):
     names, out = family
-    table = []
+    ref = tuned_references()
+    table, bad = [], []
     for i, rig in enumerate(names):
         ok = {c: float(r.metrics["rmse_rad"][i]) for c, r in out.items() if r.status[i] == "ok"}
-        assert ok, f"no controller works on {rig}"
-        best = min(ok.values())
+        best = min(ok.values()) if ok else np.inf
         for c, r in out.items():
             v, h = r.verdict[i], {k: np.asarray(a)[i] for k, a in r.health.items()}
-            table.append((c, rig, v.status, float(r.metrics["rmse_rad"][i])))
+            e = float(r.metrics["rmse_rad"][i])
+            t = ref.get((rig, c), np.nan)
+            table.append((c, rig, v.status, e, t, e / t))
             if v.ok:
                 assert h["saturated_frac"] <= SATURATED_FRACTION and h["p_max"] <= h["p_limit"]
-                assert ok[c] <= FACTOR.get(c, FACTOR_OTHERS) * best, (c, rig, ok[c], best)
+                assert v.tracking_ratio <= POOR_TRACKING_RATIO
+                if (rig, c) in KNOWN_GAPS:
+                    if not e > TUNED_FACTOR * t:
+                        bad.append(f"{c} on {rig} is within 3x now: remove it from KNOWN_GAPS")
+                elif (rig, c) in ref:
+                    if not e <= TUNED_FACTOR * t:
+                        bad.append(f"{c} on {rig}: ok with RMSE {e:.4g} rad > 3 x tuned {t:.4g} rad")
+                elif not e <= FACTOR_OTHERS * best:
+                    bad.append(f"{c} on {rig}: ok with RMSE {e:.4g} rad > {FACTOR_OTHERS:g} x the best {best:.4g}")
             else:
                 assert v.findings and v.findings[0].text.startswith(v.status), (c, rig, v.message)
-    print("\n".join(f"{c:6s} {rig:13s} {s:12s} {e:.5f}" for c, rig, s, e in table))
+    print("\n".join(f"{c:6s} {rig:15s} {s:13s} {e:.5f} {t:.5f} {q:.2f}" for c, rig, s, e, t, q in table))
+    assert not bad, bad
 
 
 def test_the_defaults_follow_the_rig(family):
     names, out = family
     gains = out["ibsoc"].meta  # member 0's gains in meta; the batch carries every member's own
     assert gains["gains"]["k1"] == pytest.approx(100.0)  # ehra-rig-v1: the documented value
-    from ehra.controllers import get_controller, make_gains
+    from ehra.controllers import design, get_controller, make_gains
 
     spec = get_controller("ibsoc")
     k1 = {n: float(spec.make_params(family_rig(n), make_gains(spec), None).gains.k1) for n in names}
-    assert k1["heavy-soft"] < 0.5 * k1["default"] and k1["light-stiff"] == pytest.approx(100.0)
+    assert k1["heavy-soft"] < 0.5 * k1["default"]
+    assert k1["light-stiff"] == pytest.approx(100.0 * design.BACKSTEPPING_S_MAX)  # faster rig: sped up, capped
 
 
 def test_a_rig_the_rules_cannot_resolve_is_a_config_error(tmp_path):

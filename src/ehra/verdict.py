@@ -46,7 +46,7 @@ what an actuator that never moves from ``theta_0`` scores on a reference that st
 there; a pure lag ``phi`` on a sinusoid scores ``2 sin(phi / 2)``, so the threshold 0.3
 is a lag of about 17 deg or an amplitude error of 30 %. Measured on the rig family (0.5-rad
 0.5-Hz sinusoid, 3 s, ``tests/test_rig_family.py``): the pre-issue-23 default PID scored
-0.29-1.36 (RMSE 0.10-0.48 rad on ``S = 0.354`` rad), the default PIDFF 0.006-0.1.
+0.30-1.34 (RMSE 0.10-0.48 rad on ``S = 0.354`` rad), the default PIDFF 0.004-0.08.
 
 Instability. The command ``u`` and the command the reference needs,
 ``u_r = (D_a/D_p) r'``, pass through the same band-pass: two first-order high-passes at

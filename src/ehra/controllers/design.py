@@ -26,11 +26,14 @@ __all__ = [
     "GM_TARGET_DB",
     "PM_TARGET_DEG",
     "INTEGRAL_RATIO",
+    "PID_INTEGRAL_RATIO",
     "DELAY_SAMPLES",
     "ZETA_TARGET",
     "fill",
     "pid_defaults",
+    "pidff_lead",
     "time_scale",
+    "BACKSTEPPING_S_MAX",
     "backstepping_defaults",
     "fsmc_defaults",
     "fpid_defaults",
@@ -38,15 +41,26 @@ __all__ = [
     "FPID_KD_TIME",
 ]
 
-GM_TARGET_DB = 10.0
-"""Gain margin [dB] the PID-type rules aim at on the continuous design model with drive lag
-and delay (4 dB above the 6 dB the sampled loop is required to keep)."""
+GM_TARGET_DB = 7.0
+"""Gain margin [dB] the PID-type rules aim at on the sampled design model with and without
+drive lag, with delay: 1 dB above the 6 dB the sampled loop is required to keep
+(``tests/test_margins.py``). The loop gain of a PI(D) on the angle error is bounded by the
+hydraulic resonance (``K <~ 2 zeta_h w_h / GM``), so every dB costs 12 % of the bandwidth;
+measured on the rig family (3-s 0.5-Hz sinusoid), 10 -> 7 dB lowered FPID's RMSE by 0-36 %
+(``docs/controllers.md``). FPID's fuzzy schedule is covered: its rule checks the largest
+scheduled gain."""
 
 PM_TARGET_DEG = 45.0
 """Phase margin [deg] the PID-type rules aim at."""
 
 INTEGRAL_RATIO = 5.0
-"""Integral corner ``ki/kp = K / INTEGRAL_RATIO`` (``K = kp D_p/D_a`` the loop gain)."""
+"""FPID: integral corner ``ki/kp = K / INTEGRAL_RATIO`` (``K = kp D_p/D_a`` the loop gain)."""
+
+PID_INTEGRAL_RATIO = 1.0
+"""PID / PIDFF: integral corner ``ki/kp = K / PID_INTEGRAL_RATIO`` = the loop gain. For the
+integrating plant ``L = K (1 + w_i/s) / s`` puts the crossover at ``1.27 K`` with 52 deg of
+phase margin, and the load sag decays at ``K`` instead of ``K/5`` (measured on the family:
+the PM test does not lower ``K``; for FPID the same corner cut ``K`` 1.5-5x, so FPID keeps 5)."""
 
 DELAY_SAMPLES = 1.5
 """Loop delay the rules allow for, in samples: half a sample of zero-order hold plus one
@@ -186,10 +200,10 @@ def _rho(A, B, C, a):
     return float(np.max(np.abs(np.linalg.eigvals(A + a * np.outer(B, C)))))
 
 
-def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0) -> bool:
+def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0, gm_db=GM_TARGET_DB) -> bool:
     """The sampled loop (with and without the drive lag) is stable at the gain, at every
-    gain factor up to :data:`GM_TARGET_DB`, and keeps :data:`PM_TARGET_DEG`."""
-    gm_t = 10 ** (GM_TARGET_DB / 20.0)
+    gain factor up to ``gm_db`` (default :data:`GM_TARGET_DB`), and keeps :data:`PM_TARGET_DEG`."""
+    gm_t = 10 ** (gm_db / 20.0)
     dt = n["sample_time"]
     w = np.logspace(math.log10(1e-3 * n["w_h"]), math.log10(0.999 * math.pi / dt), 2000)
     z = np.exp(1j * w * dt)
@@ -208,14 +222,15 @@ def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0) -> bool:
     return True
 
 
-def pi_loop_gain(n: dict, kpf: float = 0.0, tau_pf: float = 1.0, kd_time: float = 0.0, tf: float = 0.0) -> float:
-    """Largest loop gain ``K = kp D_p/D_a`` [1/s] of the PI law ``kp e + (kp K/5) int e``
+def pi_loop_gain(n: dict, kpf: float = 0.0, tau_pf: float = 1.0, kd_time: float = 0.0, tf: float = 0.0,
+                 ratio: float = INTEGRAL_RATIO, gm_db: float = GM_TARGET_DB) -> float:
+    """Largest loop gain ``K = kp D_p/D_a`` [1/s] of the PI law ``kp e + (kp K/ratio) int e``
     (with an optional derivative ``kd = kp kd_time`` and high-passed pressure feedback
-    ``kpf``) for which :func:`_ok` holds: a descending scan over 80 log-spaced values from
-    ``3 w_h`` down to ``1e-4 w_h``; the first that passes."""
+    ``kpf``) for which :func:`_ok` holds at ``gm_db``: a descending scan over 80 log-spaced
+    values from ``3 w_h`` down to ``1e-4 w_h``; the first that passes."""
     for K in n["w_h"] * np.logspace(math.log10(3.0), -4.0, 80):
         kp = K / n["pump_ratio"]
-        if _ok(n, kp, kp * K / INTEGRAL_RATIO, kp * kd_time, tf, kpf, tau_pf):
+        if _ok(n, kp, kp * K / ratio, kp * kd_time, tf, kpf, tau_pf, gm_db):
             return float(K)
     return float(1e-4 * n["w_h"])
 
@@ -237,9 +252,9 @@ def pressure_feedback_gain(n: dict, tau_pf: float) -> float:
 @functools.lru_cache(maxsize=4096)
 def _pid_rule(key: tuple) -> tuple:
     n = dict(key)
-    K = pi_loop_gain(n)
+    K = pi_loop_gain(n, ratio=PID_INTEGRAL_RATIO)
     kp = K / n["pump_ratio"]
-    return kp, kp * K / INTEGRAL_RATIO
+    return kp, kp * K / PID_INTEGRAL_RATIO
 
 
 def _key(n: dict) -> tuple:
@@ -247,12 +262,22 @@ def _key(n: dict) -> tuple:
 
 
 def pid_defaults(rig) -> dict:
-    """PID / PIDFF rule: ``K = kp D_p/D_a`` from :func:`pi_loop_gain`, ``kp = K D_a/D_p``,
-    ``ki = kp K / INTEGRAL_RATIO``, ``kd = 0`` (a derivative of the angle error adds gain at
+    """PID / PIDFF rule: ``K = kp D_p/D_a`` from :func:`pi_loop_gain` with the integral corner
+    at ``K`` (:data:`PID_INTEGRAL_RATIO`),
+    ``kp = K D_a/D_p``, ``ki = kp K / PID_INTEGRAL_RATIO``, ``kd = 0`` (a derivative of the angle error adds gain at
     the hydraulic mode, where the margin is smallest, and no damping: only pressure
     feedback damps a pump-controlled actuator)."""
     kp, ki = _pid_rule(_key(rig_numbers(rig)))
     return {"kp": kp, "ki": ki, "kd": 0.0}
+
+
+def pidff_lead(rig) -> float:
+    """PIDFF rule: lead ``t_ff`` [s] of the speed feed-forward, the drive time constant plus the
+    loop delay of :data:`DELAY_SAMPLES` samples (``tau_d + 1.5 dt``): the pump speed follows
+    the command through ``1 / ((tau_d s + 1) e^{s t_d})``, whose first-order inverse is
+    ``1 + (tau_d + t_d) s``."""
+    n = rig_numbers(rig)
+    return n["tau_drive"] + n["t_delay"]
 
 
 @functools.lru_cache(maxsize=4096)
@@ -293,23 +318,34 @@ REF_TAU = 4.5e-3
 """Drive time constant plus loop delay of ``ehra-rig-v1`` (3 ms + 1.5 samples of 1 ms) [s]."""
 
 
-def time_scale(rig) -> float:
-    """Time-scaling factor ``s = min(1, w_h / REF_W_H, REF_TAU / (tau_drive + t_delay))`` of
-    the model-based controllers' rates (FSMC, IBSC, IBSOC).
+BACKSTEPPING_S_MAX = 1.8
+"""Largest time scale of the IBSC / IBSOC rates (:func:`time_scale`): on a rig faster than
+``ehra-rig-v1`` (higher ``w_h``, shorter drive lag) they are sped up, by at most 1.8x.
+Measured on ``light-stiff`` (3-s 0.5-Hz sinusoid, ``s`` = 1.8 by its drive lag): IBSOC RMSE
+2.82 -> 1.02 mrad, IBSC 4.36 -> 1.16 mrad, both ``ok`` (IBSOC tuned: 0.70 mrad). FSMC keeps
+``s <= 1`` (its ``s^3`` switching gain was not checked above 1)."""
+
+
+def time_scale(rig, s_max: float = 1.0) -> float:
+    """Time-scaling factor ``s = min(s_max, w_h / REF_W_H, REF_TAU / (tau_drive + t_delay))`` of
+    the model-based controllers' rates (FSMC: ``s_max = 1``; IBSC, IBSOC:
+    :data:`BACKSTEPPING_S_MAX`).
 
     Their gains were tuned and justified on ``ehra-rig-v1`` (``docs/controllers-*.md``);
     on another rig every rate is multiplied by ``s`` (every gain of dimension ``1/s^n`` by
     ``s^n``): the closed loop is slowed down by the ratio of the rig's slowest relevant time
-    scale (its hydraulic period or its drive lag and delay) to that rig's, and never sped up.
+    scale (its hydraulic period or its drive lag and delay) to that rig's, and sped up by at
+    most ``s_max``.
     """
     n = rig_numbers(rig)
-    return min(1.0, n["w_h"] / REF_W_H, REF_TAU / (n["tau_drive"] + n["t_delay"]))
+    return min(float(s_max), n["w_h"] / REF_W_H, REF_TAU / (n["tau_drive"] + n["t_delay"]))
 
 
 def backstepping_defaults(rig) -> dict:
     """IBSC / IBSOC rule: ``k1 = k2 = k3 = l = 100 s``, ``omega_o = 700 s``, ``h_p = 200 s``
-    [1/s] with ``s`` of :func:`time_scale` (the ``ehra-rig-v1`` values at ``s = 1``)."""
-    sc = time_scale(rig)
+    [1/s] with ``s`` of :func:`time_scale` at ``s_max =`` :data:`BACKSTEPPING_S_MAX` (the
+    ``ehra-rig-v1`` values at ``s = 1``)."""
+    sc = time_scale(rig, BACKSTEPPING_S_MAX)
     return {"k1": 100.0 * sc, "k2": 100.0 * sc, "k3": 100.0 * sc, "l": 100.0 * sc, "omega_o": 700.0 * sc,
             "h_p": 200.0 * sc}
 

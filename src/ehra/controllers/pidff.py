@@ -4,7 +4,8 @@ Law at sample k (``e = r - theta_meas``, period ``dt``; the PID part is exactly
 :mod:`ehra.controllers.pid`, same state, filter and anti-windup)::
 
     v_pid = kp e + ki integ + D                              (see pid.py)
-    u_v   = kff (D_a/D_p) r'                                 # flow the reference speed needs
+    u_v   = kff (D_a/D_p) (r' + t_ff r'')                    # flow the reference speed needs,
+                                                             # led by the drive lag + delay t_ff
     dp_r  = (J r'' + B r' + T_L) / D_a                       # pressure the reference needs
     u_l   = kleak (C_il + C_p) dp_r / D_p                    # flow lost to leakage at dp_r
     u     = clip(v_pid + u_v + u_l, -u_max, u_max)
@@ -15,7 +16,10 @@ design parameters. Both feed-forward terms depend on the reference only, so they
 feedback loop -- and its margins -- exactly those of the PID; the loop now corrects only
 what the model does not predict (the way hydraulic servo loops are built in industry).
 The feedback gains follow the rig by the PID's rule (``kp, ki, kd = None``:
-:func:`ehra.controllers.design.pid_defaults`). With ``kff = kleak = 0`` it is the PID.
+:func:`ehra.controllers.design.pid_defaults`); the lead ``t_ff = None`` follows
+:func:`ehra.controllers.design.pidff_lead`: the drive time constant plus the loop delay
+(the speed command reaches the pump a first-order lag ``tau_d`` and ``1.5 dt`` late; the
+lead cancels that lag to first order in frequency). With ``kff = kleak = 0`` it is the PID.
 """
 
 from __future__ import annotations
@@ -51,6 +55,8 @@ class PIDFFGains:
     tf: float = param(2.0e-3, "s", 0.0, lo_open=False, doc="derivative filter time constant")
     kff: float = param(1.0, "-", 0.0, lo_open=False, doc="weight of the speed feed-forward (D_a/D_p) r'")
     kleak: float = param(1.0, "-", 0.0, lo_open=False, doc="weight of the leakage feed-forward")
+    t_ff: float | None = param(None, "s", 0.0, lo_open=False,
+                               doc="lead of the speed feed-forward (None: drive lag + loop delay, design.pidff_lead)")
     u_max: float = param(0.0, "rad/s", 0.0, lo_open=False, doc="output limit (0: the drive speed limit)")
     anti_windup: bool = static(True)
 
@@ -76,6 +82,8 @@ def make_params(rig, gains: PIDFFGains, period=None) -> PIDFFParams:
     """Params for ``rig``; the PID gains left ``None`` follow the PID's rig rule."""
     if gains.kp is None or gains.ki is None or gains.kd is None:
         gains = design.fill(gains, design.pid_defaults(rig))
+    if gains.t_ff is None:
+        gains = design.fill(gains, {"t_ff": design.pidff_lead(rig)})
     u_max = gains.u_max if float(gains.u_max) > 0 else rig.drive.speed_limit
     pg = pid_mod.PIDGains(kp=gains.kp, ki=gains.ki, kd=gains.kd, tf=gains.tf, u_max=gains.u_max,
                           anti_windup=gains.anti_windup)
@@ -100,7 +108,7 @@ def feedforward(ref, params: PIDFFParams):
     """Feed-forward command [rad/s] of the reference ``ref`` (speed + leakage)."""
     g = params.gains
     dp_r = (params.inertia * ref.r2 + params.viscous * ref.r1 + params.load) / params.displacement
-    return g.kff * params.ratio * ref.r1 + g.kleak * params.leak_per_dp * dp_r
+    return g.kff * params.ratio * (ref.r1 + g.t_ff * ref.r2) + g.kleak * params.leak_per_dp * dp_r
 
 
 def step(state: PIDFFState, obs, ref, params: PIDFFParams):
