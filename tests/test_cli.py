@@ -20,7 +20,8 @@ def test_help_lists_commands(capsys):
 
 def test_run_writes_files_and_replays(tmp_path):
     out = tmp_path / "x"
-    rc = main(["run", "--controller", "pid", "--case", "sinusoidal", "--out", str(out), "--duration", "1.0", "--seed", "3"])
+    # pidff: the default PID does not track the sinusoid (verdict poor_tracking, exit 8)
+    rc = main(["run", "--controller", "pidff", "--case", "sinusoidal", "--out", str(out), "--duration", "1.0", "--seed", "3"])
     assert rc == 0
     for name in ("timeseries.csv", "metrics.json", "config.toml", "meta.json", "tracking.png", "error.png", "command.png", "pressures.png"):
         assert (out / name).is_file(), name
@@ -40,7 +41,8 @@ def test_run_writes_files_and_replays(tmp_path):
 
 def test_run_overrides_and_errors(tmp_path, capsys):
     out = tmp_path / "z"
-    assert main(["run", "--out", str(out), "--duration", "0.5", "--set", "rig.actuator.inertia=0.2", "--set", "gains.kp=100", "--no-plots"]) == 0
+    assert main(["run", "--out", str(out), "--controller", "pidff", "--duration", "0.5", "--set", "rig.actuator.inertia=0.2",
+                 "--set", "gains.kp=100", "--no-plots"]) == 0
     cfg = (out / "config.toml").read_text()
     assert "inertia = 0.2" in cfg and "kp = 100.0" in cfg
     assert main(["run", "--out", str(out), "--controller", "nope"]) == 2
