@@ -81,7 +81,8 @@ def previous_run(tmp_path_factory):
     """A complete `ehra run` output (1 s, PID) to be protected by the later commands."""
     root = tmp_path_factory.mktemp("faults")
     out = root / "run"
-    assert _cli("run", "--duration", "1", "--out", out) == 0
+    # pidff: the default PID does not track in 1 s (poor_tracking, exit 8)
+    assert _cli("run", "--controller", "pidff", "--duration", "1", "--out", out) == 0
     _assert_complete(out)
     return out
 
@@ -159,7 +160,7 @@ def test_run_interrupted_while_writing_leaves_the_previous_output(previous_run, 
     _assert_complete(out)
     assert _manifest(out) == before, "the previous output must be untouched"
     # the next command cleans up after a killed one and replaces the output whole
-    assert _cli("run", "--duration", "2", "--out", out, "--no-plots") == 0
+    assert _cli("run", "--controller", "pidff", "--duration", "2", "--out", out, "--no-plots") == 0
     _assert_complete(out)
     assert not _tmp_siblings(out)
     assert not list(out.glob("*.png")), "the old plots are not mixed into the new output"

@@ -731,7 +731,9 @@ def reproduce(
     if seeds >= 2:
         sets = {"default": {}} if study_t is None else {"default": {}, "tuned": tuned_sets}
         seed_df = fair.run_seeds(study, sets, seeds, progress=progress)
-    bad = [f"{c['case']}/{c['controller']}: {c['message']}" for c in cells if not c["success"]]
+    # a failed run is an unhealthy one; poor_tracking (healthy, not tracking) is marked in the tables
+    bad = [f"{c['case']}/{c['controller']}: {c['message']}" for c in cells
+           if not c["success"] and c.get("status") != "poor_tracking"]
     rows = table_rows(study, cells)
     files: list[str] = []
 
@@ -772,7 +774,7 @@ def reproduce(
         prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
         prov["failed_runs"] = bad + ([] if cells_t is None else
                                      [f"tuned {c['case']}/{c['controller']}: {c['message']}" for c in cells_t
-                                      if not c["success"]])
+                                      if not c["success"] and c.get("status") != "poor_tracking"])
         if tuned is not None:
             prov["tuned_gains"] = tuned["source"]
         prov["seeds"] = seeds
