@@ -242,7 +242,8 @@ def test_tuning_beats_the_default_on_held_out_seeds(tuned, rig):
 def test_run_accepts_the_gains_file(tuned, tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["run", "--gains", str(tuned / "gains.toml"), "--duration", "0.2", "--no-plots", "--out", str(out)]
-    assert cli_main(argv) == 0
+    # a tiny-budget PID may not track a 0.2-s run: healthy, exit 0 (ok) or 8 (poor_tracking)
+    assert cli_main(argv) in (0, 8)
     _, gains = read_gains(tuned / "gains.toml")
     meta = json.loads((out / "meta.json").read_text())
     assert meta["controller"] == "pid" and meta["gains"]["kp"] == gains["kp"]

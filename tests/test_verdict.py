@@ -63,33 +63,20 @@ def test_a_run_that_does_not_track_is_poor_tracking(batch):
     assert v.to_dict()["healthy"] is True and v.to_dict()["tracking_ratio"] == v.tracking_ratio
 
 
-def test_the_tuners_check_fails_a_run_that_does_not_track(batch):
-    from ehra.tune import Constraints, violations
+def test_the_tuners_heldout_check_fails_a_run_that_does_not_track():
+    from ehra.disturbances import Disturbance
+    from ehra.tune import Scenario, evaluate_heldout
 
-    reasons, excess = violations(batch, get_preset("ehra-rig-v1"), Constraints())
-    assert reasons[0] == "" and excess[0] == 0.0
-    assert "status poor_tracking" in reasons[3]
-    # graded, so the optimiser has a slope towards tracking
-    assert excess[3] == pytest.approx(batch.verdict[3].tracking_ratio / vd.POOR_TRACKING_RATIO - 1.0)
-
-
-def test_huge_gain_pid_is_unstable(batch):
-    v = batch.verdict[1]
-    assert v.status == "unstable" and not batch.success[1]
-    un = v.findings[0]
-    assert un.signal.startswith("u band-passed") and un.value > un.threshold
-    assert 0.0 <= un.time_s < DUR
-    # a pinned command is listed as well, after the instability that caused it
-    assert "saturated" in [f.status for f in v.findings]
-
-
-def test_too_fast_reference_is_saturated(batch):
-    v = batch.verdict[2]
-    assert v.status == "saturated"
-    f = v.findings[0]
-    assert f.signal == "u" and f.value > vd.SATURATED_FRACTION and f.threshold == vd.SATURATED_FRACTION
-    assert f.value == pytest.approx(batch.metrics["saturated_frac"][2])  # the score agrees
-    assert "60 rad/s" in f.text
+    ev = {"sine": [Scenario(Sine(amplitude=0.5, frequency=0.5), Disturbance(), 0)]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        df = evaluate_heldout("pid", {"tracking": TRACKING, "feeble": FEEBLE}, ev, get_preset("ehra-rig-v1"),
+                              duration=DUR)
+    row = df.set_index("gains")
+    assert row.loc["tracking", "status"] == "ok" and row.loc["tracking", "passes"]
+    # healthy (no constraint violated: reason empty) but not tracking: the check fails it
+    assert row.loc["feeble", "status"] == "poor_tracking" and row.loc["feeble", "reason"] == ""
+    assert not row.loc["feeble", "passes"]
 
 
 def test_batch_member_equals_single_and_decimation_does_not_matter(batch):

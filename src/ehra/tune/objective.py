@@ -4,8 +4,10 @@ A candidate (one set of gains) is scored on the whole training set: its **object
 the mean RMSE [rad] over the training scenarios. It is **feasible** when every run passes
 :func:`violations`:
 
-* the run's status is ``ok`` (:func:`run_status`: the result's verdict where the
-  simulator gives one, else "every state stayed finite");
+* the run's status is ``ok`` or ``poor_tracking`` (:func:`run_status`: the result's verdict
+  where the simulator gives one, else "every state stayed finite"): healthy; on the
+  training set the objective measures tracking, while the held-out check
+  (:func:`evaluate_heldout`, ``passes``) also requires ``ok``;
 * the command is at the drive's speed limit at most ``max_saturated_frac`` of the time;
 * the true chamber pressures stay at or below the rig's pressure limit
   (:func:`ehra.metrics.pressure_limit`: charge pressure + relief crack, the verdict's);
@@ -33,7 +35,6 @@ from ..controllers import get_controller, make_gains
 from ..errors import EhraError
 from ..metrics import pressure_limit
 from ..sim import simulate_batch
-from ..verdict import POOR_TRACKING_RATIO
 
 __all__ = ["Constraints", "Evaluation", "run_status", "violations", "evaluate_population", "PENALTY"]
 
@@ -132,17 +133,6 @@ def _max_pressure(result) -> np.ndarray:
     return np.max(np.maximum(p1, p2), axis=-1)
 
 
-def _status_excess(result, status: str, i: int) -> float:
-    """1 for a failed status; for ``poor_tracking`` (healthy, not tracking) the graded excess
-    of the verdict's tracking ratio over its limit, so a population that tracks poorly still
-    gives the optimiser a slope."""
-    if status != "poor_tracking":
-        return 1.0
-    v = result.verdict
-    ratio = (v[i] if isinstance(v, list) else v).tracking_ratio
-    return float(ratio / POOR_TRACKING_RATIO - 1.0) if np.isfinite(ratio) else 1.0
-
-
 def violations(result, rig, constraints: Constraints) -> tuple[list[str], np.ndarray]:
     """Check every run of ``result`` against ``constraints`` on ``rig``.
 
@@ -164,9 +154,9 @@ def violations(result, rig, constraints: Constraints) -> tuple[list[str], np.nda
     reasons, excess = [], np.zeros(len(status))
     for i in range(len(status)):
         r = []
-        if status[i] != "ok":
+        if status[i] not in ("ok", "poor_tracking"):  # training: the objective itself measures tracking
             r.append(f"status {status[i]}")
-            excess[i] += _status_excess(result, status[i], i)
+            excess[i] += 1.0
         if not sat[i] <= constraints.max_saturated_frac:
             r.append(f"saturated {sat[i]:.3g} > {constraints.max_saturated_frac:g}")
             excess[i] += (sat[i] / constraints.max_saturated_frac - 1.0) if np.isfinite(sat[i]) else 1.0
@@ -334,7 +324,7 @@ def evaluate_heldout(controller, gain_sets: dict, evaluation: dict, rig, *, plan
                         "rmse_rad": float(res.metrics["rmse_rad"][k]),
                         "nare_pct": float(res.metrics["nare_pct"][k]),
                         "status": str(status[k]),
-                        "passes": reasons[k] == "",
+                        "passes": reasons[k] == "" and str(status[k]) == "ok",  # and it tracks
                         "reason": reasons[k],
                     }
                 )

@@ -139,7 +139,7 @@ def run_chunk(study: Study, chunk: Chunk) -> list[dict]:
                 reason = ""
                 if k_bad >= 0:
                     reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
-                elif not verdict.ok:
+                elif not verdict.healthy:  # poor_tracking rows keep their scores (ehra.verdict)
                     reason = verdict.message
                 elif not all(math.isfinite(v) for v in m.values()):
                     reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
