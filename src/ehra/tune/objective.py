@@ -4,10 +4,13 @@ A candidate (one set of gains) is scored on the whole training set: its **object
 the mean RMSE [rad] over the training scenarios. It is **feasible** when every run passes
 :func:`violations`:
 
-* the run's status is ``ok`` (:func:`run_status`: the result's verdict where the
-  simulator gives one, else "every state stayed finite");
+* the run's status is ``ok`` or ``poor_tracking`` (:func:`run_status`: the result's verdict
+  where the simulator gives one, else "every state stayed finite"): healthy; on the
+  training set the objective measures tracking, while the held-out check
+  (:func:`evaluate_heldout`, ``passes``) also requires ``ok``;
 * the command is at the drive's speed limit at most ``max_saturated_frac`` of the time;
-* the true chamber pressures stay below the relief valves' cracking pressure;
+* the true chamber pressures stay at or below the rig's pressure limit
+  (:func:`ehra.metrics.pressure_limit`: charge pressure + relief crack, the verdict's);
 * the 99th percentile of the per-sample command change is at most
   ``max_chatter_frac`` of the drive's speed limit;
 * with one extra sample of transport delay (``delay_steps=1``) the candidate passes the
@@ -30,6 +33,7 @@ import numpy as np
 
 from ..controllers import get_controller, make_gains
 from ..errors import EhraError
+from ..metrics import pressure_limit
 from ..sim import simulate_batch
 
 __all__ = ["Constraints", "Evaluation", "run_status", "violations", "evaluate_population", "PENALTY"]
@@ -145,19 +149,19 @@ def violations(result, rig, constraints: Constraints) -> tuple[list[str], np.nda
     sat = np.atleast_1d(np.asarray(m["saturated_frac"], float))
     chat = np.atleast_1d(np.asarray(m["chatter_p99_rad_s"], float))
     pmax = _max_pressure(result)
-    relief = float(np.max(np.asarray(rig.valves.relief_crack)))
+    relief = float(np.max(np.asarray(pressure_limit(rig))))  # the verdict's limit (ehra.metrics)
     chat_max = constraints.max_chatter_frac * float(np.max(np.asarray(rig.drive.speed_limit)))
     reasons, excess = [], np.zeros(len(status))
     for i in range(len(status)):
         r = []
-        if status[i] != "ok":
+        if status[i] not in ("ok", "poor_tracking"):  # training: the objective itself measures tracking
             r.append(f"status {status[i]}")
             excess[i] += 1.0
         if not sat[i] <= constraints.max_saturated_frac:
             r.append(f"saturated {sat[i]:.3g} > {constraints.max_saturated_frac:g}")
             excess[i] += (sat[i] / constraints.max_saturated_frac - 1.0) if np.isfinite(sat[i]) else 1.0
-        if not pmax[i] < relief:
-            r.append(f"pressure {pmax[i]:.4g} Pa >= relief {relief:.4g} Pa")
+        if not pmax[i] <= relief:
+            r.append(f"pressure {pmax[i]:.4g} Pa > limit {relief:.4g} Pa")
             excess[i] += (pmax[i] / relief - 1.0) if np.isfinite(pmax[i]) else 1.0
         if not chat[i] <= chat_max:
             r.append(f"chatter p99 {chat[i]:.4g} > {chat_max:.4g} rad/s")
@@ -320,7 +324,7 @@ def evaluate_heldout(controller, gain_sets: dict, evaluation: dict, rig, *, plan
                         "rmse_rad": float(res.metrics["rmse_rad"][k]),
                         "nare_pct": float(res.metrics["nare_pct"][k]),
                         "status": str(status[k]),
-                        "passes": reasons[k] == "",
+                        "passes": reasons[k] == "" and str(status[k]) == "ok",  # and it tracks
                         "reason": reasons[k],
                     }
                 )
