@@ -161,7 +161,12 @@ def test_reproduce_batch_gives_the_cells_of_single_runs():
             assert set(got) == set(want) and got["case"] == case and got["seed"] == want["seed"]
             assert (got["status"], got["success"], got["message"]) == (want["status"], want["success"], want["message"])
             for k, v in want["metrics"].items():
-                assert _close(got["metrics"][k], v, rtol=1e-12), (case, k)
+                # a standard deviation is sqrt(mean(e^2) - mean(e)^2) of streaming sums: the
+                # rounding of the batch's other summation order is amplified by
+                # (rms / std)^2 where the error is nearly constant (measured 1.8e-12, PID,
+                # multistep, final window, with the loop-shaped defaults)
+                rtol = 1e-11 if k.startswith("std_err") else 1e-12
+                assert _close(got["metrics"][k], v, rtol=rtol), (case, k)
             for k, v in want["plot"].items():
                 assert _close(got["plot"][k], v, rtol=1e-12), (case, k)
             assert got["convergence"]["period_s"] == want["convergence"]["period_s"]

@@ -88,6 +88,7 @@ __all__ = [
     "judge_batch",
     "STATUSES",
     "EXIT_CODES",
+    "HEALTHY_STATUSES",
     "SATURATED_FRACTION",
     "POOR_TRACKING_RATIO",
     "TRACKING_FLOOR_FRACTION",
@@ -99,6 +100,10 @@ __all__ = [
 ]
 
 STATUSES = ("ok", "nonfinite", "diverged", "frozen", "unstable", "overpressure", "saturated", "poor_tracking")
+
+HEALTHY_STATUSES = ("ok", "poor_tracking")
+"""The statuses of a healthy run (:attr:`Verdict.healthy`): its scores are valid, whether it
+tracks or not (readers of a status string, e.g. a table's ``status`` column)."""
 """Every status, ``ok`` first, then the failures in the order of precedence."""
 
 EXIT_CODES = {

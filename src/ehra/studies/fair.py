@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from .._atomic import write_json
+from ..verdict import HEALTHY_STATUSES
 from .tables import build_claims, honesty_notes, table_markdown, table_rows, write_csv
 
 __all__ = ["STAT_SCORES", "seed_grid", "run_batch_rows", "run_seeds", "cell_stats", "fmt_ci", "tuned_vs_default",
@@ -119,7 +120,8 @@ def run_seeds(study, gain_sets: dict, n_seeds: int = 10, progress: bool = True):
 
 def cell_stats(df, group=("case", "controller", "gains"), scores=STAT_SCORES, n_boot: int = 1000, seed: int = 0):
     """Mean of each score per group over the seeds with its 95 % bootstrap CI
-    (:func:`ehra.studies.summary.bootstrap_ci`), over the runs whose verdict is ``ok``.
+    (:func:`ehra.studies.summary.bootstrap_ci`), over the healthy runs (verdict ``ok`` or
+    ``poor_tracking``: :data:`ehra.verdict.HEALTHY_STATUSES`; ``failed`` counts the others).
 
     Returns
     -------
@@ -132,7 +134,7 @@ def cell_stats(df, group=("case", "controller", "gains"), scores=STAT_SCORES, n_
 
     rows = []
     for gi, (key, sub) in enumerate(df.groupby(list(group), sort=False)):
-        ok = sub[sub["status"] == "ok"]
+        ok = sub[sub["status"].isin(HEALTHY_STATUSES)]
         row = dict(zip(group, key if isinstance(key, tuple) else (key,)))
         row["n"], row["failed"] = int(len(ok)), int(len(sub) - len(ok))
         for si, s in enumerate(scores):
