@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..verdict import HEALTHY_STATUSES
+
 __all__ = [
     "DEFAULT_SCORES",
     "bootstrap_ci",
@@ -108,12 +110,12 @@ def controller_stats(df, scores=DEFAULT_SCORES, n_boot: int = 1000, seed: int = 
     -------
     pandas.DataFrame
         Columns ``controller, score, n, mean, mean_lo, mean_hi, median, median_lo,
-        median_hi, p95, p95_lo, p95_hi, worst`` (over ``status == 'ok'`` rows).
+        median_hi, p95, p95_lo, p95_hi, worst`` (over healthy rows: ``status`` in :data:`ehra.verdict.HEALTHY_STATUSES`).
     """
     import pandas as pd
 
     rows = []
-    ok = df[df["status"] == "ok"]
+    ok = df[df["status"].isin(HEALTHY_STATUSES)]
     for ci, ctrl in enumerate(_controllers(df)):
         sub = ok[ok["controller"] == ctrl]
         for si, score in enumerate(scores):
@@ -140,7 +142,7 @@ def failure_stats(df):
     rows = []
     for ctrl in _controllers(df):
         sub = df[df["controller"] == ctrl]
-        bad = sub[sub["status"] != "ok"]
+        bad = sub[~sub["status"].isin(HEALTHY_STATUSES)]
         lo, hi = wilson_interval(len(bad), len(sub))
         kinds = bad["reason"].map(lambda s: re.sub(r"[-+]?\d[\d.e+-]*", "#", str(s))).value_counts()
         top = "; ".join(f"{k} ({v})" for k, v in kinds.head(3).items())
@@ -162,7 +164,7 @@ def _paired_frame(df, reference, other, score):
 
     def side(c):
         s = df[df["controller"] == c].set_index("scenario")
-        v = s[score].astype(float).where(s["status"] == "ok", np.inf)
+        v = s[score].astype(float).where(s["status"].isin(HEALTHY_STATUSES), np.inf)
         return v
 
     a, b = side(reference), side(other)
@@ -267,7 +269,7 @@ def _figures(df, info, scores, reference, fig_dir: Path, primary: str) -> list[s
 
     made = []
     ctrls = _controllers(df)
-    ok = df[df["status"] == "ok"]
+    ok = df[df["status"].isin(HEALTHY_STATUSES)]
     # box plots per controller
     shown = [s for s in scores if s in df][:6]
     if shown:
@@ -357,7 +359,7 @@ def _figures(df, info, scores, reference, fig_dir: Path, primary: str) -> list[s
 def _sensitivity(df, params, primary):
     import pandas as pd
 
-    ok = df[df["status"] == "ok"]
+    ok = df[df["status"].isin(HEALTHY_STATUSES)]
     rows = []
     for c in _controllers(df):
         sub = ok[ok["controller"] == c]
