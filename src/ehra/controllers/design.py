@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from ..errors import ConfigError
+
 __all__ = [
     "rig_numbers",
     "pi_loop_gain",
@@ -94,8 +96,6 @@ def rig_numbers(rig) -> dict:
     wh2 = b * c + f0 * _f(d.displacement)
     w_h = math.sqrt(wh2) if wh2 >= 0 else float("nan")
     if not (math.isfinite(w_h) and w_h > 0 and math.isfinite(b + c)):
-        from ..errors import ConfigError
-
         raise ConfigError(
             f"rig: the design model's hydraulic natural frequency w_h = sqrt((B/J) f k_l + f D_a) = {w_h!r} rad/s "
             f"(actuator.inertia = {_f(d.inertia)!r} kg m^2, actuator.displacement = {_f(d.displacement)!r} m^3/rad, "
