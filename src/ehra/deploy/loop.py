@@ -114,7 +114,8 @@ def _advance_fn(plant, stochastic, delay, rig, reference, disturbance, carry, u)
     x, sensor, noise, ubuf, _, k, key_steps, z, tl, lf = carry
     t = k * rig.control.sample_time
     u_applied, ubuf = S.delayed(ubuf, u, delay)
-    x_new, noise = S.plant_side(plant, rig, t, x, u_applied, tl, lf, noise, z, disturbance, stochastic)
+    x_new = S.advance(plant, rig, t, x, u_applied, tl, lf)
+    noise = S.noise_step(noise, z, disturbance, rig.control.sample_time, stochastic)
     k1 = k + 1
     ctrl_in, rec, sensor, z1, tl1, lf1 = _sense(plant, rig, reference, disturbance, stochastic, k1, key_steps, x_new,
                                                 u_applied, noise, sensor)
