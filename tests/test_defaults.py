@@ -10,6 +10,7 @@ import pandas as pd
 from ehra.cli import main
 from ehra.scenario import DEFAULTS, DISTURBANCES, resolve_disturbance
 from ehra.sim import simulate
+from ehra.verdict import EXIT_CODES
 
 
 def test_default_disturbance_is_one_and_fits_the_default_run(rig):
@@ -24,8 +25,12 @@ def test_cli_default_run_equals_simulate_default_and_does_not_warn(tmp_path):
     out = tmp_path / "x"
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        assert main(["run", "--out", str(out), "--no-plots"]) == 0
+        code = main(["run", "--out", str(out), "--no-plots"])
         res = simulate()
+    # the default controller is the PID, whose rule-based default does not track the
+    # default sinusoid (poor_tracking, exit 8: docs/results.md, "Verdict"); the exit code
+    # is the verdict's, and the CLI's verdict is simulate()'s
+    assert code == EXIT_CODES[res.status] and res.status in ("ok", "poor_tracking")
     df = pd.read_csv(out / "timeseries.csv")
     assert len(df) == len(res.signals["theta"])
     np.testing.assert_allclose(df["theta"].to_numpy(), np.asarray(res.signals["theta"]), rtol=0, atol=1e-12)
@@ -40,7 +45,8 @@ def test_units_sidecar_has_one_spelling_and_no_null(tmp_path):
 
     for controller in ("pid", "fpid", "ibsoc"):
         out = tmp_path / controller
-        assert main(["run", "--controller", controller, "--out", str(out), "--no-plots", "--duration", "0.2"]) == 0
+        # exit 8 (poor_tracking) writes every file too: only the units are checked here
+        assert main(["run", "--controller", controller, "--out", str(out), "--no-plots", "--duration", "0.2"]) in (0, 8)
         units = json.loads((out / "timeseries.units.json").read_text())
         assert list(units) == list(pd.read_csv(out / "timeseries.csv", nrows=1).columns)
         assert all(isinstance(u, str) and u for u in units.values()), units
