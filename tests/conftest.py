@@ -35,3 +35,17 @@ def replace(obj, **kw):
 
 def no_effects(rig):
     return dataclasses.replace(rig, effects=Effects.none())
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _controller_registry_per_module():
+    """A controller a test module registers (docs examples, custom-controller tests) is
+    gone after the module: the generated CLI docs and registry listings of later modules
+    see the built-in controllers only."""
+    from ehra.controllers import base
+
+    base.list_controllers()  # the built-ins register when their modules are first imported
+    saved = dict(base._REGISTRY)
+    yield
+    base._REGISTRY.clear()
+    base._REGISTRY.update(saved)
