@@ -15,6 +15,8 @@ from ehra.cli import main as cli_main
 from ehra.errors import ConfigError
 from ehra.presets import get_preset
 from ehra.tune.compare import CompareSettings, compare, rank, training_settings
+from ehra.tune.scenarios import SPEED_SHARE, loaded_speed
+from rig_family import family_rig
 
 SMALL = dict(controllers=("pid", "fsmc"), budget=4, popsize=4, repeats=2, eval_seeds=2, eval_duration=0.5,
              cases=("sinusoidal", "multistep"), train_scenarios=1, train_duration=0.3, accept_duration=0.0)
@@ -87,9 +89,19 @@ def test_training_amplitudes_follow_the_rig_file():
     f, (lo, hi) = training_settings(rig, Sine(amplitude=0.5, frequency=0.5, phase=0.0))
     assert f == 0.5 and (lo, hi) == pytest.approx((0.2, 1.0))  # the paper's sine: the tuner's default range
     f, (lo, hi) = training_settings(rig, Sine(amplitude=2.0, frequency=1.0, phase=0.0))
-    limit = float(rig.pump.displacement * rig.drive.speed_limit / rig.actuator.displacement)
-    assert f == 1.0 and hi == pytest.approx(0.9 * limit / (2 * np.pi))  # clipped to the pump's speed
+    limit = loaded_speed(rig)  # a reference faster than the rig: the top at 90 % of its loaded speed
+    assert f == 1.0 and hi == pytest.approx(0.9 * limit / (2 * np.pi))
     assert lo <= hi
+    # a heavy rig (pump barely above the default range's 3.1 rad/s): the tuner's cap, half
+    # the loaded speed, or the file's reference speed where that is faster
+    heavy = family_rig("heavy-soft")
+    f, (lo, hi) = training_settings(heavy, None)
+    assert f == 0.5 and hi == pytest.approx(SPEED_SHARE * loaded_speed(heavy) / np.pi) and lo == 0.2
+    f, (lo, hi) = training_settings(heavy, Sine(amplitude=0.8, frequency=0.5, phase=0.0))
+    assert hi == pytest.approx(0.8)  # 2.5 rad/s = 67 % of its loaded speed: covered
+    st = CompareSettings(controllers=("pid",)).tune_settings(heavy, None, 0)
+    assert st.train_amplitude == pytest.approx((0.2, SPEED_SHARE * loaded_speed(heavy) / np.pi))
+    assert st.train_speed_share is None  # capped here once, not again by the tuner
 
 
 def test_cli_compare_and_replay_of_a_reported_run(tmp_path, capsys):

@@ -135,6 +135,60 @@ def test_the_documented_custom_controller_tunes_for_free(rig):
 # --- scenarios ---------------------------------------------------------------
 
 
+def _speed_against_the_load(rig):
+    # drive at its speed limit (a saturating P law on a far target), moving against the
+    # load: the actuator's steady speed away from the stroke ends
+    from ehra.references import MultiStep
+    from ehra.sim import simulate
+
+    ref = MultiStep(levels=(1.8, 1.8), slot_time=10.0, transition_time=0.01)
+    res = simulate(rig, "pid", ref, gains={"kp": 1e4, "ki": 0.0, "kd": 0.0}, duration=0.8, theta0=-1.8,
+                   allow_infeasible=True)
+    w, th = np.asarray(res.signals["omega"]), np.asarray(res.signals["theta"])
+    return float(np.median(np.abs(w[np.abs(th) < 0.8])))
+
+
+@pytest.mark.parametrize("rig_name", ["heavily-loaded", "heavy-soft"])
+def test_training_sines_stay_within_the_rigs_speed_under_load(rig_name):
+    # issue 22: on heavy-soft the training sines reached 3.1 rad/s, 78 % of the pump's
+    # ideal limit, so every high-ki PID saturated the drive on them and was rejected. The
+    # cap comes from the rig's speed under its load, which a simulation of the full plant
+    # (drive at its speed limit, against the load) measures independently.
+    from rig_family import family_rig
+
+    from ehra.references import sample
+    from ehra.tune.scenarios import SPEED_SHARE, loaded_speed
+
+    rig = family_rig(rig_name)
+    measured = _speed_against_the_load(rig)
+    assert loaded_speed(rig) == pytest.approx(measured, rel=0.05)
+    ideal = float(rig.pump_full_flow() / rig.actuator.displacement)
+    if rig_name == "heavily-loaded":  # the load's leakage costs a fifth of the ideal speed: not the ideal limit
+        assert measured < 0.8 * ideal
+    t = np.arange(0.0, 2.0, 1e-3)
+    peak = max(float(np.max(np.abs(np.asarray(sample(s.reference, t).r1)))) for s in training_set(rig, 6, 5.0))
+    assert peak <= SPEED_SHARE * measured * 1.05
+    assert peak >= 0.9 * min(SPEED_SHARE * loaded_speed(rig), 2 * np.pi * 0.5 * 1.0)  # the cap, not less
+    # uncapped (the shipped tunings' set), the heavy rig's training sines run near its limit
+    if rig_name == "heavy-soft":
+        raw = max(float(np.max(np.abs(np.asarray(sample(s.reference, t).r1))))
+                  for s in training_set(rig, 6, 5.0, speed_share=None))
+        assert raw > 0.7 * measured
+
+
+def test_speed_cap_leaves_the_default_rigs_training_set_unchanged(rig):
+    # ehra-rig-v1 runs at 9.8 rad/s under its load: the default sines (<= 3.1 rad/s) are
+    # below half of it, so its tunings (and the shipped ones) see the same scenarios
+    from ehra.tune.shipped import SHIPPED_SETTINGS
+
+    assert training_set(rig, 6, 5.0, seed=0) == training_set(rig, 6, 5.0, seed=0, speed_share=None)
+    assert SHIPPED_SETTINGS.train_speed_share is None  # the pin that keeps the shipped files reproducible
+    with pytest.raises(ConfigError, match="train_speed_share"):
+        TuneSettings(train_speed_share=1.5)
+    with pytest.raises(ConfigError, match="speed share"):
+        training_set(rig, 2, 1.0, speed_share=0.0)
+
+
 def test_training_and_evaluation_sets_are_disjoint(rig):
     train = training_set(rig, 6, 5.0, seed=3)
     ev = evaluation_set(rig, 5, 10.0, seed=3)

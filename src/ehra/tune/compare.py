@@ -12,9 +12,13 @@ with the same numbers (everything is seeded; :func:`compare` checks the settings
 **Training scenarios from the rig file** (:func:`training_settings`): sines at the
 frequency of the file's reference (0.5 Hz when it has none) with amplitudes over
 ``[0.4 A, 2 A]`` (``A`` its amplitude; ``[0.2, 1.0]`` rad when it has none, which is
-that rule for the paper's 0.5-rad sine), the top clipped to 90 % of the pump's speed
-limit ``D_p w_max / D_a``, so the training runs span the operating speeds of the
-file's reference and stay feasible on the rig. Their disturbances are the tuner's own
+that rule for the paper's 0.5-rad sine), the top capped by the rig's speed under its
+load (:func:`ehra.tune.scenarios.loaded_speed`): the fastest training sine peaks at
+no more than half of it (:data:`ehra.tune.scenarios.SPEED_SHARE`, the tuner's cap),
+or at the file's reference's own peak speed where that is faster, up to
+:data:`MAX_SPEED_SHARE` (90 %) of the loaded speed; so the training runs span the
+operating speeds of the file's reference and leave the controller speed to correct
+errors on the rig. Their disturbances are the tuner's own
 (load steps of 25-75 % of the file's nominal load ``[rig.load]``, sinusoidal torque,
 noise, leakage drift: :func:`ehra.tune.scenarios.training_set`): the file's
 ``[disturbance]`` is kept for the held-out set, so the tuning does not see the exact
@@ -54,7 +58,8 @@ __all__ = ["CompareSettings", "compare", "training_settings", "heldout_set", "ra
 
 CONTROLLERS = ("pid", "pidff", "fpid", "fsmc", "ibsc", "ibsoc")
 AMPLITUDE_SPAN = (0.4, 2.0)
-SPEED_SHARE = 0.9
+MAX_SPEED_SHARE = 0.9
+"""Largest share of the loaded speed a training sine may reach (a fast rig-file reference)."""
 WORK_FORMAT = "ehra-compare-work-v1"
 
 
@@ -119,16 +124,12 @@ class CompareSettings:
         """The :class:`ehra.tune.TuneSettings` of repeat ``repeat`` (tuning seed ``seed + repeat``)."""
         from .optimise import TuneSettings
 
-        freq, amp = training_settings(rig, reference)
+        freq, amp = training_settings(rig, reference)  # already speed-capped: no second cap
         return TuneSettings(budget=self.budget, popsize=self.popsize, seed=self.seed + repeat,
                             train_scenarios=self.train_scenarios, train_duration=self.train_duration,
-                            train_frequency=freq, train_amplitude=amp, accept_duration=self.accept_duration,
+                            train_frequency=freq, train_amplitude=amp, train_speed_share=None,
+                            accept_duration=self.accept_duration,
                             optimiser=self.optimiser, space=self.space)
-
-
-def pump_speed_limit(rig) -> float:
-    """Largest actuator speed the pump can drive, ``D_p w_max / D_a`` [rad/s]."""
-    return float(rig.pump.displacement) * float(rig.drive.speed_limit) / float(rig.actuator.displacement)
 
 
 def training_settings(rig, reference=None) -> tuple[float, tuple[float, float]]:
@@ -143,9 +144,12 @@ def training_settings(rig, reference=None) -> tuple[float, tuple[float, float]]:
     if not (math.isfinite(freq) and freq > 0):
         freq = 0.5
     lo, hi = (0.2, 1.0) if amp is None or not amp > 0 else (AMPLITUDE_SPAN[0] * amp, AMPLITUDE_SPAN[1] * amp)
-    top = SPEED_SHARE * pump_speed_limit(rig) / (2 * math.pi * freq)
-    hi = min(hi, top)
-    lo = min(lo, hi)
+    from .scenarios import SPEED_SHARE, loaded_speed, speed_capped_amplitude
+
+    share = SPEED_SHARE
+    if amp is not None and amp > 0:  # cover the file's reference speed, within MAX_SPEED_SHARE
+        share = max(share, min(MAX_SPEED_SHARE, 2 * math.pi * freq * amp / loaded_speed(rig)))
+    lo, hi = speed_capped_amplitude(rig, freq, (lo, hi), share)
     return freq, (float(lo), float(hi))
 
 
@@ -268,7 +272,7 @@ def _run_cell(controller, repeat, settings, rig, plant, reference, evaluation, w
                         "train_objective_rad": res.objective, "invalid_candidates": res.invalid},
                 header=f"ehra compare: {controller}, tuning repeat {repeat} (seed {st.seed})",
                 rig=rig, training=training_set(rig, st.train_scenarios, st.train_duration, st.seed,
-                                               st.train_frequency, st.train_amplitude))
+                                               st.train_frequency, st.train_amplitude, st.train_speed_share))
     write_text(cells / f"{name}.json", json.dumps(info, indent=2))
     write_text(cells / f"{name}.csv", df.to_csv(index=False))  # last: the cell is done
     return name
@@ -373,7 +377,7 @@ def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=Non
     for r in range(settings.repeats):  # before any work: the held-out set is never trained on
         st = settings.tune_settings(rig, reference, r)
         check_disjoint(training_set(rig, st.train_scenarios, st.train_duration, st.seed, st.train_frequency,
-                                    st.train_amplitude), evaluation)
+                                    st.train_amplitude, st.train_speed_share), evaluation)
         if st.accept_duration > 0:
             check_disjoint(acceptance_scenarios(rig, st), evaluation)
     _open_work(work, _fingerprint(settings, rig, reference, disturbance))

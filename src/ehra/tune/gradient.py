@@ -154,7 +154,7 @@ def refine(controller, rig, settings, fields, start_gains, *, steps: int = 20, l
     t0 = time.perf_counter()
     spec = get_controller(controller)
     scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
-                        settings.train_amplitude)
+                        settings.train_amplitude, settings.train_speed_share)
     z = jnp.asarray(encode(fields, start_gains))
     common = dict(base_gains=start_gains, plant=settings.plant, duration=settings.train_duration,
                   constraints=settings.constraints)

@@ -46,7 +46,7 @@ from ..controllers import get_controller, make_gains
 from ..errors import ConfigError, EhraError
 from ..params import to_dict
 from .objective import Constraints, evaluate_population
-from .scenarios import training_set
+from .scenarios import SPEED_SHARE, training_set
 from .space import TunableField, decode, encode, tunable_fields
 
 __all__ = ["TuneSettings", "TuneResult", "TuningRejected", "tune", "OPTIMISERS"]
@@ -79,7 +79,12 @@ class TuneSettings:
         Frequency of the training sines [Hz].
     train_amplitude : (float, float)
         Range of the training sines' amplitudes [rad] (``ehra compare`` derives it from
-        the rig file's reference).
+        the rig file's reference); its top is capped by ``train_speed_share``.
+    train_speed_share : float or None
+        The fastest training sine peaks at no more than this share of the rig's speed
+        under its load (:func:`ehra.tune.scenarios.loaded_speed`; default
+        :data:`ehra.tune.scenarios.SPEED_SHARE`, one half); ``None``: no cap (the
+        shipped tunings' training set).
     plant : {'hifi', 'design'}
     constraints : Constraints
     optimiser : {'cmaes', 'lhs-cmaes', 'random'}
@@ -112,6 +117,7 @@ class TuneSettings:
     train_duration: float = 5.0
     train_frequency: float = 0.5
     train_amplitude: tuple = (0.2, 1.0)
+    train_speed_share: float | None = SPEED_SHARE
     plant: str = "hifi"
     constraints: Constraints = Constraints()
     optimiser: str = "cmaes"
@@ -142,6 +148,9 @@ class TuneSettings:
         if not (isinstance(a, (tuple, list)) and len(a) == 2 and all(isinstance(x, (int, float)) for x in a)
                 and 0 < a[0] <= a[1] and math.isfinite(a[1])):
             raise ConfigError(f"train_amplitude = {a!r} rad: expected (lo, hi) with 0 < lo <= hi")
+        sh = self.train_speed_share
+        if sh is not None and not (isinstance(sh, (int, float)) and 0 < sh <= 1):
+            raise ConfigError(f"train_speed_share = {sh!r}: expected a number in (0, 1] or None (no cap)")
         if not (isinstance(self.train_duration, (int, float)) and self.train_duration > 0):
             raise ConfigError(f"train_duration = {self.train_duration!r} s: expected a positive number")
         if not (isinstance(self.accept_duration, (int, float)) and math.isfinite(self.accept_duration)
@@ -438,7 +447,7 @@ def tune(
     rig = _resolve_rig(rig)
     base = make_gains(spec, base_gains) if not dataclasses.is_dataclass(base_gains) else base_gains
     scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
-                        settings.train_amplitude)
+                        settings.train_amplitude, settings.train_speed_share)
     # the start point is the defaults resolved on *this* rig (gains left None follow the
     # rig: ehra.controllers.design); relative bounds are factors of these values
     base = resolved_gains(spec, rig, base, getattr(scen[0].reference, "period", None))
@@ -565,7 +574,8 @@ def acceptance_scenarios(rig, settings: TuneSettings) -> list:
     disturbance draws, the load steps and leakage drift stretched over the longer run;
     disjoint from :func:`ehra.tune.scenarios.evaluation_set` like the training set)."""
     return training_set(rig, settings.train_scenarios, float(settings.accept_duration), settings.seed,
-                        settings.train_frequency, settings.train_amplitude)[: settings.accept_scenarios]
+                        settings.train_frequency, settings.train_amplitude,
+                        settings.train_speed_share)[: settings.accept_scenarios]
 
 
 def _accept(spec, rig, settings: TuneSettings, base, fields, feas, progress: bool):

@@ -7,6 +7,15 @@
   disturbance: a load step of random size and timing and back, a sinusoidal torque of
   random amplitude, frequency and phase, band-limited noise and a random leakage drift.
   All members share their static structure, so a whole generation runs as one batch.
+* The training sines are **capped by what the rig can do under its load**
+  (:func:`loaded_speed`, :func:`speed_capped_amplitude`): the largest amplitude is at
+  most ``speed_share`` (:data:`SPEED_SHARE`, one half) of the rig's loaded speed
+  divided by ``2 pi frequency``, so the fastest training sine leaves the controller the
+  other half of the drive's speed to correct errors and reject the load steps. On
+  ``ehra-rig-v1`` (loaded speed 9.8 rad/s) the cap (1.56 rad at 0.5 Hz) does not bind
+  on the default range; on a heavy rig whose pump barely exceeds the default range's
+  3.1 rad/s it does (docs/tuning.md: every high-``ki`` PID saturated the drive on the
+  uncapped set and was rejected, though it tracked the held-out sine 15x better).
 * The **evaluation set** (held out) is the study's cases (``ehra.references.CASES``,
   the paper's references) under the paper's disturbance compressed to the run's
   duration (load steps at 30 % and 70 % of it, leakage 1x -> 2x over it).
@@ -29,7 +38,59 @@ from ..disturbances import Disturbance, paper_disturbance
 from ..errors import ConfigError
 from ..references import CASES, Sine, paper_case
 
-__all__ = ["Scenario", "training_set", "evaluation_set", "check_disjoint"]
+__all__ = ["Scenario", "training_set", "evaluation_set", "check_disjoint", "loaded_speed", "speed_capped_amplitude",
+           "SPEED_SHARE"]
+
+SPEED_SHARE = 0.5
+"""Default cap of the training sines' peak speed, as a share of :func:`loaded_speed`."""
+
+
+def loaded_speed(rig) -> float:
+    """Steady actuator speed [rad/s] the rig reaches with the drive at its speed limit
+    while carrying its nominal load (``rig.load.torque``).
+
+    The pump's ideal flow ``Q = D_p w_max`` less the leakage at the pressure difference
+    that holds the load, the Coulomb friction and the viscous friction at that speed,
+    ``dp = (T_load + T_c + B w) / D_a``: ``D_a w = Q - C dp`` with ``C`` the pump's
+    cross-port leakage coefficient (:meth:`ehra.params.Pump.leakage_coefficient`, when
+    ``effects.pump_leakage``), the cross-vane leakage ``C_il`` and one chamber's external
+    leakage ``C_el`` (when ``effects.external_leakage``); solved for ``w`` (linear). If
+    that ``dp`` exceeds the relief setting, the relief valve bypasses the flow and the
+    speed is the one at which the relief pressure just balances the load and friction,
+    ``B w = p_relief D_a - T_load - T_c`` (0 if the relief cannot hold the load).
+    """
+    a, fr, pump, eff = rig.actuator, rig.friction, rig.pump, rig.effects
+    d_a = float(a.displacement)
+    q = float(rig.pump_full_flow())
+    c = float(a.internal_leakage)
+    if eff.pump_leakage:
+        c += float(pump.leakage_coefficient)
+    if eff.external_leakage:
+        c += float(a.external_leakage)
+    torque = abs(float(rig.load.torque)) + (float(fr.coulomb) if eff.friction else 0.0)
+    b = float(fr.viscous)
+    w = max(0.0, (q - c * torque / d_a) / (d_a + c * b / d_a))
+    p_relief = float(rig.valves.relief_crack)
+    if eff.relief_valves and (torque + b * w) / d_a > p_relief:
+        w = max(0.0, (p_relief * d_a - torque) / b) if b > 0 else 0.0
+    return float(w)
+
+
+def speed_capped_amplitude(rig, frequency: float, amplitude, speed_share=SPEED_SHARE) -> tuple[float, float]:
+    """``amplitude = (lo, hi)`` [rad] with ``hi`` capped so that a sine of ``frequency``
+    [Hz] peaks at no more than ``speed_share`` of :func:`loaded_speed` (and ``lo <= hi``);
+    ``speed_share = None`` returns the range unchanged."""
+    lo, hi = float(amplitude[0]), float(amplitude[1])
+    if speed_share is None:
+        return lo, hi
+    if not (isinstance(speed_share, (int, float)) and 0 < speed_share <= 1):
+        raise ConfigError(f"training speed share = {speed_share!r}: expected a number in (0, 1] or None")
+    top = float(speed_share) * loaded_speed(rig) / (2.0 * math.pi * float(frequency))
+    if not top > 0:
+        raise ConfigError(f"training amplitude cap = {top!r} rad: the rig cannot move its load "
+                          f"(loaded speed {loaded_speed(rig)!r} rad/s): expected a rig whose pump and relief carry it")
+    hi = min(hi, top)
+    return min(lo, hi), hi
 
 
 class Scenario(NamedTuple):
@@ -60,6 +121,7 @@ def training_set(
     seed: int = 0,
     frequency: float = 0.5,
     amplitude=(0.2, 1.0),
+    speed_share=SPEED_SHARE,
 ) -> list[Scenario]:
     """The training scenarios (see module docstring).
 
@@ -78,7 +140,12 @@ def training_set(
     amplitude : (float, float)
         Range of the sine amplitudes [rad]; the default reaches 3.1 rad/s, the speed of
         the study's chirp (a tuning on slower references alone let a PID pass its
-        training runs and go into a limit cycle on the 1.6 rad/s study sine).
+        training runs and go into a limit cycle on the 1.6 rad/s study sine); its top is
+        capped by ``speed_share``.
+    speed_share : float or None
+        The fastest training sine peaks at no more than this share of the rig's loaded
+        speed (:func:`speed_capped_amplitude`); ``None``: no cap (the training set of
+        the shipped tunings).
 
     Returns
     -------
@@ -92,7 +159,7 @@ def training_set(
     load = float(rig.load.torque)
     seeds = _seeds(rng, n, avoid=frozenset(_eval_seed_pool(seed)))
     out = []
-    lo, hi = float(amplitude[0]), float(amplitude[1])
+    lo, hi = speed_capped_amplitude(rig, frequency, amplitude, speed_share)
     for i, s in enumerate(seeds):
         stratum = n - 1 - i  # largest amplitude first
         ref = Sine(

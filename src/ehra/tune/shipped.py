@@ -37,7 +37,8 @@ def _default_settings():
 
     # the shipped files were tuned in the gains classes' declared space (before the
     # rig-derived one, ehra.tune.rigspace): kept so that this command reproduces them
-    return TuneSettings(budget=160, seed=0, space="declared")
+    # and the uncapped training sines (before their speed cap, ehra.tune.scenarios.loaded_speed)
+    return TuneSettings(budget=160, seed=0, space="declared", train_speed_share=None)
 
 
 #: settings of the shipped tunings (those of ``ehra tune``'s defaults)
