@@ -53,6 +53,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from .comparereport import write_report
+from .scenarios import SPEED_SHARE, loaded_speed, speed_capped_amplitude
 
 __all__ = ["CompareSettings", "compare", "training_settings", "heldout_set", "rank", "CONTROLLERS"]
 
@@ -144,8 +145,6 @@ def training_settings(rig, reference=None) -> tuple[float, tuple[float, float]]:
     if not (math.isfinite(freq) and freq > 0):
         freq = 0.5
     lo, hi = (0.2, 1.0) if amp is None or not amp > 0 else (AMPLITUDE_SPAN[0] * amp, AMPLITUDE_SPAN[1] * amp)
-    from .scenarios import SPEED_SHARE, loaded_speed, speed_capped_amplitude
-
     share = SPEED_SHARE
     if amp is not None and amp > 0:  # cover the file's reference speed, within MAX_SPEED_SHARE
         share = max(share, min(MAX_SPEED_SHARE, 2 * math.pi * freq * amp / loaded_speed(rig)))

@@ -12,7 +12,7 @@
   most ``speed_share`` (:data:`SPEED_SHARE`, one half) of the rig's loaded speed
   divided by ``2 pi frequency``, so the fastest training sine leaves the controller the
   other half of the drive's speed to correct errors and reject the load steps. On
-  ``ehra-rig-v1`` (loaded speed 9.8 rad/s) the cap (1.56 rad at 0.5 Hz) does not bind
+  ``ehra-rig-v1`` (loaded speed 9.8 rad/s) the cap (1.55 rad at 0.5 Hz) does not bind
   on the default range; on a heavy rig whose pump barely exceeds the default range's
   3.1 rad/s it does (docs/tuning.md: every high-``ki`` PID saturated the drive on the
   uncapped set and was rejected, though it tracked the held-out sine 15x better).
