@@ -182,6 +182,12 @@ def test_speed_cap_leaves_the_default_rigs_training_set_unchanged(rig):
     from ehra.tune.shipped import SHIPPED_SETTINGS
 
     assert training_set(rig, 6, 5.0, seed=0) == training_set(rig, 6, 5.0, seed=0, speed_share=None)
+    from rig_family import FAMILY, HELD_OUT, family_rig
+
+    from ehra.tune.scenarios import speed_capped_amplitude
+
+    binds = {n for n in list(FAMILY) + list(HELD_OUT) if speed_capped_amplitude(family_rig(n), 0.5, (0.2, 1.0))[1] < 1.0}
+    assert binds == {"heavy-soft", "mid-heavy-leaky"}  # docs/tuning.md: where the cap binds
     assert SHIPPED_SETTINGS.train_speed_share is None  # the pin that keeps the shipped files reproducible
     with pytest.raises(ConfigError, match="train_speed_share"):
         TuneSettings(train_speed_share=1.5)
