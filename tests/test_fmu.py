@@ -519,7 +519,7 @@ def test_timeseries_csv_of_a_noisy_run_replays_through_the_exported_fmu_in_plain
 
     out = tmp_path / "run"
     assert main(["run", "--out", str(out), "--no-plots", "--duration", "0.3", "--seed", "3",
-                 "--set", "disturbance=paper"]) == 0
+                 "--set", "disturbance=paper"]) in (0, 8)  # the default PID: poor_tracking (exit 8) writes too
     signals = read_csv(out / "timeseries.csv")
     assert abs(signals["load_torque"][0] - 40.0) > 0.1  # the noisy first sample the issue tripped on
     res = fmpy.simulate_fmu(str(exported_fmu), stop_time=0.299, output_interval=1e-3, input=signals,
@@ -623,7 +623,7 @@ def test_docs_examples_run(tmp_path, monkeypatch, capsys):
     # the documented error output is what the code prints
     shown = re.search(r"prints\n\n```text\n(.*?)```", text, flags=re.S).group(1)
     assert shown.strip() in out
-    assert (tmp_path / "fmu-run" / "metrics.json").is_file()
+    assert (tmp_path / "out" / "fmu-run" / "metrics.json").is_file()
     if skipped:
         pytest.skip(f"docs python blocks {skipped} not run: pythonfmu is not installed (the others passed)")
 

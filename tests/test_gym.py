@@ -241,7 +241,7 @@ def test_paper_disturbance_is_the_one_simulate_builds_ramped_over_the_episode():
     # the env takes a Scenario (a run description, as ehra run parses it) too
     from ehra.scenario import parse_scenario
 
-    sc, _ = parse_scenario({"duration": n * 1e-3, "plant": "design", "case": "chirp"})
+    sc, _ = parse_scenario({"duration": n * 1e-3, "plant": "design", "case": "chirp", "disturbance": "paper"})
     env = eg.PositionTrackingEnv(scenario=sc)
     assert env.params.max_episode_steps == n and env.plant_name == "design"
     assert to_dict(env.params.disturbance) == to_dict(sc.disturbance) == run.meta["disturbance"]

@@ -48,15 +48,19 @@ def test_hydraulic_natural_frequency():
 
 
 def test_locked_rotor_steady_pressure():
-    """Locked rotor, constant pump speed: dp = D_p w / (C_pump + C_il) within 0.5 %."""
-    rig = _rig(actuator={"inertia": 1e13, "internal_leakage": 2e-11, "external_leakage": 0.0})
+    """Locked rotor, constant pump speed: dp = D_p w / (C_pump + C_il) within 0.5 %.
+
+    The rotor is held by the largest plausible inertia and viscous friction (1e6 each,
+    ehra.params.PLAUSIBLE): its swept flow is then below 1e-5 of the pump's."""
+    rig = _rig(actuator={"inertia": 1e6, "internal_leakage": 2e-11, "external_leakage": 0.0},
+               friction={"viscous": 1e6})
     rig = dataclasses.replace(rig, effects=dataclasses.replace(Effects.none(), pump_leakage=True))
     w = 20.0
     x0 = [0.0, 0.0, 1.0e6, 1.0e6, 0.0]
     xs = np.asarray(open_loop(HIFI, rig, x0, lambda k: w, n_steps=40000))
     dp = xs[-1, 2] - xs[-1, 3]
     expected = rig.pump.displacement * w / (rig.pump.leakage_coefficient + rig.actuator.internal_leakage)
-    assert abs(xs[-1, 0]) < 1e-6  # really locked
+    assert abs(rig.actuator.displacement * xs[-1, 1]) < 1e-5 * rig.pump.displacement * w  # really locked
     assert abs(dp / expected - 1) < 0.005, (dp, expected)
 
 
