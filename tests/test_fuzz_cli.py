@@ -21,11 +21,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ehra.cli import main
+from ehra.verdict import EXIT_CODES
 
 CLI = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                       HealthCheck.function_scoped_fixture],
                derandomize=True)
-DOCUMENTED = {0, 1, 2, 3}  # 3: `ehra identify` done but not converged (on main since issue 24)
+# 3: `ehra identify` done but not converged (issue 24); `ehra run`: its verdict's code
+# (ehra.verdict.EXIT_CODES, 8 = poor_tracking since issue 23); never 70 (a bug)
+DOCUMENTED = {0, 1, 2, 3} | set(EXIT_CODES.values())
 
 numbers = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True, width=64),
