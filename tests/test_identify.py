@@ -247,7 +247,7 @@ def test_cli_identify_rig_toml_round_trip(tmp_path, base, small_record, capsys):
     table = tomllib.loads((out / "rig.toml").read_text())
     assert table["rig"]["actuator"]["inertia"] == pytest.approx(est["actuator.inertia"], rel=1e-12)
     run_out = tmp_path / "run"
-    assert main(["run", "--config", str(out / "rig.toml"), "--duration", "0.5", "--out", str(run_out),
+    assert main(["run", "--config", str(out / "rig.toml"), "--controller", "pidff", "--duration", "0.5", "--out", str(run_out),
                  "--no-plots"]) == 0
     resolved = tomllib.loads((run_out / "config.toml").read_text())
     assert resolved["plant"] == "design"
@@ -486,7 +486,10 @@ def test_readme_identification_sequence(tmp_path, monkeypatch):
     assert set(truth) == {"actuator.inertia", "actuator.internal_leakage", "fluid.air_fraction"}
     monkeypatch.chdir(tmp_path)
     for argv in lines[:3]:
-        assert main(argv + (["--no-progress", "--no-plots"] if argv[0] == "identify" else [])) == 0, argv
+        # the run logs the excitation through run.toml's rule-based PID, which does not
+        # track it closely: poor_tracking, exit 8 (its log is what identification needs)
+        ok = (0, 8) if argv[0] == "run" else (0,)
+        assert main(argv + (["--no-progress", "--no-plots"] if argv[0] == "identify" else [])) in ok, argv
     data = json.loads((tmp_path / "out/id/identify.json").read_text())
     assert data["converged"] and data["intervals_valid"], data["verdict"]
     for p in data["parameters"]:
