@@ -1073,8 +1073,15 @@ def test_an_interrupt_swallowed_by_a_gc_callback_is_delivered_again(monkeypatch,
     mod.main = entry
     monkeypatch.setitem(sys.modules, "ehra_test_gc", mod)
     monkeypatch.setitem(cli.COMMANDS, "gcrun", ("ehra_test_gc", "a run whose interrupt lands in a gc callback"))
-    t0 = time.monotonic()
-    assert cli.main(["gcrun"]) == 130
+    # an interactive process: Python's SIGINT handler in force (a suite started in the
+    # background, `nohup ... &`, inherits SIGINT ignored, and interrupt_main then does nothing)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        t0 = time.monotonic()
+        code = cli.main(["gcrun"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert code == 130
     assert time.monotonic() - t0 < 4.0  # interrupted, not finished (a bound, not a timing)
     assert capsys.readouterr().err.strip().endswith("ehra gcrun: interrupted")
 

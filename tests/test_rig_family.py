@@ -114,7 +114,17 @@ def test_a_rig_the_rules_cannot_resolve_is_a_config_error(tmp_path):
     from ehra.params import replace_path
     from ehra.presets import get_preset
 
-    rig = replace_path(get_preset("ehra-rig-v1"), "actuator.inertia", 1e308)
+    import copy
+
+    from ehra.errors import ParameterError
+
+    base = get_preset("ehra-rig-v1")
+    with pytest.raises(ParameterError, match="implausible"):  # the rig's plausibility bound comes first
+        replace_path(base, "actuator.inertia", 1e308)
+    # the rules' own guard, behind it: a rig built around the bound (object.__setattr__ on copies)
+    act, rig = copy.copy(base.actuator), copy.copy(base)
+    object.__setattr__(act, "inertia", 1e308)
+    object.__setattr__(rig, "actuator", act)
     with pytest.raises(ConfigError, match=r"actuator\.inertia = 1e\+308"):
         design.rig_numbers(rig)
     rc = main(["run", "--controller", "pid", "--duration", "0.1", "--out", str(tmp_path / "o"), "--no-plots",
