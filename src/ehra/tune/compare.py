@@ -53,6 +53,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from .comparereport import write_report
+from .optimise import TuneSettings
 from .scenarios import SPEED_SHARE, loaded_speed, speed_capped_amplitude
 
 __all__ = ["CompareSettings", "compare", "training_settings", "heldout_set", "rank", "CONTROLLERS"]
@@ -87,19 +88,20 @@ class CompareSettings:
     optimiser, space : str
     """
 
+    # the tuning's own settings default to ehra tune's (TuneSettings), stated once
     controllers: tuple = CONTROLLERS
-    budget: int = 160
-    popsize: int = 8
+    budget: int = TuneSettings.budget
+    popsize: int = TuneSettings.popsize
     repeats: int = 1
-    seed: int = 0
+    seed: int = TuneSettings.seed
     eval_seeds: int = 3
     eval_duration: float = 10.0
     cases: tuple = ("sinusoidal", "chirp", "multistep", "sawtooth")
-    train_scenarios: int = 6
-    train_duration: float = 5.0
-    accept_duration: float = 100.0
-    optimiser: str = "cmaes"
-    space: str = "rig"
+    train_scenarios: int = TuneSettings.train_scenarios
+    train_duration: float = TuneSettings.train_duration
+    accept_duration: float = TuneSettings.accept_duration
+    optimiser: str = TuneSettings.optimiser
+    space: str = TuneSettings.space
 
     def __post_init__(self):
         from ..controllers import get_controller
@@ -123,8 +125,6 @@ class CompareSettings:
 
     def tune_settings(self, rig, reference, repeat: int):
         """The :class:`ehra.tune.TuneSettings` of repeat ``repeat`` (tuning seed ``seed + repeat``)."""
-        from .optimise import TuneSettings
-
         freq, amp = training_settings(rig, reference)  # already speed-capped: no second cap
         return TuneSettings(budget=self.budget, popsize=self.popsize, seed=self.seed + repeat,
                             train_scenarios=self.train_scenarios, train_duration=self.train_duration,
