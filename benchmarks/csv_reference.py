@@ -44,4 +44,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from ehra import configure_xla_cpu
+
+    configure_xla_cpu()  # as the `ehra` command runs (docs/performance.md, item 1)
     raise SystemExit(main())

@@ -122,4 +122,7 @@ def coverage(n_seeds: int):
 
 
 if __name__ == "__main__":
+    from ehra import configure_xla_cpu
+
+    configure_xla_cpu()  # as the `ehra` command runs (docs/performance.md, item 1)
     main()

@@ -38,7 +38,10 @@ import time
 from pathlib import Path
 
 import ehra
-from ehra.studies.sweep import load_study, parse_study, run_study
+
+ehra.configure_xla_cpu()  # as the `ehra` command runs (docs/performance.md, item 1)
+
+from ehra.studies.sweep import load_study, parse_study, run_study  # noqa: E402
 
 TARGET = 10_000
 

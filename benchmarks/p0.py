@@ -39,9 +39,12 @@ from pathlib import Path
 import numpy as np
 
 import ehra
-from ehra.params import Effects
-from ehra.references import Sine
-from ehra.sim import simulate, simulate_batch
+
+ehra.configure_xla_cpu()  # measured as the `ehra` command runs (docs/performance.md, item 1)
+
+from ehra.params import Effects  # noqa: E402
+from ehra.references import Sine  # noqa: E402
+from ehra.sim import simulate, simulate_batch  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"

@@ -260,7 +260,7 @@ def fig_p0_batch(exe, workdir, n: int, horizon: float, n_procs: int, c_n: int, o
 
 
 def _default_xla_env() -> dict:
-    """The environment without the XLA option ``import ehra`` adds (the yardstick runs
+    """The environment without the XLA option ``ehra.configure_xla_cpu`` adds (``p0`` calls it) (the yardstick runs
     with XLA's default flags, as written)."""
     from ehra._cache import _SMALL_LOOP_OPTION
 

@@ -141,4 +141,7 @@ def direct_search(ctrl, rig, rig_name, res, a, seed, popsize=16):
 
 
 if __name__ == "__main__":
+    from ehra import configure_xla_cpu
+
+    configure_xla_cpu()  # as the `ehra` command runs (docs/performance.md, item 1)
     main()

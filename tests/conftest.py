@@ -9,6 +9,10 @@ os.environ.setdefault("EHRA_DEBUG", "1")
 import pytest
 
 import ehra
+
+# The tests compile ehra's loops as the `ehra` command does (docs/performance.md): before
+# any JAX computation of the session.
+ehra.configure_xla_cpu()
 from ehra.params import Effects
 
 

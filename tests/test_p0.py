@@ -46,7 +46,9 @@ def c_exe(tmp_path_factory):
 def test_p0_single_matches_c_trajectory(c_exe, tmp_path):
     ref = p0.c_trajectory(c_exe, tmp_path, horizon=100.0)
     res = p0.run_single(100.0)
-    assert res.success
+    # P0's fixed gains (KP 40) lag the 0.5-rad sine by a fifth of its amplitude (RMSE
+    # 0.164 rad): the verdict says poor_tracking, and nothing else is wrong with the run
+    assert res.status == "poor_tracking" and res.verdict.healthy, res.message
     theta = res.signals["theta"]
     assert theta.shape == (100_000,)
     # samples at t_k, k = 0 .. n-1; the C file has one more (the final state)
@@ -106,6 +108,34 @@ def test_configure_xla_cpu_keeps_user_flags(monkeypatch):
     monkeypatch.setenv("EHRA_XLA_DEFAULTS", "1")
     assert not _cache.configure_xla_cpu(123)
     assert _cache.os.environ["XLA_FLAGS"] == ""
+
+
+def test_import_leaves_xla_flags_and_the_command_sets_them():
+    """``import ehra`` switches on float64 and nothing else: ``XLA_FLAGS`` stays as found and
+    no JAX backend has started, so the ``ehra`` command (``ehra.cli.main`` with
+    ``sys.argv``), which adds the loop option first thing, still has it take effect."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "EHRA_XLA_DEFAULTS")}
+    code = (
+        "import os, sys\n"
+        "import jax, ehra, ehra.cli\n"
+        "from jax._src import xla_bridge\n"
+        "print('x64', jax.config.jax_enable_x64)\n"
+        "print('import', os.environ.get('XLA_FLAGS'), xla_bridge.backends_are_initialized())\n"
+        "sys.argv = ['ehra', 'presets']\n"
+        "code = ehra.cli.main()\n"
+        "print('command', code, os.environ.get('XLA_FLAGS'))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = {ln.split()[0]: ln.split()[1:] for ln in out.stdout.splitlines() if ln.split()}
+    assert lines["x64"] == ["True"]
+    assert lines["import"] == ["None", "False"]
+    assert lines["command"][0] == "0"
+    assert _cache._SMALL_LOOP_OPTION in " ".join(lines["command"][1:])
 
 
 def test_cache_dir_and_enable(monkeypatch, tmp_path):

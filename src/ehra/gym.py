@@ -2,10 +2,9 @@
 
 **Precision (read first).** ``import ehra`` -- hence ``import ehra.gym`` -- switches JAX
 to float64 for the whole process (``jax_enable_x64``; every ehra model is written for
-float64) and adds one XLA:CPU compile option to ``XLA_FLAGS``
-(``ehra._cache.configure_xla_cpu``; it changes how XLA:CPU compiles loops, never a
-number; ``EHRA_XLA_DEFAULTS=1`` in the environment before the import leaves
-``XLA_FLAGS`` untouched). JAX has no per-library precision, only this global flag and the thread-local
+float64) and changes nothing else (``ehra.configure_xla_cpu()``, called before the
+first JAX computation, adds the XLA:CPU loop option: faster loops, never another
+number). JAX has no per-library precision, only this global flag and the thread-local
 context ``jax.enable_x64(...)``, with compiled functions cached separately per mode
 (checked with JAX 0.10). So the environments run every JAX computation of their own
 inside ``jax.enable_x64(True)``, and a caller who wants JAX's float32 default back for

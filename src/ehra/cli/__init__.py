@@ -16,6 +16,8 @@ import argparse
 import importlib
 import sys
 
+from .._cache import configure_xla_cpu
+
 # name -> (module, one-line help): the registry of subcommands
 COMMANDS = {
     "run": ("ehra.cli.run", "simulate one closed-loop run and write CSV, metrics, config and plots"),
@@ -198,6 +200,7 @@ def main(argv=None) -> int:
     command_line = argv is None
     if command_line:
         warnings.showwarning = _show_warning
+        configure_xla_cpu()  # the process is ehra's: its loops compile to one kernel (docs/performance.md)
     argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     command = next((a for a in argv if a in COMMANDS), "?")
     from .._interrupt import command_handler, interrupted, restore
