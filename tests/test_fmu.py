@@ -682,3 +682,37 @@ def test_exported_fmu_gets_sets_and_serialises_its_state(exported_fmu):
     fmu.freeFMUstate(restored)
     fmu.terminate()
     fmu.freeInstance()
+
+
+def test_export_fmu_replaces_its_output_atomically(tmp_path, monkeypatch):
+    """A copy that fails half-way (disk full) leaves the earlier FMU as it was and no
+    partial file beside it (docs/security.md: nothing lost on failure)."""
+    pytest.importorskip("pythonfmu")
+    import pythonfmu
+
+    from ehra._atomic import OutputError
+    from ehra.interop import fmu_export
+
+    def fake_build(script, dest, **kwargs):
+        Path(dest).write_bytes(b"new archive " * 1000)
+        return dest
+
+    def full_disk(src, dst, *args):
+        dst.write(src.read(100))
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(pythonfmu.FmuBuilder, "build_FMU", staticmethod(fake_build))
+    monkeypatch.setattr(fmu_export, "_rewrite_model_description", lambda fmu: None)
+    out = tmp_path / "rig.fmu"
+    out.write_bytes(b"earlier FMU")
+    monkeypatch.setattr(fmu_export.shutil, "copyfileobj", full_disk)
+    with pytest.raises(OutputError, match="no space left"):
+        fmu_export.export_fmu("ehra-rig-v1", out)
+    assert out.read_bytes() == b"earlier FMU"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rig.fmu"]
+    monkeypatch.undo()
+    monkeypatch.setattr(pythonfmu.FmuBuilder, "build_FMU", staticmethod(fake_build))
+    monkeypatch.setattr(fmu_export, "_rewrite_model_description", lambda fmu: None)
+    assert fmu_export.export_fmu("ehra-rig-v1", out) == out
+    assert out.read_bytes() == b"new archive " * 1000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rig.fmu"]

@@ -46,6 +46,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from .._atomic import atomic_file
 from ..errors import ConfigError, EhraError
 from ..params import to_dict
 from ..presets import get_preset, list_presets
@@ -335,7 +336,10 @@ def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
         except Exception as exc:
             raise ExportError(f"pythonfmu failed to build {out}: {type(exc).__name__}: {exc}") from None
         _rewrite_model_description(built)
-        shutil.move(str(built), str(out))
+        # copied into a sibling of `out` and renamed: an interrupted or failed copy leaves
+        # an earlier `out` as it was and no partial archive under its name
+        with open(built, "rb") as src_fh, atomic_file(out, "wb") as dst_fh:
+            shutil.copyfileobj(src_fh, dst_fh)
     if not out.is_file():
         raise ExportError(f"pythonfmu reported success but wrote no {out}")
     return out
