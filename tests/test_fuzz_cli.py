@@ -2,7 +2,9 @@
 ``ehra.cli.main`` itself: every command line ends with an exit code of the documented set
 (``docs/security.md``: 0, 1, 2), never a traceback (the tests set ``EHRA_DEBUG``, so an
 unexpected exception fails the example), leaves no output folder when it exits 2, and an
-excitation it writes keeps to the limits it reports.
+excitation it writes keeps to the limits it reports. ``tune``, ``compare``,
+``export-controller`` and ``margins`` check every option before their work starts (the
+work is replaced by a sentinel: an example either is refused or reaches it).
 
 Bounded for CI: a few dozen examples per command (``derandomize``: the same examples on
 every run), on options that fail fast or on short signals; the run configurations are
@@ -17,6 +19,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -145,5 +148,66 @@ def test_bad_options_fail_fast(capsys, command, flags, vals):
         if command != "presets":
             argv += ["--out", out]
         _run(capsys, argv, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+class Reached(Exception):
+    """The command got past every check of its options to the work itself."""
+
+
+# the work each command does once its inputs are checked (replaced by Reached below)
+WORK = {"tune": ("ehra.tune", "tune"), "compare": ("ehra.tune.compare", "compare"),
+        "export-controller": ("ehra.deploy.export", "resolve_export"), "margins": ("ehra.margins", "margins")}
+WORK_FLAGS = {
+    "tune": ["--controller", "--budget", "--seed", "--popsize", "--train-scenarios", "--train-duration",
+             "--accept-duration", "--eval-seeds", "--eval-cases", "--eval-duration", "--fields", "--bound",
+             "--refine-steps", "--optimiser", "--space"],
+    "compare": ["--controllers", "--budget", "--repeats", "--seed", "--eval-seeds", "--eval-duration", "--cases",
+                "--train-duration", "--accept-duration", "--jobs", "--optimiser", "--space"],
+    "export-controller": ["--controller", "--preset", "--case", "--period", "--set", "--format"],
+    "margins": ["--controller", "--preset", "--theta", "--delay-steps", "--set", "--plant"],
+}
+work_values = st.one_of(
+    texts,
+    st.integers(min_value=-3, max_value=10**7).map(str),
+    st.sampled_from(["0", "-1", "1", "2", "3", "0.5", "1e308", "nan", "inf", "-inf", "1e-320", "1e9", ""]),
+    st.sampled_from(["pid", "ibsoc,pid", "pid,pid", "nosuch", "kp=0:1", "kp=1:0:log", "kp=-1:2", "kp=0:nan", "kp",
+                     "sinusoidal", "sinusoidal,nosuch", "chirp,chirp", "rig.load.torque=1e12",
+                     "rig.actuator.inertia=1e308", "rig.control.sample_time=0", "rig.nosuch=1", "c", "fmu", "rig",
+                     "declared", "cmaes", "random", "lhs-cmaes", "design", "design+drive", "ehra-rig-v1-design"]),
+)
+
+
+@pytest.mark.parametrize("command", sorted(WORK))
+@settings(CLI, max_examples=25)
+@given(st.data())
+def test_work_commands_check_every_option_before_work(capsys, command, data):
+    """``tune``, ``compare``, ``export-controller`` and ``margins`` with hostile option
+    values: each is refused (exit 2, the option named, no output) before any tuning,
+    simulation or code generation starts, or the command reaches its work with every
+    value valid; never a traceback."""
+    import importlib
+
+    flags = data.draw(st.lists(st.sampled_from(WORK_FLAGS[command]), min_size=1, max_size=3, unique=True))
+    vals = data.draw(st.lists(work_values, min_size=len(flags), max_size=len(flags)))
+    tmp = _fresh()
+    try:
+        out = tmp / "o"
+        base = ["--controller", "pid"] if command == "tune" else []  # required; a fuzzed one comes later and wins
+        argv = [command] + base + [f"{flag}={v}" for flag, v in zip(flags, vals)]
+        if command != "margins":
+            argv += ["--out", out]
+        module, name = WORK[command]
+
+        def reached(*args, **kwargs):
+            raise Reached(command)
+
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(importlib.import_module(module), name, reached)
+            try:
+                _run(capsys, argv, out)
+            except Reached:
+                pass
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -3,7 +3,9 @@ either a clear error (:class:`ehra.errors.EhraError`, which the CLI prints as
 ``ehra <command>: error: ...``) or a valid run, never a traceback.
 
 The resolution layer is fuzzed broadly (no simulation); the run layer with random float
-fields of the rig, disturbance and reference, on 0.02-s runs sharing one compiled program.
+fields of the rig, disturbance and reference, on 0.02-s runs sharing one compiled program,
+and with every rig parameter scaled by up to 1e4 either way: each run the verdict calls
+``ok`` is checked on its signals (finite, within the pressure limit, not pinned, tracking).
 """
 
 from __future__ import annotations
@@ -121,7 +123,7 @@ numbers = st.one_of(
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(st.dictionaries(st.sampled_from(FLOAT_FIELDS), numbers, min_size=1, max_size=4))
 def test_random_float_fields_give_a_valid_run_or_a_clear_error(changes):
     from ehra.sim import simulate
@@ -141,8 +143,26 @@ def test_random_float_fields_give_a_valid_run_or_a_clear_error(changes):
         return
     assert isinstance(res.message, str) and res.message
     assert res.signals["t"].shape == (20,)
-    if res.success:
-        assert np.all(np.isfinite(res.signals["theta"]))
+    if res.success:  # `ok` means what it says, checked on the signals, not on the verdict's own figures
+        _assert_ok_holds(rc.rig, res.signals)
+
+
+def _assert_ok_holds(rig, sig):
+    """What an ``ok`` run must show in its stored signals (docs/conventions.md, verdict):
+    finite, every true chamber pressure within the one limit, the command not pinned at the
+    drive limit, the RMS error within 0.3 of the reference's RMS motion from the start angle
+    (or of 1 % of the stroke)."""
+    from ehra.metrics import pressure_limit
+
+    for name in ("theta", "omega", "p1", "p2", "u"):
+        assert np.all(np.isfinite(sig[name])), name
+    limit = pressure_limit(rig)
+    assert max(np.max(np.abs(sig["p1"])), np.max(np.abs(sig["p2"]))) <= limit * (1 + 1e-9)
+    assert np.mean(np.abs(sig["u"]) >= rig.drive.speed_limit * (1 - 1e-9)) < 1.0
+    e_rms = np.sqrt(np.mean((sig["ref"] - sig["theta"]) ** 2))
+    motion = np.sqrt(np.mean((sig["ref"] - sig["theta"][0]) ** 2))
+    stroke = rig.actuator.theta_max - rig.actuator.theta_min
+    assert e_rms <= 0.3 * max(motion, 0.01 * stroke) * (1 + 1e-6), (e_rms, motion)
 
 
 @pytest.mark.parametrize("text", ["a=" + "[" * 3000 + "]" * 3000, "seed=" + "9" * 40, "x.y.z=1", "=1", "rig=3"])
@@ -150,3 +170,45 @@ def test_hostile_overrides(text):
     with pytest.raises(EhraError):
         path, value = parse_override(text)
         resolve(apply_override({}, path, value))
+
+
+def _float_fields():
+    """(component, field) of every float parameter of the default rig."""
+    rig = Rig()
+    out = []
+    for comp in dataclasses.fields(Rig):
+        sub = getattr(rig, comp.name)
+        if not dataclasses.is_dataclass(sub):
+            continue
+        out += [(comp.name, f.name) for f in dataclasses.fields(sub)
+                if isinstance(getattr(sub, f.name), float) and not isinstance(getattr(sub, f.name), bool)]
+    return sorted(out)
+
+
+RIG_FLOATS = _float_fields()
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@given(st.sampled_from(["pidff", "ibsc", "ibsoc", "fsmc", "fpid"]),  # each tracks this sine (ok) on the shipped rig
+       st.dictionaries(st.sampled_from(RIG_FLOATS), st.tuples(st.integers(-4, 4), st.sampled_from([1.0, -1.0])),
+                       min_size=1, max_size=3))
+def test_nonsense_physics_is_refused_or_not_called_ok(controller, changes):
+    """Rig values scaled by 1e-4 .. 1e4 (and sign-flipped): each is refused by its bound
+    (a clear error), or the run's verdict is not ``ok``, or the signals show what ``ok``
+    claims (finite, within pressure, not pinned, tracking)."""
+    from ehra.sim import simulate
+
+    rig = Rig()
+    table = {"controller": controller, "duration": 0.2, "disturbance": {"base": "none"},
+             "reference": {"kind": "Sine", "amplitude": 0.3, "frequency": 0.5}, "rig": {}}
+    for (comp, name), (decade, sign) in changes.items():
+        table["rig"].setdefault(comp, {})[name] = sign * getattr(getattr(rig, comp), name) * 10.0 ** decade
+    try:
+        rc = resolve(table)
+        res = simulate(rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant, duration=rc.duration,
+                       seed=rc.seed, allow_infeasible=True)
+    except EhraError:
+        return
+    if res.success:
+        _assert_ok_holds(rc.rig, res.signals)
