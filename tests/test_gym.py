@@ -260,3 +260,35 @@ def test_rewards_have_the_dtype_of_the_spaces():
         venv.reset(seed=0)
         _, rewards, _, _, _ = venv.step(np.zeros((2, 1), dtype))
         assert rewards.dtype == dtype
+
+
+def test_ppo_example_trains_and_reports():
+    """examples/ppo_tracking.py (CleanRL-style PPO in JAX + optax, float32 agent beside
+    the float64 environment) runs end to end on a tiny budget: a cost per step within the
+    reward's bounds for each training iteration and for the held-out policy, the zero
+    command and the PID beside it; a bad argument exits 2. Its learning curve at full
+    budget is measured, not tested (docs/interop.md, "Training an agent")."""
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("optax", reason="optax is not installed (extra ehra[tune])")
+    script = Path(__file__).resolve().parents[1] / "examples" / "ppo_tracking.py"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, str(script), "--iterations", "2", "--envs", "2", "--episode-steps", "64"],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    costs = [float(c) for c in re.findall(r"mean cost per step (\S+),", out.stdout)]
+    assert len(costs) == 2 and all(0.0 <= c <= 1.001 for c in costs), out.stdout
+    policy = re.search(r"PPO policy \(mean action\) (\S+) / (\S+) mrad", out.stdout)
+    zero = re.search(r"zero command +(\S+) / (\S+) mrad", out.stdout)
+    pid = re.search(r"default PID .*/ (\S+) mrad", out.stdout)
+    assert policy and zero and pid, out.stdout
+    for value in (policy.group(1), zero.group(1)):
+        assert 0.0 <= float(value) <= 1.001
+    assert all(float(v) > 0 for v in (policy.group(2), zero.group(2), pid.group(1)))
+    bad = subprocess.run([sys.executable, str(script), "--envs", "0"], capture_output=True, text=True, timeout=300,
+                         env=env)
+    assert bad.returncode == 2 and "--envs" in bad.stderr
