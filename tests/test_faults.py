@@ -1176,3 +1176,24 @@ def test_a_study_whose_first_chunk_cannot_be_written_says_nothing_was_kept(tmp_p
     err = capsys.readouterr().err
     assert rc == 2 and "file too large" in err and "no chunk had finished: nothing was left" in err, err
     assert "kept" not in err and not out.exists()
+
+
+def test_the_fault_table_script_runs_its_cases():
+    """scripts/fault_table.py (the re-run of issue 27's table, docs/security.md): unique
+    case ids, and two of its cases re-run through the `ehra` command, both fixed."""
+    import importlib.util
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "fault_table.py"
+    spec = importlib.util.spec_from_file_location("fault_table", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ids = [c[0] for c in mod.CASES]
+    assert len(ids) == len(set(ids)) >= 30
+    out = subprocess.run([sys.executable, str(script), "--only", "S3,T9"], capture_output=True, text=True,
+                         timeout=300, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "2 cases re-run: fixed 2, data loss 0, silent wrong 0, hang/crash 0, traceback 0, unclear 0" in out.stdout
