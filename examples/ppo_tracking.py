@@ -29,7 +29,8 @@ Usage (the ``gym`` and ``tune`` extras: gymnasium, optax)::
     python examples/ppo_tracking.py                      # 30 iterations x 8 envs x 1000 steps
     python examples/ppo_tracking.py --iterations 3 --envs 4 --episode-steps 500   # a quick look
 
-Exit status 0; 2 for a bad argument.
+Exit status 0; 1 when an episode diverges (the plant state became non-finite); 2 for a bad
+argument.
 """
 
 from __future__ import annotations
@@ -174,6 +175,10 @@ def make_update(cfg: Config, optimiser):
 
 # --- rollouts and evaluation -------------------------------------------------------------
 
+class Diverged(RuntimeError):
+    """An episode ended early: the plant's state became non-finite."""
+
+
 def rollout(env, params, key, seed: int, steps: int, deterministic: bool = False):
     """One whole episode from every copy: time-major arrays and the true tracking errors."""
     obs, _ = env.reset(seed=seed)
@@ -188,7 +193,8 @@ def rollout(env, params, key, seed: int, steps: int, deterministic: bool = False
             a, logp, v = (np.asarray(x) for x in act(params, jnp.asarray(obs), k))
         nxt, r, term, trunc, info = env.step(a)
         if term.any():  # a non-finite plant state: the terminal penalty is in r; stop here
-            raise RuntimeError(f"episode terminated early (status {info.get('status')}): the plant diverged")
+            raise Diverged(f"an episode terminated early (status {sorted(set(info.get('status', [])) - {''})}): "
+                           "the plant state became non-finite under the agent's commands")
         for name, value in (("obs", obs), ("a", a), ("logp", logp), ("v", v), ("r", r),
                             ("err", info["ref"] - info["theta"])):
             out[name].append(np.asarray(value))
@@ -307,7 +313,11 @@ def main(argv=None) -> int:
                  f"{d.minibatches} (one sample per minibatch)")
     cfg = d._replace(iterations=args.iterations, envs=args.envs, episode_steps=args.episode_steps, seed=args.seed,
                         e_scale=args.e_scale)
-    out = train(cfg)
+    try:
+        out = train(cfg)
+    except Diverged as exc:
+        print(f"ppo_tracking: {exc}", file=sys.stderr)
+        return 1
     (pc, pr, ps), (zc, zr, _), (dr, ds) = out["policy"], out["zero"], out["pid"]
     print(f"\n{out['env_steps']} environment steps in {out['wall_s']:.0f} s. Held-out episodes "
           f"({cfg.episode_steps} steps): mean cost per step / RMSE")
