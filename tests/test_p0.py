@@ -46,8 +46,8 @@ def c_exe(tmp_path_factory):
 def test_p0_single_matches_c_trajectory(c_exe, tmp_path):
     ref = p0.c_trajectory(c_exe, tmp_path, horizon=100.0)
     res = p0.run_single(100.0)
-    # P0's fixed gains (KP 40) lag the 0.5-rad sine by a fifth of its amplitude (RMSE
-    # 0.164 rad): the verdict says poor_tracking, and nothing else is wrong with the run
+    # P0's fixed gains (KP 40) track the 0.5-rad sine with an RMSE of 0.164 rad, 0.46 of the
+    # reference's RMS motion: the verdict says poor_tracking, and nothing else is wrong
     assert res.status == "poor_tracking" and res.verdict.healthy, res.message
     theta = res.signals["theta"]
     assert theta.shape == (100_000,)
