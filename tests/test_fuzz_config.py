@@ -126,8 +126,6 @@ numbers = st.one_of(
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(st.dictionaries(st.sampled_from(FLOAT_FIELDS), numbers, min_size=1, max_size=4))
 def test_random_float_fields_give_a_valid_run_or_a_clear_error(changes):
-    from ehra.sim import simulate
-
     table = {"duration": 0.02, "disturbance": {"base": "none"}, "reference": {"kind": "Sine", "amplitude": 0.3,
                                                                                "frequency": 0.5}}
     for (head, comp, name), v in changes.items():
@@ -135,16 +133,27 @@ def test_random_float_fields_give_a_valid_run_or_a_clear_error(changes):
         if comp is not None:
             node = node.setdefault(comp, {})
         node[name] = v
-    try:
-        rc = resolve(table)
-        res = simulate(rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant, duration=rc.duration,
-                       seed=rc.seed, allow_infeasible=True)
-    except EhraError:
+    ran = _resolve_and_run(table)
+    if ran is None:
         return
+    rc, res = ran
     assert isinstance(res.message, str) and res.message
     assert res.signals["t"].shape == (20,)
     if res.success:  # `ok` means what it says, checked on the signals, not on the verdict's own figures
         _assert_ok_holds(rc.rig, res.signals)
+
+
+def _resolve_and_run(table):
+    """``(resolved config, Result)`` of the run ``table`` describes, or None when it is a
+    clear error (:class:`EhraError`)."""
+    from ehra.sim import simulate
+
+    try:
+        rc = resolve(table)
+        return rc, simulate(rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant,
+                            duration=rc.duration, seed=rc.seed, allow_infeasible=True)
+    except EhraError:
+        return None
 
 
 def _assert_ok_holds(rig, sig):
@@ -197,18 +206,14 @@ def test_nonsense_physics_is_refused_or_not_called_ok(controller, changes):
     """Rig values scaled by 1e-4 .. 1e4 (and sign-flipped): each is refused by its bound
     (a clear error), or the run's verdict is not ``ok``, or the signals show what ``ok``
     claims (finite, within pressure, not pinned, tracking)."""
-    from ehra.sim import simulate
-
     rig = Rig()
     table = {"controller": controller, "duration": 0.2, "disturbance": {"base": "none"},
              "reference": {"kind": "Sine", "amplitude": 0.3, "frequency": 0.5}, "rig": {}}
     for (comp, name), (decade, sign) in changes.items():
         table["rig"].setdefault(comp, {})[name] = sign * getattr(getattr(rig, comp), name) * 10.0 ** decade
-    try:
-        rc = resolve(table)
-        res = simulate(rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant, duration=rc.duration,
-                       seed=rc.seed, allow_infeasible=True)
-    except EhraError:
+    ran = _resolve_and_run(table)
+    if ran is None:
         return
+    rc, res = ran
     if res.success:
         _assert_ok_holds(rc.rig, res.signals)
