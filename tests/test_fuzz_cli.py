@@ -3,7 +3,8 @@
 (``docs/security.md``: 0, 1, 2), never a traceback (the tests set ``EHRA_DEBUG``, so an
 unexpected exception fails the example), leaves no output folder when it exits 2, and an
 excitation it writes keeps to the limits it reports. ``tune``, ``compare``,
-``export-controller`` and ``margins`` check every option before their work starts (the
+``export-controller``, ``margins``, ``reproduce`` and ``export-fmu`` check every option
+before their work starts (the
 work is replaced by a sentinel: an example either is refused or reaches it).
 
 Bounded for CI: a few dozen examples per command (``derandomize``: the same examples on
@@ -158,7 +159,8 @@ class Reached(Exception):
 
 # the work each command does once its inputs are checked (replaced by Reached below)
 WORK = {"tune": ("ehra.tune", "tune"), "compare": ("ehra.tune.compare", "compare"),
-        "export-controller": ("ehra.deploy.export", "resolve_export"), "margins": ("ehra.margins", "margins")}
+        "export-controller": ("ehra.deploy.export", "resolve_export"), "margins": ("ehra.margins", "margins"),
+        "reproduce": ("ehra.cli.reproduce", "reproduce"), "export-fmu": ("pythonfmu", "FmuBuilder.build_FMU")}
 WORK_FLAGS = {
     "tune": ["--controller", "--budget", "--seed", "--popsize", "--train-scenarios", "--train-duration",
              "--accept-duration", "--eval-seeds", "--eval-cases", "--eval-duration", "--fields", "--bound",
@@ -167,6 +169,8 @@ WORK_FLAGS = {
                 "--train-duration", "--accept-duration", "--jobs", "--optimiser", "--space"],
     "export-controller": ["--controller", "--preset", "--case", "--period", "--set", "--format"],
     "margins": ["--controller", "--preset", "--theta", "--delay-steps", "--set", "--plant"],
+    "reproduce": ["--study", "--seed", "--duration", "--jobs", "--gains", "--seeds"],
+    "export-fmu": ["--preset"],
 }
 work_values = st.one_of(
     texts,
@@ -175,7 +179,8 @@ work_values = st.one_of(
     st.sampled_from(["pid", "ibsoc,pid", "pid,pid", "nosuch", "kp=0:1", "kp=1:0:log", "kp=-1:2", "kp=0:nan", "kp",
                      "sinusoidal", "sinusoidal,nosuch", "chirp,chirp", "rig.load.torque=1e12",
                      "rig.actuator.inertia=1e308", "rig.control.sample_time=0", "rig.nosuch=1", "c", "fmu", "rig",
-                     "declared", "cmaes", "random", "lhs-cmaes", "design", "design+drive", "ehra-rig-v1-design"]),
+                     "declared", "cmaes", "random", "lhs-cmaes", "design", "design+drive", "ehra-rig-v1", "ehra-rig-v1-design",
+                     "ehra-paper-v1", "paper-robustness", "tuned", "none"]),
 )
 
 
@@ -183,8 +188,8 @@ work_values = st.one_of(
 @settings(CLI, max_examples=25)
 @given(st.data())
 def test_work_commands_check_every_option_before_work(capsys, command, data):
-    """``tune``, ``compare``, ``export-controller`` and ``margins`` with hostile option
-    values: each is refused (exit 2, the option named, no output) before any tuning,
+    """``tune``, ``compare``, ``export-controller``, ``margins``, ``reproduce`` and
+    ``export-fmu`` with hostile option values: each is refused (exit 2, the option named, no output) before any tuning,
     simulation or code generation starts, or the command reaches its work with every
     value valid; never a traceback."""
     import importlib
@@ -199,12 +204,16 @@ def test_work_commands_check_every_option_before_work(capsys, command, data):
         if command != "margins":
             argv += ["--out", out]
         module, name = WORK[command]
+        owner = pytest.importorskip(module) if command == "export-fmu" else importlib.import_module(module)
+        *parents, name = name.split(".")
+        for parent in parents:
+            owner = getattr(owner, parent)
 
         def reached(*args, **kwargs):
             raise Reached(command)
 
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(importlib.import_module(module), name, reached)
+            mp.setattr(owner, name, staticmethod(reached) if parents else reached)
             try:
                 _run(capsys, argv, out)
             except Reached:
