@@ -179,24 +179,37 @@ class Diverged(RuntimeError):
     """An episode ended early: the plant's state became non-finite."""
 
 
-def rollout(env, params, key, seed: int, steps: int, deterministic: bool = False):
-    """One whole episode from every copy: time-major arrays and the true tracking errors."""
+def sampled(params):
+    """The training policy: a sampled action, its log-probability and the critic's value."""
+    return lambda obs, key: tuple(np.asarray(x) for x in act(params, jnp.asarray(obs), key))
+
+
+def mean_action(params):
+    """The deterministic policy (the Gaussian's mean)."""
+    return lambda obs, key: (np.asarray(act_deterministic(params, jnp.asarray(obs))), None, None)
+
+
+def zero_command(obs, key):
+    """The actuator's pump held still."""
+    return np.zeros((obs.shape[0], 1), np.float32), None, None
+
+
+def rollout(env, policy, key, seed: int, steps: int):
+    """One whole episode from every copy under ``policy(obs, key) -> (action, logp, value)``
+    (``logp``/``value`` None when it has none): time-major arrays and the true errors."""
     obs, _ = env.reset(seed=seed)
     n = env.num_envs
+    none = np.zeros(n, np.float32)
     out = {name: [] for name in ("obs", "a", "logp", "v", "r", "err")}
     for _ in range(steps):
         key, k = jax.random.split(key)
-        if deterministic:
-            a = np.asarray(act_deterministic(params, jnp.asarray(obs)))
-            logp = v = np.zeros(n, np.float32)
-        else:
-            a, logp, v = (np.asarray(x) for x in act(params, jnp.asarray(obs), k))
+        a, logp, v = policy(obs, k)
         nxt, r, term, trunc, info = env.step(a)
         if term.any():  # a non-finite plant state: the terminal penalty is in r; stop here
             raise Diverged(f"an episode terminated early (status {sorted(set(info.get('status', [])) - {''})}): "
                            "the plant state became non-finite under the agent's commands")
-        for name, value in (("obs", obs), ("a", a), ("logp", logp), ("v", v), ("r", r),
-                            ("err", info["ref"] - info["theta"])):
+        for name, value in (("obs", obs), ("a", a), ("logp", none if logp is None else logp),
+                            ("v", none if v is None else v), ("r", r), ("err", info["ref"] - info["theta"])):
             out[name].append(np.asarray(value))
         obs = nxt
     status = list(info.get("status", [""] * n))
@@ -220,22 +233,12 @@ def pid_yardstick(episode_steps: int, seeds) -> tuple[float, list]:
         jax.config.update("jax_enable_x64", False)
 
 
-def evaluate(env, params, seed: int, steps: int, zero: bool = False):
-    """Mean cost per step, RMSE [rad] and verdicts of the deterministic policy (or of the
-    zero command) on one episode per copy, with the normalisation frozen."""
+def evaluate(env, policy, seed: int, steps: int):
+    """Mean cost per step, RMSE [rad] and verdicts of ``policy`` on one episode per copy,
+    with the normalisation frozen."""
     env.update_running_mean = False
     try:
-        if zero:
-            obs, _ = env.reset(seed=seed)
-            rs, errs = [], []
-            for _ in range(steps):
-                obs, r, term, trunc, info = env.step(np.zeros((env.num_envs, 1), np.float32))
-                rs.append(r)
-                errs.append(info["ref"] - info["theta"])
-            status = list(info.get("status", []))
-            data = {"r": np.stack(rs), "err": np.stack(errs)}
-        else:
-            data, status = rollout(env, params, jax.random.PRNGKey(0), seed, steps, deterministic=True)
+        data, status = rollout(env, policy, jax.random.PRNGKey(0), seed, steps)
     finally:
         env.update_running_mean = True
     return float(-data["r"].mean()), float(np.sqrt(np.mean(data["err"] ** 2))), status
@@ -267,7 +270,7 @@ def train(cfg: Config, log=print) -> dict:
     t0 = time.perf_counter()
     for it in range(cfg.iterations):
         key, k_roll, k_upd = jax.random.split(key, 3)
-        data, _ = rollout(env, params, k_roll, cfg.seed * 100_003 + it * cfg.envs, cfg.episode_steps)
+        data, _ = rollout(env, sampled(params), k_roll, cfg.seed * 100_003 + it * cfg.envs, cfg.episode_steps)
         # the critic learns returns of rewards scaled by (1 - gamma), in [-1, 0]: a value loss of
         # order one, which the global gradient-norm clip does not let swamp the actor's gradient
         scaled = jnp.asarray(data["r"]) * (1.0 - cfg.gamma)
@@ -281,8 +284,8 @@ def train(cfg: Config, log=print) -> dict:
             f"policy loss {float(stats[1]):+.4f}, value loss {float(stats[2]):.4f}, "
             f"std {float(jnp.exp(params['log_std'][0])):.3f}, {time.perf_counter() - t0:.0f} s")
     held_out = 10_000 + cfg.seed  # seeds no training episode used
-    policy = evaluate(env, params, held_out, cfg.episode_steps)
-    zero = evaluate(env, params, held_out, cfg.episode_steps, zero=True)
+    policy = evaluate(env, mean_action(params), held_out, cfg.episode_steps)
+    zero = evaluate(env, zero_command, held_out, cfg.episode_steps)
     pid = pid_yardstick(cfg.episode_steps, range(held_out, held_out + min(cfg.envs, 2)))
     env.close()
     return {"history": history, "policy": policy, "zero": zero, "pid": pid, "params": params,

@@ -239,7 +239,7 @@ def run_case(case, env) -> dict:
         elif not check(rc, err, tmp) or "np.float64(" in err or "np.int64(" in err:
             # a case filed as a traceback that no longer is one, but misses its check, is unclear
             outcome = "unclear" if category == "traceback" else category
-        elif rc == 2 and wall > QUICK and "tune" not in argv[:1]:
+        elif rc == 2 and wall > QUICK:
             outcome = "unclear"  # refused, but only after the work
         else:
             outcome = "fixed"
