@@ -21,7 +21,7 @@ from ehra.references import evaluate, paper_case
 from ehra.sensors import Obs
 from ehra.sim import simulate
 
-DURATION = 10.0
+DURATION = 4.0  # two periods of the 0.5-Hz sine
 
 
 def _reference_run(rig, plant_name, reference, n_steps):

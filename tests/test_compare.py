@@ -44,7 +44,7 @@ def test_compare_writes_one_report(whole):
     assert not (out.parent / f".{out.name}.ehra-compare-work").exists()  # work folder removed when complete
 
 
-def test_interrupted_compare_resumes_to_identical_results(whole, tmp_path):
+def test_interrupted_compare_resumes_to_identical_results_on_a_dask_cluster_too(whole, tmp_path):
     out, _ = whole
     part = tmp_path / "part"
     work = tmp_path / "work"
@@ -58,7 +58,12 @@ def test_interrupted_compare_resumes_to_identical_results(whole, tmp_path):
     assert not part.exists()  # no half report
     done = sorted(p.name for p in (work / "cells").glob("*.csv"))
     assert done == ["pid-r0.csv", "pid-r1.csv"]
-    compare(get_preset("ehra-rig-v1"), CompareSettings(**SMALL), out=part, work=work, progress=False)
+    # the rest on a Dask cluster's workers (--scheduler; the one task runner, ehra._pool.run_tasks)
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, processes=False, threads_per_worker=1, host="127.0.0.1",
+                                  protocol="tcp://", dashboard_address=None) as cluster:
+        compare(get_preset("ehra-rig-v1"), CompareSettings(**SMALL), out=part, work=work, progress=False,
+                scheduler=cluster.scheduler_address)
     for name in ("runs.csv", "ranking.csv", "budget_curve.csv"):
         pd.testing.assert_frame_equal(pd.read_csv(part / name), pd.read_csv(out / name))
     for g in (out / "gains").iterdir():
@@ -121,3 +126,9 @@ def test_cli_compare_and_replay_of_a_reported_run(tmp_path, capsys):
                      "--no-plots", "--out", str(tmp_path / "replayed")]) in (0, 5, 7)
     m = json.loads((tmp_path / "replayed" / "metrics.json").read_text())
     assert m["rmse_rad"] == pytest.approx(row.rmse_rad, rel=1e-9)
+
+
+def test_compare_refuses_a_bad_scheduler_address_before_any_work(tmp_path, capsys):
+    rc = cli_main(["compare", "--scheduler", "localhost:8786", "--out", str(tmp_path / "o"), "--no-progress"])
+    assert rc == 2 and "expected a Dask scheduler address" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and not (tmp_path / ".o.ehra-compare-work").exists()

@@ -166,7 +166,7 @@ WORK_FLAGS = {
              "--accept-duration", "--eval-seeds", "--eval-cases", "--eval-duration", "--fields", "--bound",
              "--refine-steps", "--optimiser", "--space"],
     "compare": ["--controllers", "--budget", "--repeats", "--seed", "--eval-seeds", "--eval-duration", "--cases",
-                "--train-duration", "--accept-duration", "--jobs", "--optimiser", "--space"],
+                "--train-duration", "--accept-duration", "--jobs", "--scheduler", "--optimiser", "--space"],
     "export-controller": ["--controller", "--preset", "--case", "--period", "--set", "--format"],
     "margins": ["--controller", "--preset", "--theta", "--delay-steps", "--set", "--plant"],
     "reproduce": ["--study", "--seed", "--duration", "--jobs", "--gains", "--seeds"],

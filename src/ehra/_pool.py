@@ -12,10 +12,10 @@
 * :func:`process_pool`: the one task executor of the studies (sweeps, Monte Carlo, the
   reproduction): ``spawn`` worker processes that run :func:`worker_setup` and then the
   caller's initializer (typically :func:`ehra._cache.set_compilation_cache`); a Dask
-  cluster is the alternative of the sweeps (:mod:`ehra.studies.sweep.execute`).
+  cluster (:func:`dask_client`) is the alternative of the sweeps and ``ehra compare``.
 * :func:`run_tasks`: the one task runner of the studies: ``fn(task)`` for every task, in
-  this process or on a :func:`process_pool`, results as they finish; the pool stopped
-  on Ctrl-C, SIGTERM or an error.
+  this process, on a :func:`process_pool` or on a Dask client, results as they finish;
+  the pool stopped (the Dask tasks cancelled) on Ctrl-C, SIGTERM or an error.
 * :func:`progress_bar`: the one progress bar (tqdm) of the long commands.
 
 Exit codes of the ``ehra`` commands: 0 done, 1 done but runs failed (or every run of a
@@ -32,9 +32,13 @@ import os
 import signal
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from urllib.parse import urlsplit
+
+from .errors import ConfigError, short
 
 __all__ = [
     "Terminated", "worker_setup", "stop_pool", "install_sigterm", "process_pool", "run_tasks", "progress_bar",
+    "dask_client", "check_scheduler_address", "DASK_CONNECT_TIMEOUT_S",
     "EXIT_INTERRUPTED", "EXIT_TERMINATED",
 ]
 
@@ -108,7 +112,7 @@ def process_pool(jobs: int, initializer=None, initargs: tuple = ()):
 
 
 def run_tasks(fn, tasks, jobs: int = 1, progress=None, *, initializer=None, initargs: tuple = (),
-              catch: bool = False):
+              catch: bool = False, client=None, key=None):
     """Run ``fn(task)`` for every task; yield ``(task, result)`` as each finishes.
 
     Parameters
@@ -128,11 +132,20 @@ def run_tasks(fn, tasks, jobs: int = 1, progress=None, *, initializer=None, init
     catch : bool
         ``True``: a task's exception (``BrokenProcessPool`` of a worker that died
         included) is yielded as its result; ``False``: raised.
+    client : distributed.Client, optional
+        Run the tasks on this Dask cluster (:func:`dask_client`) instead; ``jobs``,
+        ``initializer`` and ``progress``'s running list do not apply (the scheduler
+        decides), ``progress([])`` after each finished task.
+    key : callable, optional
+        ``key(task)``: the Dask key of a task (default: Dask's own).
 
     On Ctrl-C, SIGTERM (:func:`install_sigterm`), a raised task error or a consumer that
     stops iterating, every worker is stopped at once (:func:`stop_pool`).
     """
     tasks = list(tasks)
+    if client is not None:
+        yield from _run_on_client(fn, tasks, client, progress, catch, key)
+        return
     if jobs <= 1:
         if initializer is not None:
             initializer(*initargs)
@@ -175,6 +188,87 @@ def run_tasks(fn, tasks, jobs: int = 1, progress=None, *, initializer=None, init
         stop_pool(pool)
         raise
     pool.shutdown(wait=True)
+
+
+def _run_on_client(fn, tasks, client, progress, catch, key):
+    from distributed import as_completed as dask_completed
+
+    futures = {}
+    for i, task in enumerate(tasks):
+        kw = {} if key is None else {"key": key(task)}
+        futures[client.submit(fn, task, pure=False, **kw)] = i
+    try:
+        for fut in dask_completed(list(futures)):
+            try:
+                result = fut.result()
+            except Exception as exc:
+                if not catch:
+                    raise
+                result = exc
+            yield tasks[futures[fut]], result
+            if progress is not None:
+                progress([])
+    except BaseException:  # Ctrl-C, a failed task, the consumer gone: nothing left queued
+        client.cancel(list(futures))
+        raise
+
+
+DASK_CONNECT_TIMEOUT_S = 10
+
+
+def check_scheduler_address(address: str) -> None:
+    """A :class:`ConfigError` unless ``address`` reads as a Dask scheduler address."""
+    if not isinstance(address, str) or "://" not in address:
+        raise ConfigError(
+            f"--scheduler {short(address)}: expected a Dask scheduler address such as tcp://HOST:PORT, "
+            "tls://HOST:PORT (or inproc://...)"
+        )
+    parts = urlsplit(address)
+    if parts.scheme not in ("tcp", "tls", "ucx", "ws", "wss", "inproc"):
+        raise ConfigError(f"--scheduler {short(address)}: unknown protocol {parts.scheme!r}: expected tcp:// or tls://")
+    if parts.scheme != "inproc":
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if not parts.hostname or port is None:
+            raise ConfigError(f"--scheduler {short(address)}: expected HOST:PORT after {parts.scheme}://")
+
+
+def dask_client(address: str):
+    """A Dask client (the optional ``dask`` extra) of ``address``, with a bounded connection time and a clear error for
+    an unreachable address or a service that is not a Dask scheduler. ``tls://`` uses
+    the Dask security configuration (``distributed.comm.tls.*``, see docs/security.md)."""
+    check_scheduler_address(address)
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ConfigError(
+            f"--scheduler {address}: Dask is not installed; install the optional extra: pip install 'ehra[dask]'"
+        ) from None
+    import dask
+    from distributed.security import Security
+
+    security = Security()  # from the Dask configuration (distributed.comm.tls.*, docs/security.md)
+    if address.startswith("tls://") and security.get_connection_args("client").get("ssl_context") is None:
+        raise ConfigError(
+            f"--scheduler {address}: tls:// needs a Dask TLS configuration: set distributed.comm.tls.ca-file, "
+            "distributed.comm.tls.client.cert and .key (e.g. DASK_DISTRIBUTED__COMM__TLS__CA_FILE=...; docs/security.md)"
+        )
+    with dask.config.set({"distributed.comm.timeouts.connect": f"{DASK_CONNECT_TIMEOUT_S}s"}):
+        try:
+            return Client(address, timeout=f"{DASK_CONNECT_TIMEOUT_S}s", security=security)
+        except (OSError, TimeoutError) as exc:
+            raise ConfigError(f"--scheduler {address}: cannot connect to a Dask scheduler ({short(str(exc), 300)})") from None
+        except (MemoryError, ValueError, TypeError, EOFError) as exc:
+            raise ConfigError(
+                f"--scheduler {address}: the service there does not speak the Dask protocol "
+                f"({type(exc).__name__}): expected a Dask distributed scheduler"
+            ) from None
+        except Exception as exc:  # distributed raises its own comm errors
+            raise ConfigError(
+                f"--scheduler {address}: cannot use it as a Dask scheduler ({type(exc).__name__}: {short(str(exc), 300)})"
+            ) from None
 
 
 def progress_bar(total: int, desc: str, *, unit: str = "run", initial: int = 0, enabled: bool = True,

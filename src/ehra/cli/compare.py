@@ -11,6 +11,8 @@ at all. The cells are kept in a work folder (default ``.DIR.ehra-compare-work`` 
 
 from __future__ import annotations
 
+from .._pool import check_scheduler_address
+
 
 def configure(p):
     from ..tune.compare import CONTROLLERS, CompareSettings
@@ -31,6 +33,8 @@ def configure(p):
     p.add_argument("--optimiser", choices=list(OPTIMISERS), default=d.optimiser, help=f"(default {d.optimiser})")
     p.add_argument("--space", choices=list(SPACES), default=d.space, help=f"search space (default {d.space})")
     p.add_argument("--jobs", type=int, default=1, help="cells in parallel worker processes (default 1)")
+    p.add_argument("--scheduler", help="a Dask scheduler address (tcp://HOST:PORT, tls://...): the cells run on its "
+                   "workers, which must see the work folder")
     p.add_argument("--work", help="work folder of the cells (default .DIR.ehra-compare-work; kept when given)")
     p.add_argument("--out", required=True, help="report folder (written atomically)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -42,6 +46,8 @@ def main(args) -> int:
     from ..tune.compare import REPORT_FILES, CompareSettings, compare
 
     out = check_out_dir(args.out, "--out", owned=REPORT_FILES)  # before any work
+    if args.scheduler is not None:
+        check_scheduler_address(args.scheduler)
     settings = CompareSettings(
         controllers=tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
         budget=args.budget, repeats=args.repeats, seed=args.seed, eval_seeds=args.eval_seeds,
@@ -58,7 +64,8 @@ def main(args) -> int:
     res = compare(rc.rig, settings, out=out, work=args.work, plant=rc.plant,
                   reference=rc.reference if has_reference else None,
                   disturbance=rc.disturbance if has_reference else None,
-                  config_path=args.config, jobs=args.jobs, progress=not args.no_progress)
+                  config_path=args.config, jobs=args.jobs, scheduler=args.scheduler,
+                  progress=not args.no_progress)
     r = res["ranking"]
     print("ranking (tuned, mean held-out RMSE over the cases [mrad], 95 % interval, vs next):")
     for _, x in r.iterrows():

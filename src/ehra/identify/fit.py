@@ -23,14 +23,16 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
+from .._pool import progress_bar
 from ..errors import ConfigError
+from ..params import replace_path
 from ..plant import get_plant
 from .data import DataError, Record
 from .diagnostics import adequacy, identifiability, validation_scores
-from .model import SIGNAL_UNITS, FitModel, param_specs, simulate_segments
+from .model import SIGNAL_UNITS, SIGNALS, FitModel, param_specs, simulate_segments
 from .problem import (Problem, _advance, _base_rig_of, _block, _chain_initial_states, _default_sigma, _estimate_x0,
                       _sim_rig, hydraulic_frequency, replay, state_from_measurement)
-from .solve import FitError, horizons, run_pass
+from .solve import FitError, PassRecord, horizons, run_pass
 
 __all__ = ["identify", "IdentifyResult", "FitError", "hydraulic_frequency", "state_from_measurement", "replay",
            "simulate_command", "validation_scores", "INPUT_SAMPLING"]
@@ -114,8 +116,6 @@ class IdentifyResult:
 
     def convergence_lines(self) -> list[str]:
         """One line per stage and pass: termination reason, evaluations used and cap."""
-        from .solve import PassRecord
-
         return [PassRecord(**h).summary() for h in self.info.get("passes", [])]
 
     def to_dict(self) -> dict:
@@ -331,55 +331,10 @@ def identify(
     _validate_options(plant, loss, holdout, f_scale, max_nfev, passes, warm_start, input_sampling, load_torque)
     if not (np.isfinite(horizon_growth) and horizon_growth > 1):
         raise ConfigError(f"horizon_growth = {horizon_growth!r}: expected a factor > 1")
+    # --- setup: records, signals, the load's source, the problem
     rig = _base_rig_of(base)
-    records = [records] if isinstance(records, Record) else list(records)
-    validate = [validate] if isinstance(validate, Record) else list(validate)
-    if not records:
-        raise DataError("identify: expected at least one record")
-    kinds = {r.input_kind for r in records + validate}
-    if len(kinds) > 1:
-        raise DataError(f"identify: the records mix input kinds {sorted(kinds)}: expected one")
-    input_kind = kinds.pop()
-    if input_kind == "motor_speed":
-        records = [_hold_input(r, input_sampling) for r in records]
-        validate = [_hold_input(r, input_sampling) for r in validate]
-    if signals is None:
-        signals = ("theta", "dp") if all(r.p1 is not None and r.p2 is not None for r in records + validate) \
-            else ("theta",)
-    signals = tuple(signals)
-    for s in signals:
-        if s not in SIGNAL_UNITS:
-            raise ConfigError(f"signal {s!r}: expected one of {list(SIGNAL_UNITS)}")
-        for r in records + validate:
-            if r.signal(s) is None:
-                raise DataError(f"{r.name}: signal {s!r} is fitted but not logged (map its column(s) with --columns)")
-    loads = {r.load_torque is not None for r in records + validate}
-    if len(loads) > 1:
-        raise DataError("identify: some records have a load torque column and some do not: expected all or none")
-    measured_load = loads.pop()
-    assumptions = []
-    if measured_load:
-        if "load.torque" in params:
-            raise ConfigError("--params load.torque: the records give the load torque (a load_torque column): "
-                              "expected it not identified, or the column not mapped")
-        if load_torque is not None or assume_rig_load:
-            raise ConfigError("--load-torque / --assume-rig-load: the records have a load torque column: expected "
-                              "one source of the load")
-    elif load_torque is not None:
-        from ..params import replace_path
-
-        rig = replace_path(rig, "load.torque", float(load_torque))
-        assumptions.append(f"no load column: a constant load of {float(load_torque):g} N m (--load-torque)")
-    elif assume_rig_load:
-        assumptions.append(f"no load column: the base rig's load.torque {float(rig.load.torque):g} N m assumed "
-                           "(--assume-rig-load)")
-    elif "load.torque" in params:
-        assumptions.append("no load column: a constant load torque identified (load.torque)")
-    else:
-        raise DataError(
-            f"{records[0].name}: no load torque column: expected one mapped (--columns load_torque=COLUMN), or the load "
-            "said (--load-torque VALUE [N m], --assume-rig-load for the base rig's "
-            f"{float(rig.load.torque):g} N m, or --params ...,load.torque to identify it)")
+    records, validate, input_kind, signals = _check_records(records, validate, signals, input_sampling)
+    rig, measured_load, assumptions = _load_source(rig, records + validate, params, load_torque, assume_rig_load)
     if input_kind == "motor_speed":
         assumptions.append(f"motor speed input sampled as '{input_sampling}' (held over each sample as "
                            + ("(u_k + u_k+1)/2)" if input_sampling == "point" else "u_k+1)"))
@@ -389,72 +344,17 @@ def identify(
     fit_recs, held = _split_holdout(records, validate, holdout)
     seg_samples = max(20, int(round(segment_duration / records[0].dt))) if segment_duration else None
     blocks = [_block(r, plant, sim_rig, signals, seg_samples) for r in fit_recs]
-    dts = [r.dt for r in fit_recs]
 
-    # --- solve: growing horizon, then the passes over the whole records
-    # Levenberg-Marquardt (MINPACK) converges in far fewer evaluations than the bounded
-    # trust-region methods on the multiple-shooting problems here (docs/identification.md);
-    # it takes no bounds or robust loss, so those use scipy's 'dogbox'
-    method = "lm" if loss == "linear" and not bounds else "dogbox"
-    sigma = _default_sigma(rig, signals)
-    n_warm = int(round(warm_start / fit_recs[0].dt)) if warm_start else 0
-    stages = horizons(n_warm, min(r.n for r in fit_recs), horizon_growth)
-    bar = None
-    if progress:
-        from .._pool import progress_bar
-
-        bar = progress_bar(max_nfev * (len(stages) + max(1, passes)), "identify", unit="eval")
-    history = []
-    q = np.zeros(len(specs))
-
-    def watch(prob, label):
-        if bar is not None:
-            def on_eval(cost):
-                bar.update(1)
-                bar.set_postfix_str(f"{label}, cost {cost:.4g}", refresh=False)
-            prob.on_eval = on_eval
-
-    try:
-        for h in stages:
-            sub = [r.slice(0, min(h, r.n)) for r in fit_recs]
-            blocks_h = [_block(r, plant, sim_rig, signals, seg_samples) for r in sub]
-            if any(b.m > 1 for b in blocks_h):
-                _chain_initial_states(model, sim_rig, blocks_h, dts, q)
-            prob_h = Problem(model, sim_rig, blocks_h, sigma, 10.0, dts)
-            watch(prob_h, f"horizon {h * fit_recs[0].dt:g} s")
-            z_h = prob_h.z0()
-            z_h[: len(specs)] = q
-            z_h, _, rec = run_pass(prob_h, z_h, specs, method, loss, f_scale, max_nfev,
-                                   f"horizon {h * fit_recs[0].dt:g} s", True)
-            if bar is not None:
-                bar.update(max_nfev - min(rec.nfev, max_nfev))
-            history.append(rec)
-            q = z_h[: len(specs)]
-        if any(b.m > 1 for b in blocks):
-            _chain_initial_states(model, sim_rig, blocks, dts, q)
-        prob = Problem(model, sim_rig, blocks, sigma, 10.0, dts)
-        z = prob.z0()
-        z[: len(specs)] = q
-        for p in range(max(1, passes)):
-            watch(prob, f"pass {p + 1}")
-            z, method, rec = run_pass(prob, z, specs, method, loss, f_scale, max_nfev, f"pass {p + 1}", False)
-            if bar is not None:
-                bar.update(max_nfev - min(rec.nfev, max_nfev))
-            history.append(rec)
-            if p < passes - 1:
-                prob.set_sigma({s: max(v, 1e-12) for s, v in _residual_sigma(prob, z, signals, loss).items()})
-    finally:
-        if bar is not None:
-            bar.close()
-    prob.on_eval = None
+    # --- solve
+    prob, z, history = _solve(model, sim_rig, plant, fit_recs, blocks, seg_samples, _default_sigma(rig, signals),
+                              loss=loss, f_scale=f_scale, bounds=bounds, max_nfev=max_nfev, passes=passes,
+                              warm_start=warm_start, horizon_growth=horizon_growth, progress=progress)
     converged = all(h.converged for h in history if not h.stage)
 
     # --- uncertainty
     est, sd, ci, corr, ident, s2, n_data = _uncertainty(prob, z, specs, loss, f_scale, rig, plant)
     q = z[: len(specs)]
     init = np.array([s.initial for s in specs])
-    from ..params import replace_path
-
     fitted = rig
     for s, v in zip(specs, est):
         fitted = replace_path(fitted, s.name, float(v))  # validated on construction
@@ -481,6 +381,127 @@ def identify(
         sigma=dict(prob.sigma), identifiability=ident, fit_scores=fit_scores, validation=val_scores, info=info,
         traces=traces,
     )
+
+
+def _check_records(records, validate, signals, input_sampling):
+    """Setup, records: (fit records, validation records, their one input kind, the fitted
+    signals), a measured motor speed input held as ``input_sampling`` says; bad records
+    are a :class:`DataError` naming the record."""
+    records = [records] if isinstance(records, Record) else list(records)
+    validate = [validate] if isinstance(validate, Record) else list(validate)
+    if not records:
+        raise DataError("identify: expected at least one record")
+    kinds = {r.input_kind for r in records + validate}
+    if len(kinds) > 1:
+        raise DataError(f"identify: the records mix input kinds {sorted(kinds)}: expected one")
+    input_kind = kinds.pop()
+    if input_kind == "motor_speed":
+        records = [_hold_input(r, input_sampling) for r in records]
+        validate = [_hold_input(r, input_sampling) for r in validate]
+    if signals is None:
+        signals = ("theta", "dp") if all(r.p1 is not None and r.p2 is not None for r in records + validate) \
+            else ("theta",)
+    signals = tuple(signals)
+    for s in signals:
+        if s not in SIGNAL_UNITS:
+            raise ConfigError(f"signal {s!r}: expected one of {list(SIGNAL_UNITS)}")
+        for r in records + validate:
+            if r.signal(s) is None:
+                raise DataError(f"{r.name}: signal {s!r} is fitted but not logged (map its column(s) with --columns)")
+    return records, validate, input_kind, signals
+
+
+def _load_source(rig, records, params, load_torque, assume_rig_load):
+    """Setup, the load: (rig, whether the records measure the load, the stated
+    assumptions). Exactly one source of the load torque: a column of every record, the
+    ``load_torque`` option, the base rig's (``assume_rig_load``), or ``load.torque``
+    among the identified ``params``."""
+    loads = {r.load_torque is not None for r in records}
+    if len(loads) > 1:
+        raise DataError("identify: some records have a load torque column and some do not: expected all or none")
+    measured_load = loads.pop()
+    assumptions = []
+    if measured_load:
+        if "load.torque" in params:
+            raise ConfigError("--params load.torque: the records give the load torque (a load_torque column): "
+                              "expected it not identified, or the column not mapped")
+        if load_torque is not None or assume_rig_load:
+            raise ConfigError("--load-torque / --assume-rig-load: the records have a load torque column: expected "
+                              "one source of the load")
+    elif load_torque is not None:
+        rig = replace_path(rig, "load.torque", float(load_torque))
+        assumptions.append(f"no load column: a constant load of {float(load_torque):g} N m (--load-torque)")
+    elif assume_rig_load:
+        assumptions.append(f"no load column: the base rig's load.torque {float(rig.load.torque):g} N m assumed "
+                           "(--assume-rig-load)")
+    elif "load.torque" in params:
+        assumptions.append("no load column: a constant load torque identified (load.torque)")
+    else:
+        raise DataError(
+            f"{records[0].name}: no load torque column: expected one mapped (--columns load_torque=COLUMN), or the load "
+            "said (--load-torque VALUE [N m], --assume-rig-load for the base rig's "
+            f"{float(rig.load.torque):g} N m, or --params ...,load.torque to identify it)")
+    return rig, measured_load, assumptions
+
+
+def _solve(model, sim_rig, plant, fit_recs, blocks, seg_samples, sigma, *, loss, f_scale, bounds, max_nfev, passes,
+           warm_start, horizon_growth, progress):
+    """Solve: the growing-horizon stages, then the passes over the whole records with
+    re-estimated noise levels; (the whole-record problem, its optimum, the stage and
+    pass records)."""
+    # Levenberg-Marquardt (MINPACK) converges in far fewer evaluations than the bounded
+    # trust-region methods on the multiple-shooting problems here (docs/identification.md);
+    # it takes no bounds or robust loss, so those use scipy's 'dogbox'
+    method = "lm" if loss == "linear" and not bounds else "dogbox"
+    signals = model.signals
+    dts = [r.dt for r in fit_recs]
+    n_warm = int(round(warm_start / fit_recs[0].dt)) if warm_start else 0
+    stages = horizons(n_warm, min(r.n for r in fit_recs), horizon_growth)
+    bar = progress_bar(max_nfev * (len(stages) + max(1, passes)), "identify", unit="eval") if progress else None
+    history = []
+    q = np.zeros(len(model.specs))
+
+    def watch(prob, label):
+        if bar is not None:
+            def on_eval(cost):
+                bar.update(1)
+                bar.set_postfix_str(f"{label}, cost {cost:.4g}", refresh=False)
+            prob.on_eval = on_eval
+
+    try:
+        for h in stages:
+            sub = [r.slice(0, min(h, r.n)) for r in fit_recs]
+            blocks_h = [_block(r, plant, sim_rig, signals, seg_samples) for r in sub]
+            if any(b.m > 1 for b in blocks_h):
+                _chain_initial_states(model, sim_rig, blocks_h, dts, q)
+            prob_h = Problem(model, sim_rig, blocks_h, sigma, 10.0, dts)
+            watch(prob_h, f"horizon {h * fit_recs[0].dt:g} s")
+            z_h = prob_h.z0()
+            z_h[: len(q)] = q
+            z_h, _, rec = run_pass(prob_h, z_h, model.specs, method, loss, f_scale, max_nfev,
+                                   f"horizon {h * fit_recs[0].dt:g} s", True)
+            if bar is not None:
+                bar.update(max_nfev - min(rec.nfev, max_nfev))
+            history.append(rec)
+            q = z_h[: len(q)]
+        if any(b.m > 1 for b in blocks):
+            _chain_initial_states(model, sim_rig, blocks, dts, q)
+        prob = Problem(model, sim_rig, blocks, sigma, 10.0, dts)
+        z = prob.z0()
+        z[: len(q)] = q
+        for p in range(max(1, passes)):
+            watch(prob, f"pass {p + 1}")
+            z, method, rec = run_pass(prob, z, model.specs, method, loss, f_scale, max_nfev, f"pass {p + 1}", False)
+            if bar is not None:
+                bar.update(max_nfev - min(rec.nfev, max_nfev))
+            history.append(rec)
+            if p < passes - 1:
+                prob.set_sigma({s: max(v, 1e-12) for s, v in _residual_sigma(prob, z, signals, loss).items()})
+    finally:
+        if bar is not None:
+            bar.close()
+    prob.on_eval = None
+    return prob, z, history
 
 
 def _uncertainty(prob, z, specs, loss, f_scale, rig, plant):
@@ -616,8 +637,6 @@ def simulate_command(rig, t, u, plant: str = "hifi", load_torque=None, x0=None) 
         ``t`` and the true signals ``theta`` [rad], ``dp``, ``p1``, ``p2`` [Pa],
         ``motor_speed`` [rad/s], each (n,).
     """
-    from .model import SIGNALS
-
     rig = _base_rig_of(rig)
     t = np.asarray(t, float)
     u = np.asarray(u, float)

@@ -47,10 +47,12 @@ import json
 import math
 import os
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from .._pool import dask_client, progress_bar, run_tasks
 from ..errors import ConfigError
 from .comparereport import write_report
 from .optimise import TuneSettings
@@ -277,6 +279,11 @@ def _run_cell(controller, repeat, settings, rig, plant, reference, evaluation, w
     return name
 
 
+def _run_cell_task(args, cell):
+    """:func:`_run_cell` of ``cell = (controller, repeat)`` (a task of :func:`ehra._pool.run_tasks`)."""
+    return _run_cell(*cell, *args, progress=False)
+
+
 def _cell_done(work: Path, name: str) -> bool:
     return all((work / "cells" / f"{name}.{ext}").is_file() for ext in ("csv", "json", "toml"))
 
@@ -334,7 +341,7 @@ def rank(runs, gains: str = "tuned"):
 
 def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=None, plant: str = "hifi",
             reference=None, disturbance=None, config_path: str | None = None, jobs: int = 1,
-            progress: bool = True, callback=None):
+            scheduler: str | None = None, progress: bool = True, callback=None):
     """Run the comparison (module docstring) and write the report folder ``out``.
 
     Parameters
@@ -352,6 +359,11 @@ def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=Non
         The rig file, for the replay commands.
     jobs : int
         Cells run in parallel worker processes (``ehra._pool``).
+    scheduler : str, optional
+        Address of a Dask scheduler (``tcp://HOST:PORT``, ``tls://...``): the cells run on
+        its workers instead (``jobs`` then does not apply). Each cell writes its results
+        to the work folder, so the workers must see it (one machine, or a shared file
+        system); a cell that did not finish is run again by the next call.
     callback : callable, optional
         ``callback(cell_name)`` after each finished cell (tests interrupt here).
 
@@ -363,7 +375,6 @@ def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=Non
     import pandas as pd
 
     from .._atomic import check_out_dir
-    from .._pool import progress_bar
     from .optimise import acceptance_scenarios
     from .scenarios import check_disjoint, training_set
 
@@ -379,43 +390,28 @@ def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=Non
                                     st.train_amplitude, st.train_speed_share), evaluation)
         if st.accept_duration > 0:
             check_disjoint(acceptance_scenarios(rig, st), evaluation)
-    _open_work(work, _fingerprint(settings, rig, reference, disturbance))
-    cells = [(c, r) for c in settings.controllers for r in range(settings.repeats)]
-    todo = [(c, r) for c, r in cells if not _cell_done(work, _cell_name(c, r))]
-    bar = progress_bar(len(cells), "compare", unit="cell", initial=len(cells) - len(todo), enabled=progress)
-    t0 = time.perf_counter()
-    args = (settings, rig, plant, reference, evaluation, work)
+    client = dask_client(scheduler) if scheduler else None  # before anything is written
     try:
-        if jobs == 1:
-            for c, r in todo:
-                name = _run_cell(c, r, *args, progress=False)
+        _open_work(work, _fingerprint(settings, rig, reference, disturbance))
+        cells = [(c, r) for c in settings.controllers for r in range(settings.repeats)]
+        todo = [(c, r) for c, r in cells if not _cell_done(work, _cell_name(c, r))]
+        bar = progress_bar(len(cells), "compare", unit="cell", initial=len(cells) - len(todo), enabled=progress)
+        t0 = time.perf_counter()
+        cell = partial(_run_cell_task, (settings, rig, plant, reference, evaluation, work))
+        key = None if client is None else (lambda t: f"ehra-compare-{_cell_name(*t)}-{time.time_ns()}")
+        try:
+            for _, name in run_tasks(cell, todo, jobs, client=client, key=key):
                 if bar is not None:
                     bar.set_postfix(last=name)
                     bar.update(1)
                 if callback is not None:
                     callback(name)
-        else:
-            from concurrent.futures import as_completed
-
-            from .._pool import process_pool, stop_pool
-
-            pool = process_pool(jobs)
-            try:
-                futs = [pool.submit(_run_cell, c, r, *args, False) for c, r in todo]
-                for f in as_completed(futs):
-                    name = f.result()
-                    if bar is not None:
-                        bar.set_postfix(last=name)
-                        bar.update(1)
-                    if callback is not None:
-                        callback(name)
-            except BaseException:
-                stop_pool(pool)
-                raise
-            pool.shutdown()
+        finally:
+            if bar is not None:
+                bar.close()
     finally:
-        if bar is not None:
-            bar.close()
+        if client is not None:
+            client.close()
     wall = time.perf_counter() - t0
     runs = pd.concat([pd.read_csv(work / "cells" / f"{_cell_name(c, r)}.csv") for c, r in cells], ignore_index=True)
     infos = {_cell_name(c, r): json.loads((work / "cells" / f"{_cell_name(c, r)}.json").read_text()) for c, r in cells}

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..._pool import run_tasks
+from ..._pool import DASK_CONNECT_TIMEOUT_S, dask_client, run_tasks
 from ...errors import ConfigError, EhraError, short
 from .spec import STATUS_FAILED, STATUS_OK, SweepStudy
 from .scenarios import Chunk, build_scenario, plan_chunks, scenario_table
@@ -188,65 +188,6 @@ class _Progress:
             self.bar.close()
 
 
-DASK_CONNECT_TIMEOUT_S = 10
-
-
-def _check_scheduler_address(address: str) -> None:
-    from urllib.parse import urlsplit
-
-    if not isinstance(address, str) or "://" not in address:
-        raise ConfigError(
-            f"--scheduler {short(address)}: expected a Dask scheduler address such as tcp://HOST:PORT, "
-            "tls://HOST:PORT (or inproc://...)"
-        )
-    parts = urlsplit(address)
-    if parts.scheme not in ("tcp", "tls", "ucx", "ws", "wss", "inproc"):
-        raise ConfigError(f"--scheduler {short(address)}: unknown protocol {parts.scheme!r}: expected tcp:// or tls://")
-    if parts.scheme != "inproc":
-        try:
-            port = parts.port
-        except ValueError:
-            port = None
-        if not parts.hostname or port is None:
-            raise ConfigError(f"--scheduler {short(address)}: expected HOST:PORT after {parts.scheme}://")
-
-
-def _dask_client(address: str):
-    """A Dask client of ``address``, with a bounded connection time and a clear error for
-    an unreachable address or a service that is not a Dask scheduler. ``tls://`` uses
-    the Dask security configuration (``distributed.comm.tls.*``, see docs/security.md)."""
-    _check_scheduler_address(address)
-    try:
-        from distributed import Client
-    except ImportError:
-        raise ConfigError(
-            f"--scheduler {address}: Dask is not installed; install the optional extra: pip install 'ehra[dask]'"
-        ) from None
-    import dask
-    from distributed.security import Security
-
-    security = Security()  # from the Dask configuration (distributed.comm.tls.*, docs/security.md)
-    if address.startswith("tls://") and security.get_connection_args("client").get("ssl_context") is None:
-        raise ConfigError(
-            f"--scheduler {address}: tls:// needs a Dask TLS configuration: set distributed.comm.tls.ca-file, "
-            "distributed.comm.tls.client.cert and .key (e.g. DASK_DISTRIBUTED__COMM__TLS__CA_FILE=...; docs/security.md)"
-        )
-    with dask.config.set({"distributed.comm.timeouts.connect": f"{DASK_CONNECT_TIMEOUT_S}s"}):
-        try:
-            return Client(address, timeout=f"{DASK_CONNECT_TIMEOUT_S}s", security=security)
-        except (OSError, TimeoutError) as exc:
-            raise ConfigError(f"--scheduler {address}: cannot connect to a Dask scheduler ({short(str(exc), 300)})") from None
-        except (MemoryError, ValueError, TypeError, EOFError) as exc:
-            raise ConfigError(
-                f"--scheduler {address}: the service there does not speak the Dask protocol "
-                f"({type(exc).__name__}): expected a Dask distributed scheduler"
-            ) from None
-        except Exception as exc:  # distributed raises its own comm errors
-            raise ConfigError(
-                f"--scheduler {address}: cannot use it as a Dask scheduler ({type(exc).__name__}: {short(str(exc), 300)})"
-            ) from None
-
-
 def run_study(
     study: SweepStudy,
     out,
@@ -304,7 +245,7 @@ def run_study(
         raise ConfigError(f"--out {str(out)!r} is a file: expected a study folder")
     table = scenario_table(study)
     chunks = plan_chunks(study, table)
-    client = _dask_client(scheduler) if scheduler else None  # before anything is written
+    client = dask_client(scheduler) if scheduler else None  # before anything is written
     try:
         existed = out.exists()
         try:
@@ -415,21 +356,9 @@ def _run_pool(study, todo, jobs, finished, errors, retries, log):
 
 
 def _run_dask(study, todo, client, finished, errors):
-    from distributed import as_completed
-
-    futures = {}
-    for c in todo:
-        f = client.submit(run_chunk, study, c, pure=False, key=f"ehra-{study.hash}-{c.id}-{time.time_ns()}")
-        futures[f] = c
-    try:
-        for fut in as_completed(list(futures)):
-            chunk = futures[fut]
-            try:
-                rows = fut.result()
-            except Exception as exc:
-                errors[chunk.id] = f"{type(exc).__name__}: {exc}"
-                continue
+    for chunk, rows in run_tasks(partial(run_chunk, study), todo, client=client, catch=True,
+                                 key=lambda c: f"ehra-{study.hash}-{c.id}-{time.time_ns()}"):
+        if isinstance(rows, Exception):
+            errors[chunk.id] = f"{type(rows).__name__}: {rows}"
+        else:
             finished(chunk, rows)
-    except BaseException:
-        client.cancel(list(futures))
-        raise
