@@ -26,12 +26,11 @@ TUNED_FILE = Path(__file__).parent / "data" / "tuned_family.txt"
 #: reference: the open gaps of issue 23, each with why (docs/controllers.md, "Defaults
 #: against tuned"). The test fails when one closes, so the list cannot go stale.
 KNOWN_GAPS = {
-    ("light-stiff", "pid"): "PI at the design model's 7-dB margin: K is bounded by the resonance's damping "
-                            "(zeta_h 0.033); the tuned PID leans on damping only the hifi plant has",
-    ("high-leakage", "pid"): "as light-stiff: the tuned PID's integral corner sits far above its crossover",
-    ("light-stiff", "fpid"): "the rule's phase-margin test binds, not the gain margin (kp equal at 7 and 10 dB)",
-    ("slow-drive", "fpid"): "25-ms drive: the sampled model with drive lag limits K; the tuned FPID runs at "
-                            "margins the model does not confirm",
+    ("default", "pid"): "PI at the 7-dB margin of the rules' plant (design model + pump leakage): K is bounded "
+                        "by the resonance's damping (zeta 0.058); the shipped tuned PID (data/tuned) is unstable "
+                        "on that plant (linearised: GM -1.4 dB; simulated with only the pump leakage and the drive "
+                        "lag on: unstable) and leans on the hifi plant's nonlinear effects",
+    ("slow-drive", "pid"): "as default (the same hydraulics); the 25-ms drive lag takes phase at the crossover",
 }
 
 

@@ -22,6 +22,10 @@ Plants (``plant``):
 * ``"design+drive"`` (default): the design model with the drive's first-order speed
   lag (the high-fidelity plant with every other effect off, which equals the design
   model, tested): what a real servo drive adds to every loop;
+* ``"design+pump-leak+drive"``, ``"design+pump-leak"``: the same with (and without) the
+  drive lag, plus the pump's cross-port leakage (``Effects.pump_leakage``, linear in the
+  pressure difference): the plant the PID-type design rules are shaped on
+  (:mod:`ehra.controllers.design`);
 
 Controllers with a learning memory linearise with learning off (no periodic reference).
 """
@@ -56,7 +60,7 @@ NEUTRAL_TOL = 1e-9
 (a learning memory that is off, the pressure-sum mode of the two-chamber plant without
 external leakage) sit exactly on the unit circle."""
 
-PLANTS = ("design+drive", "design")
+PLANTS = ("design+drive", "design", "design+pump-leak+drive", "design+pump-leak")
 
 
 def _plant_rig(rig: Rig, plant: str):
@@ -66,7 +70,12 @@ def _plant_rig(rig: Rig, plant: str):
     rig = dataclasses.replace(rig, sensors=sensors)
     if plant == "design":
         return get_plant("design"), rig
-    return get_plant("hifi"), dataclasses.replace(rig, effects=dataclasses.replace(Effects.none(), drive=True))
+    effects = Effects.none()
+    if plant != "design+pump-leak":
+        effects = dataclasses.replace(effects, drive=True)
+    if "pump-leak" in plant:
+        effects = dataclasses.replace(effects, pump_leakage=True)
+    return get_plant("hifi"), dataclasses.replace(rig, effects=effects)
 
 
 def _is_float(leaf) -> bool:
@@ -85,7 +94,7 @@ def loop_system(rig=None, controller="pid", gains=None, *, plant: str = "design+
         Registered controller name.
     gains : dict or gains dataclass, optional
         Overrides of the controller's defaults (rig-derived where documented).
-    plant : {'design+drive', 'design'}
+    plant : {'design+drive', 'design', 'design+pump-leak+drive', 'design+pump-leak'}
     theta0 : float
         Operating angle [rad].
     delay_steps : int
@@ -108,7 +117,10 @@ def loop_system(rig=None, controller="pid", gains=None, *, plant: str = "design+
     dt = float(rig.control.sample_time)
     tl = float(rig.load.torque)
     d = rig.design()
-    u0 = float(rig.actuator.internal_leakage) * (tl / float(d.displacement)) / float(d.pump_displacement)
+    leak = float(rig.actuator.internal_leakage)
+    if model.name == "hifi" and prig.effects.pump_leakage:
+        leak += float(rig.pump.leakage_coefficient)
+    u0 = leak * (tl / float(d.displacement)) / float(d.pump_displacement)
     x0 = model.initial_state(prig, theta0, tl)
     if model.name == "hifi":
         x0 = x0.at[4].set(u0)

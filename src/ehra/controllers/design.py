@@ -3,8 +3,8 @@
 Every gain field whose default is ``None`` is computed here from the rig when the
 controller's ``make_params`` runs (an explicit value always wins). The rules use the
 figures of :func:`rig_numbers` -- the design model's hydraulic natural frequency and
-damping at mid stroke, the drive time constant, the sample time and the loop delay --
-and are documented with their measured margins in ``docs/controllers.md`` ("Design
+damping at mid stroke, the pump's cross-port leakage, the drive time constant, the sample
+time and the loop delay -- and are documented with their measured margins in ``docs/controllers.md`` ("Design
 rules"). :func:`ehra.margins.margins` checks the result on the linearised sampled loop
 (``tests/test_margins.py``, ``tests/test_rig_family.py``).
 
@@ -27,8 +27,10 @@ __all__ = [
     "pi_loop_gain",
     "GM_TARGET_DB",
     "PM_TARGET_DEG",
+    "DESIGN_GM_FLOOR_DB",
     "INTEGRAL_RATIO",
-    "PID_INTEGRAL_RATIO",
+    "PID_INTEGRAL_RATIOS",
+    "integrator_phase_margin",
     "DELAY_SAMPLES",
     "ZETA_TARGET",
     "fill",
@@ -44,25 +46,40 @@ __all__ = [
 ]
 
 GM_TARGET_DB = 7.0
-"""Gain margin [dB] the PID-type rules aim at on the sampled design model with and without
-drive lag, with delay: 1 dB above the 6 dB the sampled loop is required to keep
+"""Gain margin [dB] the PID-type rules aim at on their plant (the sampled design model with
+the pump's cross-port leakage, :func:`_plant_ss`) with and without drive lag, with delay:
+1 dB above the 6 dB the sampled loop is required to keep
 (``tests/test_margins.py``). The loop gain of a PI(D) on the angle error is bounded by the
 hydraulic resonance (``K <~ 2 zeta_h w_h / GM``), so every dB costs 12 % of the bandwidth;
 measured on the rig family (3-s 0.5-Hz sinusoid), 10 -> 7 dB lowered FPID's RMSE by 0-36 %
 (``docs/controllers.md``). FPID's fuzzy schedule is covered: its rule checks the largest
 scheduled gain."""
 
-PM_TARGET_DEG = 45.0
-"""Phase margin [deg] the PID-type rules aim at."""
+DESIGN_GM_FLOOR_DB = 2.0
+"""Gain margin [dB] the PID-type rules keep on the design model *without* the pump's
+leakage (a tighter pump or thicker oil than the rating; the controllers' own model): the
+loop must be stable there at every gain factor up to this (measured on the family: without
+it the PID rule's default on ``big-actuator`` has -2.3 dB there, docs/controllers.md)."""
+
+PM_TARGET_DEG = 30.0
+"""Phase margin [deg] the PID-type rules aim at: the 30 deg the sampled loop is required to
+keep (``tests/test_margins.py``). A PI(D) on the angle error has its gain bounded by the
+hydraulic resonance (:data:`GM_TARGET_DB`); the phase margin is what its integral corner
+(PID, :data:`PID_INTEGRAL_RATIOS`) and the pressure feedback against the drive lag (FPID,
+:func:`pressure_feedback_gain`) spend to track. Measured on the rig family (3-s 0.5-Hz
+sinusoid), 45 -> 30 deg: docs/controllers.md ("Defaults against tuned")."""
 
 INTEGRAL_RATIO = 5.0
 """FPID: integral corner ``ki/kp = K / INTEGRAL_RATIO`` (``K = kp D_p/D_a`` the loop gain)."""
 
-PID_INTEGRAL_RATIO = 1.0
-"""PID / PIDFF: integral corner ``ki/kp = K / PID_INTEGRAL_RATIO`` = the loop gain. For the
-integrating plant ``L = K (1 + w_i/s) / s`` puts the crossover at ``1.27 K`` with 52 deg of
-phase margin, and the load sag decays at ``K`` instead of ``K/5`` (measured on the family:
-the PM test does not lower ``K``; for FPID the same corner cut ``K`` 1.5-5x, so FPID keeps 5)."""
+PID_INTEGRAL_RATIOS = (1.0, 0.7, 0.5, 0.35)
+"""PID / PIDFF: the candidate ratios ``K / w_i`` of loop gain to integral corner
+(``ki/kp = w_i = K / ratio``); the rule takes the one whose largest passing ``K`` gives the
+largest acceleration constant ``K w_i = K^2 / ratio`` (the low-frequency loop gain
+``L ~ K w_i / s^2`` that sets the error on a slow reference and the decay of the load sag).
+Below 1 the corner sits above the loop gain: a type-2 loop whose phase margin is at most
+:func:`integrator_phase_margin` of the ratio."""
+
 
 DELAY_SAMPLES = 1.5
 """Loop delay the rules allow for, in samples: half a sample of zero-order hold plus one
@@ -104,6 +121,9 @@ def rig_numbers(rig) -> dict:
             "so no default gain can follow it (give every gain explicitly, or a physical rig)"
         )
     dt = _f(rig.control.sample_time)
+    # the pump's cross-port leakage (its volumetric efficiency): linear in the pressure
+    # difference like the cross-vane leakage, in every hifi run that does not switch it off
+    pump_leak = _f(rig.pump.leakage_coefficient) if rig.effects.pump_leakage else 0.0
     return {
         "beta_design": _f(rig.design_bulk_modulus()),
         "w_h": w_h,
@@ -112,6 +132,7 @@ def rig_numbers(rig) -> dict:
         "pump_ratio": _f(d.pump_displacement) / _f(d.displacement),
         "visc_rate": b,
         "leak_rate": c,
+        "pump_leak_rate": f0 * pump_leak * _f(d.inertia) / _f(d.displacement),
         "tau_drive": _f(rig.drive.time_constant),
         "sample_time": dt,
         "t_delay": DELAY_SAMPLES * dt,
@@ -122,13 +143,16 @@ def rig_numbers(rig) -> dict:
 
 
 def _plant_ss(n: dict, drive: bool):
-    """Sampled design model (ZOH at ``dt``) with or without the drive lag, plus one sample
-    of command delay: states ``[theta, omega, x3, (w_motor), u_delayed]``, input the
-    command, measured ``theta`` and ``x3``. Returns ``(A, B, c_theta, c_x3)`` (numpy)."""
+    """The rules' plant: the design model with the pump's cross-port leakage added to the
+    cross-vane leakage (``c + pump_leak_rate``: the linear part of the high-fidelity plant),
+    sampled (ZOH at ``dt``), with or without the drive lag, plus one sample of command
+    delay: states ``[theta, omega, x3, (w_motor), u_delayed]``, input the command, measured
+    ``theta`` and ``x3``. Returns ``(A, B, c_theta, c_x3)`` (numpy)."""
     from scipy.linalg import expm
 
-    b, c, g0, dt = n["visc_rate"], n["leak_rate"], n["g0"], n["sample_time"]
-    fda = n["w_h"] ** 2 - b * c  # f(0) D_a
+    b, g0, dt = n["visc_rate"], n["g0"], n["sample_time"]
+    fda = n["w_h"] ** 2 - b * n["leak_rate"]  # f(0) D_a
+    c = n["leak_rate"] + n["pump_leak_rate"]
     if drive:
         tau = n["tau_drive"]
         a = np.array([[0, 1, 0, 0], [0, -b, 1, 0], [0, -fda, -c, g0], [0, 0, 0, -1 / tau]], float)
@@ -196,43 +220,78 @@ def _loop_ss(n: dict, drive: bool, kp: float, ki: float, kd: float = 0.0, tf: fl
     return A, B, C
 
 
+@functools.lru_cache(maxsize=512)
+def _resolvent(key: tuple, drive: bool, tf: float, tau_pf: float):
+    """``(zI - A)^-1 B`` of :func:`_loop_ss` on the rules' frequency grid (2000 log-spaced
+    points from ``1e-3 w_h`` to Nyquist): ``A`` and ``B`` do not depend on the gains (only
+    ``C`` does), so one solve serves every gain the rules try."""
+    n = dict(key)
+    A, B, _ = _loop_ss(n, drive, 0.0, 0.0, 0.0, tf, 0.0, tau_pf)
+    dt = n["sample_time"]
+    w = np.logspace(math.log10(1e-3 * n["w_h"]), math.log10(0.999 * math.pi / dt), 2000)
+    z = np.exp(1j * w * dt)
+    M = z[:, None, None] * np.eye(A.shape[0])[None] - A[None]
+    X = np.linalg.solve(M, np.broadcast_to(B[:, None], (len(z), A.shape[0], 1)))[..., 0]
+    X.setflags(write=False)
+    return X
+
+
 def _rho(A, B, C, a):
     return float(np.max(np.abs(np.linalg.eigvals(A + a * np.outer(B, C)))))
 
 
-def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0, gm_db=GM_TARGET_DB) -> bool:
-    """The sampled loop (with and without the drive lag) is stable at the gain, at every
-    gain factor up to ``gm_db`` (default :data:`GM_TARGET_DB`), and keeps :data:`PM_TARGET_DEG`."""
+def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0, gm_db=GM_TARGET_DB, pm_deg=None) -> bool:
+    """The sampled loop on the rules' plant (:func:`_plant_ss`, with and without the drive
+    lag) is stable at the gain, at every gain factor up to ``gm_db`` (default
+    :data:`GM_TARGET_DB`), and keeps ``pm_deg`` of phase margin (default
+    :data:`PM_TARGET_DEG`); without the pump's leakage it is stable up to
+    :data:`DESIGN_GM_FLOOR_DB`."""
     gm_t = 10 ** (gm_db / 20.0)
-    dt = n["sample_time"]
-    w = np.logspace(math.log10(1e-3 * n["w_h"]), math.log10(0.999 * math.pi / dt), 2000)
-    z = np.exp(1j * w * dt)
+    pm_t = PM_TARGET_DEG if pm_deg is None else pm_deg
     for drive in (True, False):
         A, B, C = _loop_ss(n, drive, kp, ki, kd, tf, kpf, tau_pf)
         for a in (1.0, 0.5 * (1.0 + gm_t), gm_t):
             if _rho(A, B, C, a) >= 1.0:
                 return False
+    if n["pump_leak_rate"] > 0.0:  # and without the pump's leakage: DESIGN_GM_FLOOR_DB
+        n0 = {**n, "pump_leak_rate": 0.0}
+        for drive in (True, False):
+            A, B, C = _loop_ss(n0, drive, kp, ki, kd, tf, kpf, tau_pf)
+            for a in (1.0, 10 ** (DESIGN_GM_FLOOR_DB / 20.0)):
+                if _rho(A, B, C, a) >= 1.0:
+                    return False
+    for drive in (True, False):
+        A, B, C = _loop_ss(n, drive, kp, ki, kd, tf, kpf, tau_pf)
         # phase margin on the frequency response of L = -C (zI - A)^-1 B
-        M = z[:, None, None] * np.eye(A.shape[0])[None] - A[None]
-        L = -(np.linalg.solve(M, np.broadcast_to(B[:, None], (len(z), A.shape[0], 1)))[..., 0] @ C)
+        L = -(_resolvent(_key(n), drive, float(tf), float(tau_pf)) @ C)
         k = np.nonzero(np.diff(np.sign(np.abs(L) - 1.0)) != 0)[0]
         for i in k:
-            if abs(math.degrees(np.angle(-L[i]))) < PM_TARGET_DEG:
+            if abs(math.degrees(np.angle(-L[i]))) < pm_t:
                 return False
     return True
 
 
+def _largest_gain(n: dict, kpf, tau_pf, kd_time, tf, ratio, gm_db, pm_deg, k_min=0.0):
+    """The descending scan of :func:`pi_loop_gain`; ``None`` if no value down to
+    ``max(k_min, 1e-4 w_h)`` passes."""
+    for K in n["w_h"] * np.logspace(math.log10(3.0), -4.0, 80):
+        if K < k_min:
+            return None
+        kp = K / n["pump_ratio"]
+        if _ok(n, kp, kp * K / ratio, kp * kd_time, tf, kpf, tau_pf, gm_db, pm_deg):
+            return float(K)
+    return None
+
+
 def pi_loop_gain(n: dict, kpf: float = 0.0, tau_pf: float = 1.0, kd_time: float = 0.0, tf: float = 0.0,
-                 ratio: float = INTEGRAL_RATIO, gm_db: float = GM_TARGET_DB) -> float:
+                 ratio: float = INTEGRAL_RATIO, gm_db: float = GM_TARGET_DB, pm_deg: float | None = None) -> float:
     """Largest loop gain ``K = kp D_p/D_a`` [1/s] of the PI law ``kp e + (kp K/ratio) int e``
     (with an optional derivative ``kd = kp kd_time`` and high-passed pressure feedback
-    ``kpf``) for which :func:`_ok` holds at ``gm_db``: a descending scan over 80 log-spaced
-    values from ``3 w_h`` down to ``1e-4 w_h``; the first that passes."""
-    for K in n["w_h"] * np.logspace(math.log10(3.0), -4.0, 80):
-        kp = K / n["pump_ratio"]
-        if _ok(n, kp, kp * K / ratio, kp * kd_time, tf, kpf, tau_pf, gm_db):
-            return float(K)
-    return float(1e-4 * n["w_h"])
+    ``kpf``) for which :func:`_ok` holds at ``gm_db`` and ``pm_deg``: a descending scan over
+    80 log-spaced values from ``3 w_h`` down to ``1e-4 w_h``; the first that passes (the
+    last if none does)."""
+    K = _largest_gain(n, kpf, tau_pf, kd_time, tf, ratio, gm_db, pm_deg)
+    return float(1e-4 * n["w_h"]) if K is None else K
 
 
 def pressure_feedback_gain(n: dict, tau_pf: float) -> float:
@@ -249,12 +308,32 @@ def pressure_feedback_gain(n: dict, tau_pf: float) -> float:
     return 0.0
 
 
+def integrator_phase_margin(ratio: float) -> float:
+    """Phase margin [deg] of ``L = K (s + K/ratio) / s^2`` (the PI law on a pure integrator,
+    no lag): ``atan(ratio x)`` with the crossover ``x = w_c / K``,
+    ``x^2 = (1 + sqrt(1 + 4 / ratio^2)) / 2`` (51.8 deg at ratio 1, 32.8 deg at 0.35). The
+    lag and delay only take from it, so no gain passes a target above it."""
+    x = math.sqrt(0.5 * (1.0 + math.sqrt(1.0 + 4.0 / ratio**2)))
+    return math.degrees(math.atan(ratio * x))
+
+
 @functools.lru_cache(maxsize=4096)
 def _pid_rule(key: tuple) -> tuple:
     n = dict(key)
-    K = pi_loop_gain(n, ratio=PID_INTEGRAL_RATIO)
+    best = None  # (K, ratio) with the largest K^2 / ratio
+    for ratio in PID_INTEGRAL_RATIOS:
+        if integrator_phase_margin(ratio) <= PM_TARGET_DEG:
+            continue
+        # a smaller ratio wins only with K > K_best sqrt(ratio / ratio_best): scan no lower
+        k_min = 0.0 if best is None else best[0] * math.sqrt(ratio / best[1])
+        K = _largest_gain(n, 0.0, 1.0, 0.0, 0.0, ratio, GM_TARGET_DB, PM_TARGET_DEG, k_min)
+        if K is not None and (best is None or K * K / ratio > best[0] ** 2 / best[1]):
+            best = (K, ratio)
+    if best is None:
+        best = (float(1e-4 * n["w_h"]), PID_INTEGRAL_RATIOS[0])
+    K, ratio = best
     kp = K / n["pump_ratio"]
-    return kp, kp * K / PID_INTEGRAL_RATIO
+    return kp, kp * K / ratio
 
 
 def _key(n: dict) -> tuple:
@@ -262,11 +341,12 @@ def _key(n: dict) -> tuple:
 
 
 def pid_defaults(rig) -> dict:
-    """PID / PIDFF rule: ``K = kp D_p/D_a`` from :func:`pi_loop_gain` with the integral corner
-    at ``K`` (:data:`PID_INTEGRAL_RATIO`),
-    ``kp = K D_a/D_p``, ``ki = kp K / PID_INTEGRAL_RATIO``, ``kd = 0`` (a derivative of the angle error adds gain at
-    the hydraulic mode, where the margin is smallest, and no damping: only pressure
-    feedback damps a pump-controlled actuator)."""
+    """PID / PIDFF rule: of the integral corners ``w_i = K / ratio`` of
+    :data:`PID_INTEGRAL_RATIOS`, the one whose largest loop gain ``K = kp D_p/D_a``
+    (:func:`pi_loop_gain` at :data:`GM_TARGET_DB`, :data:`PM_TARGET_DEG`) gives the largest
+    ``K w_i``; ``kp = K D_a/D_p``, ``ki = kp w_i``, ``kd = 0`` (a derivative of the angle
+    error adds gain at the hydraulic mode, where the margin is smallest, and no damping:
+    only pressure feedback damps a pump-controlled actuator)."""
     kp, ki = _pid_rule(_key(rig_numbers(rig)))
     return {"kp": kp, "ki": ki, "kd": 0.0}
 
@@ -283,10 +363,23 @@ def pidff_lead(rig) -> float:
 @functools.lru_cache(maxsize=4096)
 def _fpid_rule(key: tuple, tau_pf: float, tf: float) -> tuple:
     n = dict(key)
+    # the largest scheduled gains kp (1 + FPID_SCHEDULE) must pass; of the pressure feedbacks
+    # kpf0 0.8^j (j <= FPID_KPF_STEPS) the largest that allows the largest K (kpf damps the
+    # resonance; its phase at the crossover costs loop gain on a slow drive)
     kpf = pressure_feedback_gain(n, tau_pf)
-    # the largest scheduled gains kp (1 + FPID_SCHEDULE) must pass
-    K = pi_loop_gain(n, kpf, tau_pf, FPID_KD_TIME, tf)
-    return kpf, K
+    best = (kpf, pi_loop_gain(n, kpf, tau_pf, FPID_KD_TIME, tf))
+    for _ in range(FPID_KPF_STEPS):
+        kpf *= 0.8
+        # only a larger K counts: the scan stops below it
+        K = _largest_gain(n, kpf, tau_pf, FPID_KD_TIME, tf, INTEGRAL_RATIO, GM_TARGET_DB, None, best[1] * 1.0001)
+        if K is not None:
+            best = (kpf, K)
+    return best
+
+
+FPID_KPF_STEPS = 6
+"""FPID: at most this many steps of 0.8 down from the damping rule's pressure feedback
+(:func:`_fpid_rule`)."""
 
 
 FPID_SCHEDULE = 0.5
@@ -297,9 +390,10 @@ FPID_KD_TIME = 3.0e-4
 
 
 def fpid_defaults(rig, pf_tau: float, tf: float = 5e-3) -> dict:
-    """FPID rule: ``kpf`` from :func:`pressure_feedback_gain`; the largest scheduled gain
-    ``kp (1 + FPID_SCHEDULE)`` at the loop gain of :func:`pi_loop_gain` with that pressure
-    feedback; ``ki = kp K0 / INTEGRAL_RATIO`` (``K0 = kp D_p/D_a``); ``kd = kp FPID_KD_TIME``;
+    """FPID rule: of the pressure feedbacks ``kpf0 0.8^j`` (``kpf0`` of
+    :func:`pressure_feedback_gain`, ``j <=`` :data:`FPID_KPF_STEPS`) the largest that allows
+    the largest loop gain, the largest scheduled gain ``kp (1 + FPID_SCHEDULE)`` at that loop
+    gain (:func:`pi_loop_gain`); ``ki = kp K0 / INTEGRAL_RATIO`` (``K0 = kp D_p/D_a``); ``kd = kp FPID_KD_TIME``;
     correction ranges ``FPID_SCHEDULE`` x the base gains."""
     n = rig_numbers(rig)
     kpf, K = _fpid_rule(_key(n), float(pf_tau), float(tf))
