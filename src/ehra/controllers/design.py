@@ -414,25 +414,28 @@ REF_TAU = 4.5e-3
 
 BACKSTEPPING_S_MAX = 1.8
 """Largest time scale of the IBSC / IBSOC rates (:func:`time_scale`): on a rig faster than
-``ehra-rig-v1`` (higher ``w_h``, shorter drive lag) they are sped up, by at most 1.8x.
+``ehra-rig-v1`` (higher ``w_h`` and a shorter drive lag) they are sped up, by at most 1.8x.
 Measured on ``light-stiff`` (3-s 0.5-Hz sinusoid, ``s`` = 1.8 by its drive lag): IBSOC RMSE
 2.82 -> 1.02 mrad, IBSC 4.36 -> 1.16 mrad, both ``ok`` (IBSOC tuned: 0.70 mrad). FSMC keeps
 ``s <= 1`` (its ``s^3`` switching gain was not checked above 1)."""
 
 
 def time_scale(rig, s_max: float = 1.0) -> float:
-    """Time-scaling factor ``s = min(s_max, w_h / REF_W_H, REF_TAU / (tau_drive + t_delay))`` of
-    the model-based controllers' rates (FSMC: ``s_max = 1``; IBSC, IBSOC:
+    """Time-scaling factor ``s = min(s_max, w_h / REF_W_H, max(1, REF_TAU / (tau_drive +
+    t_delay)))`` of the model-based controllers' rates (FSMC: ``s_max = 1``; IBSC, IBSOC:
     :data:`BACKSTEPPING_S_MAX`).
 
     Their gains were tuned and justified on ``ehra-rig-v1`` (``docs/controllers-*.md``);
     on another rig every rate is multiplied by ``s`` (every gain of dimension ``1/s^n`` by
-    ``s^n``): the closed loop is slowed down by the ratio of the rig's slowest relevant time
-    scale (its hydraulic period or its drive lag and delay) to that rig's, and sped up by at
-    most ``s_max``.
+    ``s^n``): the closed loop is slowed down by the ratio of the rig's hydraulic frequency
+    to that rig's, and sped up by at most ``s_max`` and only as far as the drive lag plus
+    delay is shorter than that rig's. A slower drive does not slow them down: measured on
+    the rig family (3-s 0.5-Hz sinusoid), slowing by the drive lag made IBSOC, IBSC and FSMC
+    worse on every rig where it bound (slow-drive IBSOC 147 -> 4.4 mrad without it,
+    docs/controllers.md, "Defaults against tuned").
     """
     n = rig_numbers(rig)
-    return min(float(s_max), n["w_h"] / REF_W_H, REF_TAU / (n["tau_drive"] + n["t_delay"]))
+    return min(float(s_max), n["w_h"] / REF_W_H, max(1.0, REF_TAU / (n["tau_drive"] + n["t_delay"])))
 
 
 def backstepping_defaults(rig) -> dict:

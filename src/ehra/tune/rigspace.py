@@ -29,8 +29,8 @@ Ranges (log scale unless said):
 
 Every other gain keeps its declaration in the gains class (``TUNABLE``): the
 backstepping and sliding-mode rates are declared relative to the rig rule, which is
-itself time-scaled by ``w_h`` and the drive lag plus delay
-(:func:`ehra.controllers.design.time_scale`); PIDFF's ``kff, kleak`` and FPID's
+itself time-scaled by ``w_h`` (sped up only on a faster drive,
+:func:`ehra.controllers.design.time_scale`); PIDFF's ``kff, kleak`` and FPID's
 ``e_scale, de_scale`` are dimensionless ratios or signal scales.
 """
 
