@@ -412,6 +412,15 @@ REF_TAU = 4.5e-3
 """Drive time constant plus loop delay of ``ehra-rig-v1`` (3 ms + 1.5 samples of 1 ms) [s]."""
 
 
+REF_LEAK_RATE = 9.14
+"""Leakage rate ``c + c_p`` of ``ehra-rig-v1``'s rules' plant (cross-vane 3.04 plus pump
+6.10) [1/s]. IBSOC's extended-state observer predicts the pressure with the design model,
+which leaves the pump's leakage out, and corrects it at the pressure-innovation rate
+``h_p``: the rule keeps ``h_p`` at least ``200 / 9.14 = 21.9`` times the rig's leakage rate
+(:func:`backstepping_defaults`). Measured on the family (3-s 0.5-Hz sinusoid): high-leakage
+IBSOC ``unstable`` (9.1 mrad, a sustained 7-100 Hz oscillation of the command) -> ``ok``
+2.6 mrad at ``h_p`` 998 1/s (``unstable`` still at 600); ``ehra-rig-v1`` unchanged."""
+
 BACKSTEPPING_S_MAX = 1.8
 """Largest time scale of the IBSC / IBSOC rates (:func:`time_scale`): on a rig faster than
 ``ehra-rig-v1`` (higher ``w_h`` and a shorter drive lag) they are sped up, by at most 1.8x.
@@ -439,12 +448,15 @@ def time_scale(rig, s_max: float = 1.0) -> float:
 
 
 def backstepping_defaults(rig) -> dict:
-    """IBSC / IBSOC rule: ``k1 = k2 = k3 = l = 100 s``, ``omega_o = 700 s``, ``h_p = 200 s``
-    [1/s] with ``s`` of :func:`time_scale` at ``s_max =`` :data:`BACKSTEPPING_S_MAX` (the
-    ``ehra-rig-v1`` values at ``s = 1``)."""
+    """IBSC / IBSOC rule: ``k1 = k2 = k3 = l = 100 s``, ``omega_o = 700 s`` [1/s] with ``s``
+    of :func:`time_scale` at ``s_max =`` :data:`BACKSTEPPING_S_MAX` (the ``ehra-rig-v1``
+    values at ``s = 1``); ``h_p = 200 max(s, lambda / REF_LEAK_RATE)`` [1/s] with
+    ``lambda = c + c_p`` the leakage rate of the rules' plant (:data:`REF_LEAK_RATE`)."""
     sc = time_scale(rig, BACKSTEPPING_S_MAX)
+    n = rig_numbers(rig)
+    leak = (n["leak_rate"] + n["pump_leak_rate"]) / REF_LEAK_RATE
     return {"k1": 100.0 * sc, "k2": 100.0 * sc, "k3": 100.0 * sc, "l": 100.0 * sc, "omega_o": 700.0 * sc,
-            "h_p": 200.0 * sc}
+            "h_p": 200.0 * max(sc, leak)}
 
 
 def fsmc_defaults(rig) -> dict:
