@@ -4,9 +4,9 @@ Every gain field whose default is ``None`` is computed here from the rig when th
 controller's ``make_params`` runs (an explicit value always wins). The rules use the
 figures of :func:`rig_numbers` -- the design model's hydraulic natural frequency and
 damping at mid stroke, the pump's cross-port leakage, the drive time constant, the sample
-time and the loop delay -- and are documented with their measured margins in ``docs/controllers.md`` ("Design
-rules"). :func:`ehra.margins.margins` checks the result on the linearised sampled loop
-(``tests/test_margins.py``, ``tests/test_rig_family.py``).
+time and the loop delay -- and are documented with their measured margins in
+``docs/controllers.md`` ("Design rules"). :func:`ehra.margins.margins` checks the result
+on the linearised sampled loop (``tests/test_margins.py``, ``tests/test_rig_family.py``).
 
 The rules need concrete rig values (floats or NumPy scalars): a rig of JAX tracers
 (differentiating through ``make_params``) must give every gain explicitly.
@@ -248,11 +248,13 @@ def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0, gm_db=GM_TARGET_DB
     :data:`DESIGN_GM_FLOOR_DB`."""
     gm_t = 10 ** (gm_db / 20.0)
     pm_t = PM_TARGET_DEG if pm_deg is None else pm_deg
+    rows = {}
     for drive in (True, False):
         A, B, C = _loop_ss(n, drive, kp, ki, kd, tf, kpf, tau_pf)
         for a in (1.0, 0.5 * (1.0 + gm_t), gm_t):
             if _rho(A, B, C, a) >= 1.0:
                 return False
+        rows[drive] = C
     if n["pump_leak_rate"] > 0.0:  # and without the pump's leakage: DESIGN_GM_FLOOR_DB
         n0 = {**n, "pump_leak_rate": 0.0}
         for drive in (True, False):
@@ -260,8 +262,7 @@ def _ok(n: dict, kp, ki, kd=0.0, tf=0.0, kpf=0.0, tau_pf=1.0, gm_db=GM_TARGET_DB
             for a in (1.0, 10 ** (DESIGN_GM_FLOOR_DB / 20.0)):
                 if _rho(A, B, C, a) >= 1.0:
                     return False
-    for drive in (True, False):
-        A, B, C = _loop_ss(n, drive, kp, ki, kd, tf, kpf, tau_pf)
+    for drive, C in rows.items():
         # phase margin on the frequency response of L = -C (zI - A)^-1 B
         L = -(_resolvent(_key(n), drive, float(tf), float(tau_pf)) @ C)
         k = np.nonzero(np.diff(np.sign(np.abs(L) - 1.0)) != 0)[0]
@@ -393,8 +394,8 @@ def fpid_defaults(rig, pf_tau: float, tf: float = 5e-3) -> dict:
     """FPID rule: of the pressure feedbacks ``kpf0 0.8^j`` (``kpf0`` of
     :func:`pressure_feedback_gain`, ``j <=`` :data:`FPID_KPF_STEPS`) the largest that allows
     the largest loop gain, the largest scheduled gain ``kp (1 + FPID_SCHEDULE)`` at that loop
-    gain (:func:`pi_loop_gain`); ``ki = kp K0 / INTEGRAL_RATIO`` (``K0 = kp D_p/D_a``); ``kd = kp FPID_KD_TIME``;
-    correction ranges ``FPID_SCHEDULE`` x the base gains."""
+    gain (:func:`pi_loop_gain`); ``ki = kp K0 / INTEGRAL_RATIO`` (``K0 = kp D_p/D_a``);
+    ``kd = kp FPID_KD_TIME``; correction ranges ``FPID_SCHEDULE`` x the base gains."""
     n = rig_numbers(rig)
     kpf, K = _fpid_rule(_key(n), float(pf_tau), float(tf))
     kp = K / n["pump_ratio"] / (1.0 + FPID_SCHEDULE)
