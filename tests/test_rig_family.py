@@ -99,9 +99,17 @@ def test_the_defaults_follow_the_rig(family):
     from ehra.controllers import design, get_controller, make_gains
 
     spec = get_controller("ibsoc")
-    k1 = {n: float(spec.make_params(family_rig(n), make_gains(spec), None).gains.k1) for n in names}
+    g = {n: spec.make_params(family_rig(n), make_gains(spec), None).gains for n in names}
+    k1 = {n: float(v.k1) for n, v in g.items()}
     assert k1["heavy-soft"] < 0.5 * k1["default"]
     assert k1["light-stiff"] == pytest.approx(100.0 * design.BACKSTEPPING_S_MAX)  # faster rig: sped up, capped
+    # a slower drive does not slow the rates down (the 25-ms drive of slow-drive, same hydraulics)
+    assert k1["slow-drive"] == pytest.approx(k1["default"])
+    # the pressure-innovation rate follows the leakage (10x cross-vane, a worn pump); ehra-rig-v1: 200 1/s
+    n = design.rig_numbers(family_rig("high-leakage"))
+    assert float(g["default"].h_p) == pytest.approx(200.0)
+    assert float(g["high-leakage"].h_p) == pytest.approx(200.0 * (n["leak_rate"] + n["pump_leak_rate"])
+                                                          / design.REF_LEAK_RATE) and float(g["high-leakage"].h_p) > 900
 
 
 def test_a_rig_the_rules_cannot_resolve_is_a_config_error(tmp_path):
