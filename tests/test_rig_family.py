@@ -26,12 +26,11 @@ TUNED_FILE = Path(__file__).parent / "data" / "tuned_family.txt"
 #: reference: the open gaps of issue 23, each with why (docs/controllers.md, "Defaults
 #: against tuned"). The test fails when one closes, so the list cannot go stale.
 KNOWN_GAPS = {
-    ("light-stiff", "pid"): "PI at the design model's 7-dB margin: K is bounded by the resonance's damping "
-                            "(zeta_h 0.033); the tuned PID leans on damping only the hifi plant has",
-    ("high-leakage", "pid"): "as light-stiff: the tuned PID's integral corner sits far above its crossover",
-    ("light-stiff", "fpid"): "the rule's phase-margin test binds, not the gain margin (kp equal at 7 and 10 dB)",
-    ("slow-drive", "fpid"): "25-ms drive: the sampled model with drive lag limits K; the tuned FPID runs at "
-                            "margins the model does not confirm",
+    ("default", "pid"): "PI at the 7-dB margin of the rules' plant (design model + pump leakage): K is bounded "
+                        "by the resonance's damping (zeta 0.058); the shipped tuned PID (data/tuned) is unstable "
+                        "on that plant (linearised: GM -1.4 dB; simulated with only the pump leakage and the drive "
+                        "lag on: unstable) and leans on the hifi plant's nonlinear effects",
+    ("slow-drive", "pid"): "as default (the same hydraulics); the 25-ms drive lag takes phase at the crossover",
 }
 
 
@@ -100,9 +99,17 @@ def test_the_defaults_follow_the_rig(family):
     from ehra.controllers import design, get_controller, make_gains
 
     spec = get_controller("ibsoc")
-    k1 = {n: float(spec.make_params(family_rig(n), make_gains(spec), None).gains.k1) for n in names}
+    g = {n: spec.make_params(family_rig(n), make_gains(spec), None).gains for n in names}
+    k1 = {n: float(v.k1) for n, v in g.items()}
     assert k1["heavy-soft"] < 0.5 * k1["default"]
     assert k1["light-stiff"] == pytest.approx(100.0 * design.BACKSTEPPING_S_MAX)  # faster rig: sped up, capped
+    # a slower drive does not slow the rates down (the 25-ms drive of slow-drive, same hydraulics)
+    assert k1["slow-drive"] == pytest.approx(k1["default"])
+    # the pressure-innovation rate follows the leakage (10x cross-vane, a worn pump); ehra-rig-v1: 200 1/s
+    n = design.rig_numbers(family_rig("high-leakage"))
+    assert float(g["default"].h_p) == pytest.approx(200.0)
+    assert float(g["high-leakage"].h_p) == pytest.approx(200.0 * (n["leak_rate"] + n["pump_leak_rate"])
+                                                          / design.REF_LEAK_RATE) and float(g["high-leakage"].h_p) > 900
 
 
 def test_a_rig_the_rules_cannot_resolve_is_a_config_error(tmp_path):
