@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..controllers import get_controller
+from ..sim import ScenarioBatch, prepare_batch
+from ..sim.loop import outcome
 from .objective import evaluate_population
 from .scenarios import training_set
 from .space import decode, encode
@@ -98,24 +100,17 @@ def loss_and_grad(controller, rig, fields, base_gains, scenarios, *, plant="hifi
     """``f(z) -> (loss, grad)``: mean training RMSE [rad] and its gradient w.r.t. ``z`` (d,).
 
     Built on the same single run as :func:`ehra.sim.simulate` (``ehra.sim.loop.outcome``, vmapped)
-    on ``rig`` as given (pass :func:`surrogate_rig` for a gradient through the feedback).
+    on ``rig`` as given (pass :func:`surrogate_rig` for a gradient through the feedback),
+    set up and checked by the batch's one set-up (:func:`ehra.sim.prepare_batch`: the
+    duration, the cost guard, the references against the pump and the stroke).
     Raises a JAX tracer error where ``make_params`` needs concrete gains.
     """
-    from .. import sim as sim_mod
-    from ..plant import get_plant
-    from ..sim.loop import LoopConfig, outcome
-
     spec = get_controller(controller)
-    model = get_plant(plant)
-    dt = float(rig.control.sample_time)
-    n_steps = sim_mod.n_steps_for(duration, dt)
-    refs = sim_mod.stack([s.reference for s in scenarios])
-    dists = sim_mod.stack([s.disturbance for s in scenarios])
-    stats = sim_mod._reference_stats(refs, duration, dt)
-    stochastic = any(sim_mod._is_stochastic(rig, s.disturbance) for s in scenarios)
-    cfg = LoopConfig(model, spec, n_steps, 1, 0, stochastic, float(duration), signals=(), batch=True)
-    rig_b = sim_mod.stack([rig] * len(scenarios))
-    keys = jnp.stack([jax.random.PRNGKey(int(s.seed)) for s in scenarios])
+    prep = prepare_batch(ScenarioBatch(
+        rig=rig, reference=[s.reference for s in scenarios], disturbance=[s.disturbance for s in scenarios],
+        gains=base_gains, seed=[s.seed for s in scenarios], controller=spec, plant=plant, duration=duration,
+    ), signals=())
+    cfg = prep.loop_config()._replace(batch=True)
     periods = [None if getattr(s.reference, "period", None) is None else float(s.reference.period) for s in scenarios]
 
     def loss(z):
@@ -126,7 +121,8 @@ def loss_and_grad(controller, rig, fields, base_gains, scenarios, *, plant="hifi
         g = dataclasses.replace(base_gains, **values)
         cp = _tree_stack([spec.make_params(rig, g, p) for p in periods])
         out = jax.vmap(lambda *a: outcome(cfg, *a))(
-            rig_b, cp, refs, dists, keys, jnp.asarray(stats[4]), jnp.asarray(stats[0])
+            prep.rig, cp, prep.reference, prep.disturbance, prep.keys, jnp.asarray(prep.theta0),
+            jnp.asarray(prep.ref_peak)
         )
         return jnp.mean(out["metrics"]["rmse_rad"])
 
