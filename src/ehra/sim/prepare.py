@@ -441,13 +441,18 @@ class _Members:
     ``array``: the input was one pytree of arrays (a rig family), ``stacked`` is then
     the input and a member is read from it."""
 
-    __slots__ = ("values", "index", "stacked", "array")
+    __slots__ = ("values", "index", "stacked", "array", "_built")
 
     def __init__(self, values, index, stacked=None, array: bool = False):
         self.values, self.index, self.stacked, self.array = values, index, stacked, array
+        self._built: dict = {}  # the members of a family read so far (each one validated object)
 
     def member(self, i: int):
-        return _member(self.stacked, i) if self.array else self.values[int(self.index[i])]
+        if not self.array:
+            return self.values[int(self.index[i])]
+        if i not in self._built:
+            self._built[i] = _member(self.stacked, i)
+        return self._built[i]
 
 
 def _distinct(value, size: int, name: str, resolve, key=None) -> _Members:
@@ -655,6 +660,9 @@ def _initial_states(x0s, size: int, model):
     return np.stack([_check_x0(x, model) for x in members])
 
 
+_keys = jax.jit(jax.vmap(jax.random.PRNGKey))  # compiled once per batch size (not traced per call)
+
+
 def prepare_batch(batch, *, design_rigs=None, signals=None, allow_large: bool = False) -> PreparedBatch:
     """Check a batch of scenarios and build what :func:`ehra.sim.loop.run_batch` takes
     (nothing is compiled): the batch's one set-up, used by :func:`ehra.simulate_batch`.
@@ -719,7 +727,7 @@ def prepare_batch(batch, *, design_rigs=None, signals=None, allow_large: bool = 
         th0 = np.asarray(theta0s, float)
     else:
         th0 = np.broadcast_to(np.asarray(theta0s, float), (size,))
-    keys = np.asarray(jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, dtype=jnp.int64)))
+    keys = np.asarray(_keys(np.asarray(seeds, dtype=np.int64)))
     args = (rigs.stacked, cparams, _spread(ref_d, refs.index, size), dists.stacked, keys, th0,
             np.asarray(stats[0], float), x0_b)
     batched = list(varying_leaves(args))
