@@ -44,7 +44,7 @@ ehra.configure_xla_cpu()  # measured as the `ehra` command runs (docs/performanc
 
 from ehra.params import Effects  # noqa: E402
 from ehra.references import Sine  # noqa: E402
-from ehra.sim import simulate, simulate_batch  # noqa: E402
+from ehra.sim import ScenarioBatch, simulate, simulate_batch  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = REPO_ROOT.parent / "shared"
@@ -58,8 +58,11 @@ REFERENCE = Sine(amplitude=0.5, frequency=0.5)
 FINAL_THETA_README = -0.219520604765562  # rad, single scenario after 100 s (README)
 
 
-def rig(load_torque: float = LOAD_TORQUE) -> ehra.Rig:
-    """The P0 plant as an ehra :class:`~ehra.params.Rig` (hifi plant, effects off)."""
+def rig(load_torque=LOAD_TORQUE) -> ehra.Rig:
+    """The P0 plant as an ehra :class:`~ehra.params.Rig` (hifi plant, effects off).
+
+    ``load_torque`` [N m]: a number, or an array of one per batch member (a rig family
+    in arrays, :class:`ehra.sim.ScenarioBatch`: one rig for the whole batch)."""
     base = ehra.get_preset("ehra-rig-v1")
     r = dataclasses.replace
     return r(
@@ -75,7 +78,7 @@ def rig(load_torque: float = LOAD_TORQUE) -> ehra.Rig:
         pump=r(base.pump, displacement=1.6e-6),
         friction=r(base.friction, viscous=0.5),
         fluid=r(base.fluid, bulk_modulus_design=1.2e9),
-        load=r(base.load, torque=float(load_torque)),
+        load=r(base.load, torque=float(load_torque) if np.ndim(load_torque) == 0 else np.asarray(load_torque, float)),
         sensors=r(base.sensors, quantise=False, noise=False),
         control=r(base.control, sample_time=1.0e-3, substeps=10, method="rk4"),
         effects=Effects.none(),
@@ -110,30 +113,34 @@ def batch_torques(n: int = 1000, seed: int = 0) -> np.ndarray:
     return tl
 
 
+def scenario_batch(load_torques, duration: float = DURATION, store_every: int = 1, rigs=None) -> ScenarioBatch:
+    """P0 for every load torque as one :class:`ehra.sim.ScenarioBatch`: its rig is one
+    rig whose load torque is the array ``load_torques`` (:func:`rig`; no rig object per
+    member), or ``rigs`` (a rig family or a list of rigs) when given."""
+    return ScenarioBatch(
+        rig=rig(np.asarray(load_torques, float)) if rigs is None else rigs,
+        reference=REFERENCE,
+        disturbance="none",
+        gains=GAINS,
+        x0=x0(),
+        controller="pid",
+        plant="hifi",
+        duration=duration,
+        store_every=store_every,
+    )
+
+
 def run_batch(load_torques, duration: float = DURATION, store_every: int | None = None, rigs=None,
               dtype: str = "float64"):
-    """P0 for every load torque, one vmapped program (:func:`ehra.sim.simulate_batch`).
+    """P0 for every load torque, one vmapped program (:func:`ehra.sim.simulate_batch`),
+    set up in the call (:func:`scenario_batch`).
 
     ``store_every`` defaults to storing nothing (scores and final states only: a sweep
-    of 1000 runs needs no full-rate time series). ``rigs`` (the rigs of the load
-    torques, :func:`rig`) may be passed to keep their construction out of a timing.
+    of 1000 runs needs no full-rate time series). ``rigs``: as :func:`scenario_batch`.
     ``dtype``: as :func:`ehra.sim.simulate_batch` (``"float32"``: the optional 32-bit batch).
     """
-    if rigs is None:
-        rigs = [rig(t) for t in np.asarray(load_torques, float)]
-    return simulate_batch(
-        rigs,
-        "pid",
-        REFERENCE,
-        "none",
-        plant="hifi",
-        gains=GAINS,
-        duration=duration,
-        x0s=x0(),
-        store_every=1 if store_every is None else store_every,
-        signals=() if store_every is None else None,
-        dtype=dtype,
-    )
+    batch = scenario_batch(load_torques, duration, 1 if store_every is None else store_every, rigs)
+    return simulate_batch(batch, signals=() if store_every is None else None, dtype=dtype)
 
 
 # ---------------------------------------------------------------------------

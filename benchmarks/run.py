@@ -27,6 +27,13 @@ p0_batch_vs_jax_minimal
                        own process), same horizon and batch, timed interleaved
                        (``p0_batch_float32_vs_jax_minimal``: the same with
                        ``dtype="float32"``, no target)
+p0_batch_whole_call_vs_jax_minimal
+                       the whole ``simulate_batch`` call for P0, 1000 x 1 s, the batch
+                       set up in the call (``p0.run_batch``: the rig family built,
+                       checked, stacked; scores and final states only), over the
+                       yardstick's call, same horizon and batch, timed interleaved
+p0_batch_setup_share   the part of that call outside the compiled loop (set-up before
+                       ``ehra.sim.loop.run_batch``, the result after it) over the call
 p0_batch1000_peak_rss_gb
                        peak resident memory of a child process that runs the P0 batch
                        of 1000 (scores and final states only) once, compile included
@@ -71,6 +78,8 @@ TARGETS = {
     "p0_single_vs_c": 2.0,
     "p0_batch1000_vs_c1t": 0.25,
     "p0_batch_vs_jax_minimal": 1.3,
+    "p0_batch_whole_call_vs_jax_minimal": 1.5,
+    "p0_batch_setup_share": 0.10,
     "p0_batch1000_peak_rss_gb": 0.5,
     "montecarlo10k_s": 240.0,
     "ibsoc_hifi_single_s": 0.3,
@@ -87,6 +96,7 @@ FIGURES = (
     "p0_single",
     "p0_batch",
     "p0_jax",
+    "p0_whole",
     "p0_rss",
     "montecarlo",
     "ibsoc",
@@ -272,6 +282,14 @@ def _default_xla_env() -> dict:
     return env
 
 
+def _yardstick(script, horizon: float, n: int, env) -> float:
+    """The median of the yardstick's 3 timed calls, in its own process."""
+    proc = subprocess.run([sys.executable, str(script), repr(horizon), str(n)], env=env,
+                          capture_output=True, text=True, check=True)
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
+    return statistics.median(json.loads(line[len("RESULT "):])["times_s"])
+
+
 def fig_p0_jax(n: int, horizon: float, reps: int, out: dict, notes: dict):
     """ehra's batch against the plain-JAX yardstick, interleaved: one ehra measurement
     (median of 3 calls), one yardstick process (median of its 3 calls), ..."""
@@ -281,7 +299,7 @@ def fig_p0_jax(n: int, horizon: float, reps: int, out: dict, notes: dict):
         notes["p0_jax"] = f"missing: {script}"
         return
     tl = p0.batch_torques(n)
-    rigs = [p0.rig(t) for t in tl]
+    rigs = p0.rig(tl)  # the rig family, built beforehand
     p0.run_batch(tl, horizon, rigs=rigs)  # compile
     p0.run_batch(tl, horizon, rigs=rigs, dtype="float32")
     env = _default_xla_env()
@@ -290,10 +308,7 @@ def fig_p0_jax(n: int, horizon: float, reps: int, out: dict, notes: dict):
         e = statistics.median(_timed(lambda: p0.run_batch(tl, horizon, rigs=rigs))[0] for _ in range(3))
         e32 = statistics.median(
             _timed(lambda: p0.run_batch(tl, horizon, rigs=rigs, dtype="float32"))[0] for _ in range(3))
-        proc = subprocess.run([sys.executable, str(script), repr(horizon), str(n)], env=env,
-                              capture_output=True, text=True, check=True)
-        line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
-        j = statistics.median(json.loads(line[len("RESULT "):])["times_s"])
+        j = _yardstick(script, horizon, n, env)
         e_med.append(e)
         j_med.append(j)
         ratios.append(e / j)
@@ -306,8 +321,54 @@ def fig_p0_jax(n: int, horizon: float, reps: int, out: dict, notes: dict):
     out["p0_batch_vs_jax_minimal"] = statistics.median(ratios)
     notes["p0_jax"] = (
         f"{n} scenarios x {horizon:g} s, {reps} interleaved rounds (ehra: median of 3 calls of simulate_batch "
-        f"with scores and final states only, rigs built beforehand; yardstick: p0_jax_vmap.py in its own "
+        f"with scores and final states only, the rig family built beforehand; yardstick: p0_jax_vmap.py in its own "
         f"process, XLA default flags, median of its 3 calls); ratio = median over rounds"
+    )
+
+
+def fig_p0_whole(n: int, horizon: float, reps: int, out: dict, notes: dict):
+    """The whole batch call (set-up included) against the yardstick, interleaved rounds
+    (ehra: median of 3 calls; the time inside ``run_batch`` recorded for each)."""
+    import ehra.sim as sim
+
+    script = p0.SHARED / "bench-reference" / "p0_jax_vmap.py"
+    if not script.is_file():
+        out["p0_batch_whole_call_vs_jax_minimal"] = out["p0_batch_setup_share"] = None
+        notes["p0_whole"] = f"missing: {script}"
+        return
+    tl = p0.batch_torques(n)
+    loop_s = []
+    run_batch = sim.run_batch
+
+    def timed_loop(*a, **k):
+        t0 = time.perf_counter()
+        res = run_batch(*a, **k)
+        loop_s.append(time.perf_counter() - t0)
+        return res
+
+    env = _default_xla_env()
+    sim.run_batch = timed_loop  # the name simulate_batch calls
+    try:
+        p0.run_batch(tl, horizon)  # compile
+        rounds: dict = {"p0_batch_whole_call_s": [], "p0_batch_whole_call_jax_minimal_s": [],
+                        "p0_batch_whole_call_vs_jax_minimal": [], "p0_batch_setup_share": []}
+        for _ in range(reps):
+            calls = []
+            for _ in range(3):
+                w, _, _ = _timed(lambda: p0.run_batch(tl, horizon))
+                calls.append((w, loop_s[-1]))
+            w, loop = sorted(calls)[1]
+            j = _yardstick(script, horizon, n, env)
+            for k, v in zip(rounds, (w, j, w / j, (w - loop) / w)):
+                rounds[k].append(v)
+    finally:
+        sim.run_batch = run_batch
+    out.update({k: statistics.median(v) for k, v in rounds.items()})
+    notes["p0_whole"] = (
+        f"{n} scenarios x {horizon:g} s, {reps} interleaved rounds; ehra: median of 3 whole calls of p0.run_batch "
+        f"(one rig whose load torque is the array of the {n} torques, built and checked in the call; "
+        f"simulate_batch with scores and final states only), set-up share = (call - time in run_batch) / call; "
+        f"yardstick: p0_jax_vmap.py in its own process, median of its 3 calls; ratios = medians over rounds"
     )
 
 
@@ -474,6 +535,9 @@ def report(figs: dict, notes: dict, meta: dict) -> str:
         if tgt is not None:
             status = "missing" if v is None else ("met" if v <= tgt else "NOT met")
         lines.append(f"{k:<26} {_fmt(v):>10}  {_fmt(tgt) if tgt else '':>8}  {status}")
+    for k, tgt in TARGETS.items():  # the whole table: a target not measured in this run says so
+        if k not in figs:
+            lines.append(f"{k:<26} {'-':>10}  {_fmt(tgt):>8}  not measured (--only)")
     lines.append("")
     for k, v in notes.items():
         lines.append(f"- {k}: {v}")
@@ -525,6 +589,8 @@ def main(argv=None) -> int:
             fig_p0_batch(exe, tmp, n_batch, h_batch, args.batch_procs, c_batch_n, figs, notes)
         if "p0_jax" in only:
             fig_p0_jax(1000, 1.0 if quick else 10.0, 3, figs, notes)
+        if "p0_whole" in only:
+            fig_p0_whole(1000, 1.0, 3 if quick else 5, figs, notes)
         if "p0_rss" in only:
             fig_p0_rss(1000, 10.0 if quick else 100.0, figs, notes)
             if quick:
