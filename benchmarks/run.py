@@ -528,16 +528,16 @@ def report(figs: dict, notes: dict, meta: dict) -> str:
     lines.append(f"{'load':>12}: {meta.get('loadavg_start')} -> {meta.get('loadavg_end')} (1/5/15-min load averages)")
     lines.append(f"{'mode':>12}: {'quick' if meta.get('quick') else 'full'}")
     lines.append("")
-    lines.append(f"{'figure':<26} {'value':>10}  {'target':>8}  status")
+    lines.append(f"{'figure':<36} {'value':>10}  {'target':>8}  status")
     for k, v in figs.items():
         tgt = TARGETS.get(k)
         status = ""
         if tgt is not None:
             status = "missing" if v is None else ("met" if v <= tgt else "NOT met")
-        lines.append(f"{k:<26} {_fmt(v):>10}  {_fmt(tgt) if tgt else '':>8}  {status}")
+        lines.append(f"{k:<36} {_fmt(v):>10}  {_fmt(tgt) if tgt else '':>8}  {status}")
     for k, tgt in TARGETS.items():  # the whole table: a target not measured in this run says so
         if k not in figs:
-            lines.append(f"{k:<26} {'-':>10}  {_fmt(tgt):>8}  not measured (--only)")
+            lines.append(f"{k:<36} {'-':>10}  {_fmt(tgt):>8}  not measured (--only)")
     lines.append("")
     for k, v in notes.items():
         lines.append(f"- {k}: {v}")
