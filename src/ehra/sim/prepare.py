@@ -1,6 +1,10 @@
 """Setup of a run: :func:`prepare` turns a :class:`ehra.scenario.Scenario` into what
 the compiled loop takes (shared by :func:`ehra.simulate`, :func:`ehra.simulate_batch`'s
-checks, :func:`ehra.interop.simulate_fmu` and the checks of every entry point).
+checks, :func:`ehra.interop.simulate_fmu` and the checks of every entry point), and
+:func:`prepare_batch` does the same for a batch (:class:`ScenarioBatch` or a list of
+scenarios: :func:`ehra.simulate_batch`, the gradient of :mod:`ehra.tune.gradient`), in
+arrays: each distinct input once, one array per stacked leaf, a rig family as one rig
+whose varying fields are arrays.
 
 Checks made before anything compiles: the duration is a whole number of control steps,
 the storage and delay options, the seed, the cost guard (:mod:`ehra._guard`), the
