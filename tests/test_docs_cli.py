@@ -84,15 +84,15 @@ def _csv(path, n=200):
 
 
 def test_csv_reference_with_a_learning_controller_says_learning_is_off(tmp_path):
-    from ehra.config import resolve
+    from ehra.scenario import parse_scenario
 
     path = str(_csv(tmp_path / "ref.csv"))
     with pytest.warns(UserWarning, match="has no period: learning stays off"):
-        resolve({"controller": "ibsoc", "duration": 1.0, "reference": {"kind": "csv", "path": path}})
+        parse_scenario({"controller": "ibsoc", "duration": 1.0, "reference": {"kind": "csv", "path": path}})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        resolve({"controller": "ibsoc", "duration": 1.0, "reference": {"kind": "csv", "path": path, "period": 2.0}})
-        resolve({"controller": "pid", "duration": 1.0, "reference": {"kind": "csv", "path": path}})
+        parse_scenario({"controller": "ibsoc", "duration": 1.0, "reference": {"kind": "csv", "path": path, "period": 2.0}})
+        parse_scenario({"controller": "pid", "duration": 1.0, "reference": {"kind": "csv", "path": path}})
 
 
 def test_csv_reference_fit_is_cached(tmp_path, monkeypatch):

@@ -5,7 +5,8 @@ import dataclasses
 import pytest
 
 import ehra
-from ehra.config import parse_override, resolve
+from ehra.config import parse_override
+from ehra.scenario import parse_scenario
 from ehra.errors import ConfigError, EhraError, ParameterError, ReferenceSpecError
 from ehra.params import Actuator, Control, Fluid, Rig
 from ehra.references import Sine, load_csv
@@ -56,15 +57,15 @@ def test_unknown_names():
 
 def test_unknown_config_keys():
     with pytest.raises(ConfigError, match=r"unknown config key 'durration'"):
-        resolve({"durration": 5.0})
+        parse_scenario({"durration": 5.0})
     with pytest.raises(ConfigError, match=r"unknown key 'rig.actuator.inertai'"):
-        resolve({"rig": {"actuator": {"inertai": 0.2}}})
+        parse_scenario({"rig": {"actuator": {"inertai": 0.2}}})
     with pytest.raises(ConfigError, match=r"unknown key 'gains.pid.kpp'"):
-        resolve({"gains": {"kpp": 1.0}})
+        parse_scenario({"gains": {"kpp": 1.0}})
     with pytest.raises(ConfigError, match=r"rig.actuator.inertia = 'heavy': expected a number"):
-        resolve({"rig": {"actuator": {"inertia": "heavy"}}})
+        parse_scenario({"rig": {"actuator": {"inertia": "heavy"}}})
     with pytest.raises(ConfigError, match=r"unknown case 'zigzag'"):
-        resolve({"case": "zigzag"})
+        parse_scenario({"case": "zigzag"})
 
 
 def test_unknown_gain_keyword_in_api():

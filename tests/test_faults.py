@@ -618,18 +618,19 @@ def test_bad_config_files_are_clear_errors(tmp_path, capsys):
 
 
 def test_set_changes_one_field_of_the_preset_disturbance():
-    from ehra.config import apply_override, parse_override, resolve
+    from ehra.config import apply_override, parse_override
     from ehra.params import to_dict
+    from ehra.scenario import parse_scenario
 
     t = {}
     apply_override(t, *parse_override("disturbance.noise_std=0.25"))
-    got, paper = to_dict(resolve(t).disturbance), to_dict(resolve({}).disturbance)
+    got, paper = to_dict(parse_scenario(t)[0].disturbance), to_dict(parse_scenario({})[0].disturbance)
     assert got["noise_std"] == 0.25
     assert {k: v for k, v in got.items() if k != "noise_std"} == {k: v for k, v in paper.items() if k != "noise_std"}
     t = {}
     apply_override(t, *parse_override("reference.amplitude=0.2"))
-    ref = resolve(t).reference
-    assert ref.amplitude == 0.2 and ref.frequency == resolve({}).reference.frequency
+    ref = parse_scenario(t)[0].reference
+    assert ref.amplitude == 0.2 and ref.frequency == parse_scenario({})[0].reference.frequency
 
 
 def test_csv_reference_must_cover_the_run_or_say_how_it_is_extended(tmp_path, capsys):
@@ -640,10 +641,10 @@ def test_csv_reference_must_cover_the_run_or_say_how_it_is_extended(tmp_path, ca
     p.write_text("t,theta\n" + "\n".join(f"{a},{0.1 * np.sin(a)}" for a in t))
     err = _run_err(capsys, "--out", tmp_path / "o", "--reference-csv", p)
     assert "covers [0, 0.5] s but the run is [0, 1] s" in err and 'extend = "hold"' in err
-    from ehra.config import resolve
+    from ehra.scenario import parse_scenario
 
-    rc = resolve({"duration": 1.0, "reference": {"kind": "csv", "path": str(p), "extend": "hold"}})
-    assert rc.reference.x[-1] == 0.5
+    sc, _ = parse_scenario({"duration": 1.0, "reference": {"kind": "csv", "path": str(p), "extend": "hold"}})
+    assert sc.reference.x[-1] == 0.5
 
 
 FMU_MAP = {
@@ -712,19 +713,20 @@ def test_unmapped_fmu_disturbance_inputs_are_warned_about():
 
 
 def test_fmu_run_records_the_fmu_and_map_in_the_replayable_config(tmp_path):
-    from ehra.config import dump_toml, resolve
+    from ehra.config import dump_toml
+    from ehra.scenario import parse_scenario
 
     fmu, mp = tmp_path / "p.fmu", tmp_path / "map.toml"
     fmu.write_bytes(b"PK fake")
     mp.write_text("")
     table = {"plant": "fmu", "fmu": {"path": str(fmu), "map": str(mp), "sha256": _atomic.sha256(fmu)}}
-    rc = resolve(table)
-    assert rc.plant == "fmu" and "[fmu]" in dump_toml(rc.table)
+    sc, cfg = parse_scenario(table)
+    assert sc.plant == "fmu" and "[fmu]" in dump_toml(cfg)
     fmu.write_bytes(b"PK other")
     with pytest.raises(ConfigError, match="has changed"):
-        resolve(table)
+        parse_scenario(table)
     with pytest.raises(ConfigError, match="plant = \"fmu\""):
-        resolve({"fmu": {"path": str(fmu), "map": str(mp)}})
+        parse_scenario({"fmu": {"path": str(fmu), "map": str(mp)}})
 
 
 def test_world_writable_compilation_cache_is_not_used(tmp_path):

@@ -18,7 +18,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ehra.config import TOP_KEYS, apply_override, load_toml, parse_override, resolve
+from ehra.config import TOP_KEYS, apply_override, load_toml, parse_override
+from ehra.scenario import parse_scenario
 from ehra.errors import EhraError
 from ehra.params import Rig
 
@@ -74,16 +75,16 @@ tables = st.fixed_dictionaries(
 
 @FAST
 @given(tables)
-def test_resolve_gives_a_run_config_or_a_clear_error(table):
+def test_parse_scenario_gives_a_scenario_or_a_clear_error(table):
     try:
-        rc = resolve(table)
+        sc, cfg = parse_scenario(table)
     except EhraError as exc:
         assert str(exc)
         assert len(str(exc)) < 2000, "a huge value is not echoed whole"
         return
-    assert set(rc.table) <= set(TOP_KEYS)
-    assert math.isfinite(rc.duration) and rc.duration > 0
-    assert 0 <= rc.seed < 2**63
+    assert set(cfg) <= set(TOP_KEYS)
+    assert math.isfinite(sc.duration) and sc.duration > 0
+    assert 0 <= sc.seed < 2**63
 
 
 @FAST
@@ -105,7 +106,7 @@ def test_any_override_is_applied_or_a_clear_error(text):
     try:
         path, value = parse_override(text)
         table = apply_override({}, path, value)
-        resolve(table)
+        parse_scenario(table)
     except EhraError:
         return
 
@@ -144,14 +145,13 @@ def test_random_float_fields_give_a_valid_run_or_a_clear_error(changes):
 
 
 def _resolve_and_run(table):
-    """``(resolved config, Result)`` of the run ``table`` describes, or None when it is a
+    """``(Scenario, Result)`` of the run ``table`` describes, or None when it is a
     clear error (:class:`EhraError`)."""
     from ehra.sim import simulate
 
     try:
-        rc = resolve(table)
-        return rc, simulate(rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant,
-                            duration=rc.duration, seed=rc.seed, allow_infeasible=True)
+        sc, _ = parse_scenario(table)
+        return sc, simulate(sc.replace(allow_infeasible=True))
     except EhraError:
         return None
 
@@ -178,7 +178,7 @@ def _assert_ok_holds(rig, sig):
 def test_hostile_overrides(text):
     with pytest.raises(EhraError):
         path, value = parse_override(text)
-        resolve(apply_override({}, path, value))
+        parse_scenario(apply_override({}, path, value))
 
 
 def _float_fields():

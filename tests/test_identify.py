@@ -268,14 +268,15 @@ def test_cli_excite_run_toml(tmp_path):
     """``ehra excite`` writes a CSV that ehra's CSV reference reads back exactly, and a
     run.toml that ``ehra run`` accepts."""
     from ehra.cli import main
-    from ehra.config import load_toml, resolve
+    from ehra.config import load_toml
+    from ehra.scenario import parse_scenario
 
     out = tmp_path / "ex"
     assert main(["excite", "--preset", "ehra-rig-v1", "--kind", "prbs", "--duration", "3", "--f-max", "5",
                  "--out", str(out)]) == 0
     meta = json.loads((out / "excite.json").read_text())
     assert meta["limits"]["binding"] in ("stroke", "pump_speed", "pressure")
-    rc = resolve(load_toml(out / "run.toml"))
+    rc, _ = parse_scenario(load_toml(out / "run.toml"))
     data = np.loadtxt(out / "excitation.csv", delimiter=",", skiprows=1)
     r = np.array([float(R.evaluate(rc.reference, float(t)).r) for t in data[::250, 0]])
     assert np.allclose(r, data[::250, 1], atol=1e-6)

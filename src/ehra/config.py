@@ -28,7 +28,8 @@ a run in every file)::
 Every key is checked: unknown keys raise :class:`ehra.errors.ConfigError` naming the key;
 old spellings (``rig = "<preset>"``, ``[rig_overrides.*]``, ``[disturbance] preset``,
 ``kind = "sine"``) name the spelling to write instead. The one parser is
-:func:`ehra.scenario.parse_scenario`; :func:`resolve` wraps it.
+:func:`ehra.scenario.parse_scenario`: every command passes the table to it and uses
+the :class:`ehra.scenario.Scenario` it returns (and the merged table, for replay files).
 :func:`dump_toml` writes the resolved configuration so that ``--config`` replays it.
 """
 
@@ -36,15 +37,12 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
 from .errors import ConfigError, missing_file, short
 
-__all__ = ["RunConfig", "load_toml", "parse_override", "apply_override", "apply_overrides", "command_table",
-           "dump_toml", "resolve"]
+__all__ = ["load_toml", "parse_override", "apply_override", "apply_overrides", "command_table", "dump_toml"]
 
 MAX_DEPTH = 32  # tables/arrays nested deeper than this are an error
 MAX_ITEMS = 1_000_000  # scalars in one configuration
@@ -130,7 +128,8 @@ def apply_override(cfg: dict, path: list[str], value) -> dict:
 
     ``disturbance.<field>`` changes one field of the disturbance in force (the named
     preset, ``"none"`` by default, :data:`ehra.scenario.DEFAULTS`: it becomes ``{base = "none", <field> = value}``);
-    ``reference.<field>`` changes one field of the case's reference (see :func:`resolve`).
+    ``reference.<field>`` changes one field of the case's reference
+    (:func:`ehra.scenario.build_reference`).
     """
     node = cfg
     for depth, part in enumerate(path[:-1]):
@@ -163,50 +162,6 @@ def command_table(path=None, *, preset: str | None = None, sets=()) -> dict:
     if preset:
         table["preset"] = preset
     return apply_overrides(table, sets)
-
-
-@dataclass
-class RunConfig:
-    """A fully resolved run: the :class:`ehra.scenario.Scenario` (and its objects) and the
-    plain table behind it."""
-
-    table: dict
-    rig: Any
-    reference: Any
-    disturbance: Any
-    gains: Any
-    controller: str
-    plant: str
-    duration: float
-    seed: int
-    store_every: int = 1
-    delay_steps: int = 0
-    allow_infeasible: bool = False
-    extra: dict = field(default_factory=dict)
-    scenario: Any = None  # the ehra.scenario.Scenario of the run
-
-
-def resolve(table: dict) -> RunConfig:
-    """Merge ``table`` over the defaults, validate every key, build the objects
-    (:func:`ehra.scenario.parse_scenario`)."""
-    from .scenario import parse_scenario
-
-    sc, cfg = parse_scenario(table)
-    return RunConfig(
-        table=cfg,
-        rig=sc.rig,
-        reference=sc.reference,
-        disturbance=sc.disturbance,
-        gains=sc.gains,
-        controller=sc.controller,
-        plant=sc.plant,
-        duration=sc.duration,
-        seed=sc.seed,
-        store_every=sc.store_every,
-        delay_steps=sc.delay_steps,
-        allow_infeasible=sc.allow_infeasible,
-        scenario=sc,
-    )
 
 
 def _plain(v, path: str):

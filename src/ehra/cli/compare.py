@@ -11,6 +11,8 @@ at all. The cells are kept in a work folder (default ``.DIR.ehra-compare-work`` 
 
 from __future__ import annotations
 
+from ..scenario import parse_scenario
+
 
 def configure(p):
     from ..tune.compare import CONTROLLERS, CompareSettings
@@ -38,7 +40,7 @@ def configure(p):
 
 def main(args) -> int:
     from .._atomic import check_out_dir
-    from ..config import load_toml, resolve
+    from ..config import load_toml
     from ..tune.compare import REPORT_FILES, CompareSettings, compare
 
     out = check_out_dir(args.out, "--out", owned=REPORT_FILES)  # before any work
@@ -53,11 +55,11 @@ def main(args) -> int:
     table.pop("gains", None)  # every controller starts at its own rig-resolved defaults
     table.pop("controller", None)
     has_reference = bool(args.config) and ("reference" in table or "case" in table)
-    rc = resolve(table)
-    settings.tune_settings(rc.rig, rc.reference, 0)  # budget, popsize, durations checked before any work
-    res = compare(rc.rig, settings, out=out, work=args.work, plant=rc.plant,
-                  reference=rc.reference if has_reference else None,
-                  disturbance=rc.disturbance if has_reference else None,
+    sc, _ = parse_scenario(table)
+    settings.tune_settings(sc.rig, sc.reference, 0)  # budget, popsize, durations checked before any work
+    res = compare(sc.rig, settings, out=out, work=args.work, plant=sc.plant,
+                  reference=sc.reference if has_reference else None,
+                  disturbance=sc.disturbance if has_reference else None,
                   config_path=args.config, jobs=args.jobs, progress=not args.no_progress)
     r = res["ranking"]
     print("ranking (tuned, mean held-out RMSE over the cases [mrad], 95 % interval, vs next):")

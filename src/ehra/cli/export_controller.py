@@ -12,6 +12,7 @@ size, code size) and ``manifest.json``. See ``docs/deploy.md``.
 from __future__ import annotations
 
 from ..errors import ConfigError
+from ..scenario import parse_scenario
 
 
 def configure(p):
@@ -35,7 +36,6 @@ EXPORT_FILES = ("ehra_*.c", "ehra_*.h", "*_controller.fmu", "export.json", "mani
 def main(args) -> int:
     from .. import __version__
     from .._atomic import atomic_dir, check_out_dir, dumps, write_manifest, write_text
-    from ..config import resolve
     from ..deploy.export import export_controller, generate_sources, resolve_export
     from ..sim.prepare import _period
     from .run import build_table
@@ -44,12 +44,12 @@ def main(args) -> int:
     for opt in ("plant", "seed", "duration", "reference_csv"):
         setattr(args, opt, None)
     table = build_table(args)
-    rc = resolve(table)
-    period = args.period if args.period is not None else _period(rc.reference)
+    sc, cfg = parse_scenario(table)
+    period = args.period if args.period is not None else _period(sc.reference)
     if args.period is not None and not args.period > 0:
         raise ConfigError(f"--period {args.period!r}: expected a positive number of seconds")
-    preset = rc.table.get("preset") or ""
-    res = resolve_export(rc.controller, rc.rig, rc.gains, period, rig_name=str(preset))
+    preset = cfg.get("preset") or ""
+    res = resolve_export(sc.controller, sc.rig, sc.gains, period, rig_name=str(preset))
     info = {"ehra_version": __version__, "controller": res.controller, "rig": preset, "period_s": period,
             "sample_time_s": res.traced.dt, "format": args.format, "variants": {}}
     for real in ("double", "float"):

@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import warnings
 
+from ..scenario import parse_scenario
+
 
 def configure(p):
     p.add_argument("--controller", action="append", help="controller (repeatable; default: every registered one)")
@@ -26,8 +28,8 @@ def configure(p):
 
 
 def main(args) -> int:
-    from ..config import command_table, resolve
-    from ..controllers import list_controllers, make_gains, get_controller
+    from ..config import command_table
+    from ..controllers import list_controllers
     from ..margins import margins
 
     table = command_table(args.config, preset=args.preset, sets=args.set)
@@ -37,10 +39,10 @@ def main(args) -> int:
     for name in names:
         t = dict(table)
         t["controller"] = name
-        rc = resolve(t)
+        sc, _ = parse_scenario(t)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            m = margins(rc.rig, name, make_gains(get_controller(name), t.get("gains")), plant=args.plant,
+            m = margins(sc.rig, name, sc.gains, plant=args.plant,
                         theta0=args.theta, delay_steps=args.delay_steps)
         rows.append(m)
         print(f"{name:<10} {m['gm_db']:9.2f} {m['pm_deg']:9.1f} {1e3 * m['dm_s']:9.2f} {m['w_gc']:8.1f} "

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError, missing_file
+from ..scenario import parse_scenario
 
 
 def configure(p):
@@ -96,14 +97,14 @@ def _fmu_table(args, table: dict) -> dict | None:
     if fmu is None:
         return None
     if not isinstance(fmu, dict):
-        return fmu  # resolve() names the problem
+        return fmu  # parse_scenario names the problem
     return {k: str(Path(v).absolute()) if k in ("path", "map") and isinstance(v, str) else v for k, v in fmu.items()}
 
 
 def main(args) -> int:
     from .. import __version__
     from .._atomic import atomic_dir, check_out_dir, dumps, write_manifest, write_text
-    from ..config import dump_toml, resolve
+    from ..config import dump_toml
     from ..params import to_dict
     from ..sim import simulate
 
@@ -113,37 +114,33 @@ def main(args) -> int:
     if fmu is not None:
         table["fmu"] = fmu
         table["plant"] = "fmu"
-    rc = resolve(table)
+    sc, cfg = parse_scenario(table)  # the one Scenario of the run, every key checked
     if getattr(args, "gains", None):  # gains are bound to the rig they were tuned on
         from ..tune.gainsfile import check_gains_rig
 
-        check_gains_rig(args.gains, rc.rig, allow=args.allow_other_rig)
+        check_gains_rig(args.gains, sc.rig, allow=args.allow_other_rig)
     t0 = time.perf_counter()
     if getattr(args, "controller_fmu", None):
         if fmu is not None:
             raise ConfigError("--controller-fmu runs ehra's own plant: it does not combine with --plant-fmu")
         from ..deploy.loop import simulate_controller_fmu
 
-        res = simulate_controller_fmu(rc.scenario, args.controller_fmu)
+        res = simulate_controller_fmu(sc, args.controller_fmu)
     elif fmu is not None:
         from ..interop.fmu_plant import simulate_fmu
 
         # the whole Scenario: its delay, storage and start fields are honoured or refused
-        res = simulate_fmu(fmu["path"], fmu["map"], rc.scenario, fmu_validation=args.fmu_validation)
+        res = simulate_fmu(fmu["path"], fmu["map"], sc, fmu_validation=args.fmu_validation)
     else:
-        res = simulate(
-            rc.rig, rc.controller, rc.reference, rc.disturbance, plant=rc.plant, gains=rc.gains,
-            duration=rc.duration, seed=rc.seed, store_every=rc.store_every, delay_steps=rc.delay_steps,
-            allow_infeasible=rc.allow_infeasible, allow_large=args.allow_large,
-        )
+        res = simulate(sc, allow_large=args.allow_large)  # Scenario -> prepare -> the loop
     wall = time.perf_counter() - t0
     metrics = {"status": res.status, "message": res.message, "success": bool(res.success),
                "verdict": res.verdict.to_dict(), **res.metrics}
-    resolved = dict(rc.table)
-    resolved["rig"] = to_dict(rc.rig)
-    resolved["gains"] = to_dict(rc.gains)
+    resolved = dict(cfg)
+    resolved["rig"] = to_dict(sc.rig)
+    resolved["gains"] = to_dict(sc.gains)
     if not isinstance(resolved.get("disturbance"), str):
-        resolved["disturbance"] = {"base": "none", **to_dict(rc.disturbance)}
+        resolved["disturbance"] = {"base": "none", **to_dict(sc.disturbance)}
     meta = dict(res.meta)
     meta["wall_time_s"] = wall
     with atomic_dir(out, "--out", owned=RUN_FILES) as tmp:
@@ -165,7 +162,7 @@ def main(args) -> int:
             plot_run(res, path=tmp)
         write_manifest(tmp, {"ehra_output": "run", "ehra_version": __version__, "status": res.message})
     print(
-        f"{rc.controller} on {rc.plant} ({rc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "
+        f"{sc.controller} on {sc.plant} ({sc.duration:g} s): rmse {res.metrics['rmse_rad']:.6g} rad, "
         f"max |e| {res.metrics['max_abs_err_rad']:.6g} rad, tracking ratio {res.verdict.tracking_ratio:.3g}, "
         f"status {res.message}; wrote {out}"
     )

@@ -17,6 +17,8 @@ import shlex
 import time
 from pathlib import Path
 
+from ..scenario import parse_scenario
+
 
 def configure(p):
     from ..tune.optimise import OPTIMISERS
@@ -100,7 +102,7 @@ def check_args(args) -> None:
 
 def main(args) -> int:
     from .. import __version__
-    from ..config import load_toml, resolve
+    from ..config import load_toml
     from ..tune import TuneSettings, evaluate_heldout, evaluation_set, training_set, check_disjoint, tune, write_gains
     from ..tune.figure import plot_convergence
     from ..tune.optimise import acceptance_scenarios
@@ -111,7 +113,7 @@ def main(args) -> int:
     if table.get("controller", args.controller) != args.controller:
         table.pop("gains", None)  # start gains of another controller do not apply
     table["controller"] = args.controller
-    rc = resolve(table)
+    sc, _ = parse_scenario(table)
     settings = TuneSettings(
         budget=args.budget,
         popsize=args.popsize,
@@ -121,33 +123,33 @@ def main(args) -> int:
         train_scenarios=args.train_scenarios,
         train_duration=args.train_duration,
         accept_duration=args.accept_duration,
-        plant=rc.plant,
+        plant=sc.plant,
         fields=tuple(s.strip() for s in args.fields.split(",") if s.strip()) if args.fields else None,
         bounds=tuple(parse_bound(b) for b in args.bound),
     )
     out = Path(args.out)
-    train = training_set(rc.rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
+    train = training_set(sc.rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
                          settings.train_amplitude)
     ev = None
     if args.eval_seeds > 0:  # built and checked disjoint before the tuning
-        ev = evaluation_set(rc.rig, args.eval_seeds, args.eval_duration, settings.seed, _cases(args.eval_cases))
+        ev = evaluation_set(sc.rig, args.eval_seeds, args.eval_duration, settings.seed, _cases(args.eval_cases))
         check_disjoint(train, ev)
         if settings.accept_duration > 0:
-            check_disjoint(acceptance_scenarios(rc.rig, settings), ev)
-    res = tune(rc.controller, rc.rig, settings, base_gains=rc.gains, out=out, progress=not args.no_progress)
+            check_disjoint(acceptance_scenarios(sc.rig, settings), ev)
+    res = tune(sc.controller, sc.rig, settings, base_gains=sc.gains, out=out, progress=not args.no_progress)
     gains, refine_info = res.gains, None
     if args.refine_steps > 0:
         from ..tune.gradient import refine
 
-        ref = refine(rc.controller, rc.rig, settings, res.fields, res.gains, steps=args.refine_steps)
+        ref = refine(sc.controller, sc.rig, settings, res.fields, res.gains, steps=args.refine_steps)
         refine_info = ref.summary()
         ref.history.to_parquet(out / "refine.parquet", index=False)
         if ref.accepted:
             gains = ref.gains
-    plot_convergence(res.history, out / "convergence.png", title=f"{rc.controller}: {settings.optimiser}, budget {settings.budget}")
+    plot_convergence(res.history, out / "convergence.png", title=f"{sc.controller}: {settings.optimiser}, budget {settings.budget}")
     summary = {
         "ehra_version": __version__,
-        "controller": rc.controller,
+        "controller": sc.controller,
         "budget": settings.budget,
         "optimiser": settings.optimiser,
         "space": settings.space,
@@ -170,8 +172,8 @@ def main(args) -> int:
             summary["train_objective_refined_rad"] = refine_info["final_objective_rad"]
     if ev is not None:
         t0 = time.perf_counter()
-        df = evaluate_heldout(rc.controller, {"default": res.default_gains, "tuned": gains}, ev, rc.rig,
-                              plant=rc.plant, duration=args.eval_duration, constraints=settings.constraints)
+        df = evaluate_heldout(sc.controller, {"default": res.default_gains, "tuned": gains}, ev, sc.rig,
+                              plant=sc.plant, duration=args.eval_duration, constraints=settings.constraints)
         df.to_csv(out / "heldout.csv", index=False)
         table_ = df.groupby(["case", "gains"]).rmse_rad.mean().unstack("gains")
         summary["heldout_rmse_rad"] = {c: {k: float(v) for k, v in row.items()} for c, row in table_.iterrows()}
@@ -180,21 +182,21 @@ def main(args) -> int:
         print(f"held-out RMSE [rad], mean over {args.eval_seeds} seed(s) of {args.eval_duration:g} s:")
         print(table_.to_string(float_format=lambda v: f"{v:.4g}"))
     write_gains(
-        out / "gains.toml", rc.controller, gains, preset=rc.rig.preset,
+        out / "gains.toml", sc.controller, gains, preset=sc.rig.preset,
         tuning={k: v for k, v in summary.items() if not isinstance(v, dict)},
         header=(f"ehra {__version__} tuned gains; use: ehra run --gains THIS ...\n"
                 f"reproduce: {reproduce_command(args)}"),
-        rig=rc.rig, training=train,
+        rig=sc.rig, training=train,
     )
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(
-        f"{rc.controller}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad "
+        f"{sc.controller}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad "
         f"({100 * res.improvement:.1f} % lower) in {res.evaluations} evaluations "
         f"({res.invalid} invalid), {res.wall_s:.1f} s; wrote {out}/gains.toml"
     )
     if res.objective >= res.default_objective:
         n_feas = int(res.history[res.history.generation >= 0].feasible.sum())
-        print(f"{rc.controller}: no candidate beat the defaults ({n_feas} of {res.evaluations} feasible"
+        print(f"{sc.controller}: no candidate beat the defaults ({n_feas} of {res.evaluations} feasible"
               f"{', the better ones failed the acceptance check' if (res.accept_rank or 1) > 1 else ''}): "
               f"the gains file holds the defaults; raise --budget (now {settings.budget}) or try --optimiser lhs-cmaes")
     return 0
