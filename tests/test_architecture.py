@@ -69,7 +69,6 @@ PRIVATE_RATCHET = {
     ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_err"),
     ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_number"),
     ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_parse_base"),
-    ("ehra.tune.optimise", "ehra.sim", "_resolve_rig"),
     # added by the merge of the issue-22..28 branches (made in parallel with this test): to be made public
     ("ehra.cli.excite", "ehra.cli.identify", "_base_args"),
     ("ehra.cli.excite", "ehra.cli.identify", "_base_rig"),
@@ -98,7 +97,7 @@ LAZY_RATCHET = {
     "cli/compare.py": 6,
     "cli/excite.py": 4,
     "cli/export_controller.py": 6,
-    "cli/identify.py": 8,
+    "cli/identify.py": 6,
     "cli/margins.py": 3,
     "cli/presets.py": 3,
     "cli/run.py": 15,
@@ -119,7 +118,7 @@ LAZY_RATCHET = {
     "identify/diagnostics.py": 1,
     "identify/excite.py": 4,
     "identify/fit.py": 5,
-    "identify/problem.py": 3,
+    "identify/problem.py": 1,
     "identify/report.py": 7,
     "identify/solve.py": 1,
     "interop/fmu_export.py": 4,
@@ -128,13 +127,13 @@ LAZY_RATCHET = {
     "params.py": 4,
     "references.py": 5,
     "report/figures.py": 2,
-    "scenario.py": 21,
+    "scenario.py": 19,
     "sim/__init__.py": 5,
     "sim/result.py": 3,
-    "studies/ablation.py": 12,
+    "studies/ablation.py": 11,
     "studies/fair.py": 9,
     "studies/reproduce.py": 13,
-    "studies/study.py": 4,
+    "studies/study.py": 3,
     "studies/summary.py": 2,
     "studies/sweep/execute.py": 13,
     "studies/sweep/parse.py": 6,
@@ -146,9 +145,9 @@ LAZY_RATCHET = {
     "tune/gainsfile.py": 1,
     "tune/gradient.py": 3,
     "tune/objective.py": 2,
-    "tune/optimise.py": 8,
+    "tune/optimise.py": 7,
     "tune/rigspace.py": 2,
-    "tune/shipped.py": 7,
+    "tune/shipped.py": 6,
 }
 
 
@@ -241,3 +240,17 @@ def test_one_parser_of_a_run_description():
             if name in text:
                 owners.add(path.relative_to(SRC).as_posix())
     assert owners == {"scenario.py"}
+
+
+def test_one_builder_of_a_rig_from_a_preset_and_overrides():
+    """A rig is built from a preset (and overrides) by ehra.scenario.resolve_rig only:
+    no other module calls get_preset or applies Rig overrides itself (ehra presets
+    --show describes a preset as it is)."""
+    callers = set()
+    for path in SRC.rglob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        if re.search(r"\bget_preset\(|from_dict\(\s*Rig\b", text):
+            callers.add(path.relative_to(SRC).as_posix())
+    # interop/fmu_export.py: the FMU's own script rebuilds the rig it was exported with
+    # from its whole dict (inside the FMU; no preset, no overrides)
+    assert callers == {"presets.py", "scenario.py", "cli/presets.py", "interop/fmu_export.py"}

@@ -47,9 +47,8 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from .errors import ConfigError
-from .params import Rig
 from .plant import PlantInput, get_plant
-from .presets import get_preset
+from .scenario import resolve_rig
 
 __all__ = ["linearize", "plant_iosys", "controller_iosys", "operating_point", "INPUT_NAMES", "OUTPUT_NAMES",
            "CONTROLLER_INPUT_NAMES"]
@@ -61,14 +60,6 @@ OUTPUT_NAMES = ("theta", "omega", "p1", "p2", "dp")
 #: Inputs of :func:`controller_iosys`: the reference (``ehra.references.Ref``) and the
 #: measured outputs (``ehra.sensors.Obs``).
 CONTROLLER_INPUT_NAMES = ("r", "r1", "r2", "r3", "theta", "omega", "p1", "p2")
-
-
-def _rig(preset) -> Rig:
-    if isinstance(preset, Rig):
-        return preset
-    if isinstance(preset, str):
-        return get_preset(preset)
-    raise ConfigError(f"preset = {preset!r}: expected a preset name or a Rig")
 
 
 def operating_point(preset="ehra-rig-v1", theta: float = 0.0, load_torque: float | None = None,
@@ -92,7 +83,7 @@ def operating_point(preset="ehra-rig-v1", theta: float = 0.0, load_torque: float
         leakage_factor]`` (:data:`INPUT_NAMES`) with the pump speed that replaces the
         leakage flow, and the inputs as given.
     """
-    rig = _rig(preset)
+    rig = resolve_rig(preset, where="preset")
     p = rig.design()
     tl = float(rig.load.torque) if load_torque is None else float(load_torque)
     a34 = tl / float(p.inertia)
@@ -155,7 +146,7 @@ def linearize(preset="ehra-rig-v1", xeq=None, ueq=None, *, operating_point=None)
         :data:`OUTPUT_NAMES` (deviations from the point). ``A`` (3, 3), ``B`` (3, 3),
         ``C`` (5, 3), ``D`` (5, 3) (zero: no output depends on the inputs).
     """
-    rig = _rig(preset)
+    rig = resolve_rig(preset, where="preset")
     if operating_point is not None:
         if xeq is not None:
             raise ConfigError("give either xeq or operating_point, not both")
@@ -250,7 +241,7 @@ def plant_iosys(preset="ehra-rig-v1", plant: str = "design", dt=None) -> control
         static structure. Use ``get_plant(plant).initial_state(rig)`` for an initial
         state at rest.
     """
-    rig = _rig(preset)
+    rig = resolve_rig(preset, where="preset")
     model, upd, out, advance = _compiled(get_plant(plant).name)
     if dt not in (None, True):
         raise ConfigError(f"dt = {dt!r}: expected None (continuous time) or True (the rig's control period)")
@@ -308,7 +299,7 @@ def controller_iosys(controller="pid", preset="ehra-rig-v1", gains=None, period=
     from .sensors import Obs
     from .sim import gains_for
 
-    rig = _rig(preset)
+    rig = resolve_rig(preset, where="preset")
     spec = get_controller(controller)
     g = gains_for(spec, gains)
     cparams = spec.make_params(rig, g, period)

@@ -303,18 +303,40 @@ _register_pytree()
 # ---------------------------------------------------------------------------
 
 
-def resolve_rig(rig):
-    """``rig`` as a :class:`ehra.params.Rig`: a Rig, a preset name, or None (``ehra-rig-v1``)."""
-    from .params import Rig
+def resolve_rig(rig=None, overrides: dict | None = None, where: str = "rig"):
+    """The one builder of a rig from a preset and overrides.
+
+    Parameters
+    ----------
+    rig : Rig, str or None
+        A :class:`ehra.params.Rig`, a preset name (:mod:`ehra.presets`), or None
+        (``DEFAULTS["preset"]``, ``ehra-rig-v1``).
+    overrides : dict, optional
+        Nested :class:`ehra.params.Rig` fields applied on top (the ``[rig.<component>]``
+        tables of a scenario table); every key and value is checked. None: none.
+    where : str
+        Name of the parameter in messages (``base.rig`` for a study's ``[base]``).
+
+    Returns
+    -------
+    Rig
+
+    Raises
+    ------
+    ConfigError
+        An unknown preset, a ``rig`` of another type, an unknown or invalid override
+        (named ``<where>.<component>.<field>``).
+    """
+    from .params import Rig, from_dict
     from .presets import get_preset
 
     if rig is None:
-        return get_preset("ehra-rig-v1")
-    if isinstance(rig, str):
-        return get_preset(rig)
-    if not isinstance(rig, Rig):
-        raise ConfigError(f"rig = {rig!r}: expected a Rig or a preset name")
-    return rig
+        rig = get_preset(DEFAULTS["preset"])
+    elif isinstance(rig, str):
+        rig = get_preset(rig)
+    elif not isinstance(rig, Rig):
+        raise ConfigError(f"{where} = {short(rig)}: expected a Rig or a preset name")
+    return rig if overrides is None else from_dict(Rig, overrides, base=rig, prefix=where)
 
 
 def resolve_reference(reference):
@@ -539,9 +561,7 @@ def parse_scenario(table: dict, *, where: str = "", defaults: dict | None = None
         An unknown key, an old spelling, a wrong type or an out-of-range value, named.
     """
     from .controllers import get_controller, make_gains
-    from .params import Rig, from_dict
     from .plant import get_plant
-    from .presets import get_preset
     from .references import CASES
 
     if not isinstance(table, dict):
@@ -558,8 +578,7 @@ def parse_scenario(table: dict, *, where: str = "", defaults: dict | None = None
     spec = get_controller(cfg["controller"])
     if "reference" not in cfg and cfg["case"] not in CASES:
         raise ConfigError(f"unknown case {cfg['case']!r}: expected one of {list(CASES)}")
-    rig = get_preset(cfg["preset"])
-    rig = from_dict(Rig, cfg["rig"], base=rig, prefix=f"{pre}rig")
+    rig = resolve_rig(cfg["preset"], cfg["rig"], where=f"{pre}rig")
     gains = make_gains(spec, cfg["gains"])
     reference = build_reference(cfg.get("reference"), cfg["case"], f"{pre}reference")
     ref_table = cfg.get("reference") or {}

@@ -20,6 +20,8 @@ from __future__ import annotations
 import shlex
 import sys
 
+from ..scenario import resolve_rig
+
 
 def _base_args(p):
     p.add_argument("--preset", help="base rig preset id (default ehra-rig-v1)")
@@ -35,11 +37,7 @@ def _base_table(args) -> dict:
 
 
 def _base_rig(table: dict):
-    from ..params import Rig, from_dict
-    from ..presets import get_preset
-
-    rig = get_preset(table.get("preset", "ehra-rig-v1"))
-    return from_dict(Rig, table.get("rig", {}), base=rig, prefix="rig")
+    return resolve_rig(table.get("preset"), table.get("rig", {}))
 
 
 #: exit code of ``ehra identify`` when a pass over the whole records stopped at its

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
+from ..scenario import resolve_rig
 from .data import Record
 from .model import FitModel, segments_and_jacobian, simulate_segments
 
@@ -34,12 +35,7 @@ def hydraulic_frequency(rig) -> float:
 
 
 def _base_rig_of(base):
-    from ..params import Rig
-    from ..presets import get_preset
-
-    if isinstance(base, Rig):
-        return base
-    return get_preset(base or "ehra-rig-v1")
+    return resolve_rig(base or None, where="base")  # a Rig, a preset name, or None/"" (the default)
 
 
 def _sim_rig(rig, plant: str, input_kind: str):

@@ -49,7 +49,8 @@ from pathlib import Path
 from .._atomic import atomic_file
 from ..errors import ConfigError, EhraError
 from ..params import to_dict
-from ..presets import get_preset, list_presets
+from ..presets import list_presets
+from ..scenario import resolve_rig
 from ..sim.result import SIGNAL_UNITS, column_units
 
 __all__ = ["export_fmu", "configure_parser", "main", "SLAVE_TEMPLATE", "ExportError", "model_name",
@@ -307,7 +308,7 @@ def export_fmu(preset: str = "ehra-rig-v1", out="rig.fmu") -> Path:
     """
     from .. import __version__
 
-    rig = get_preset(preset)
+    rig = resolve_rig(preset, where="preset")
     out = Path(out)
     if out.suffix != ".fmu":
         raise ConfigError(f"out = {str(out)!r}: expected a file name ending in .fmu")

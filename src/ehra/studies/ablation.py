@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..scenario import resolve_rig
 
 __all__ = ["VARIANTS", "PARTS", "ABLATION_SETTINGS", "variant_gains", "tune_variants", "periodic_case",
            "run_ablation", "contributions", "ablation_markdown"]
@@ -102,14 +103,13 @@ def tune_variants(variants=None, preset: str = "ehra-rig-v1", settings=None, des
     """Tune every variant (controller ``ibsoc`` with the variant's switches) and write
     ``dest/<variant>.toml``; returns ``{variant: {"file", "wall_s", "objective", "default_objective"}}``."""
     from .. import __version__
-    from ..presets import get_preset
     from ..tune import tune, write_gains
     from ..tune.shipped import _tuning_table
 
     settings = ABLATION_SETTINGS if settings is None else settings
     dest = gains_dir(preset) if dest is None else Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
-    rig = get_preset(preset)
+    rig = resolve_rig(preset, where="preset")
     names = list(VARIANTS) if variants is None else list(variants)
     out = {}
     for name in names:

@@ -42,9 +42,9 @@ from typing import Any
 
 from ..disturbances import Disturbance
 from ..errors import ConfigError, EhraError, missing_file
-from ..params import Rig, from_dict, to_dict
+from ..params import Rig, to_dict
 from ..scenario import DEFAULTS as SCENARIO_DEFAULTS
-from ..scenario import REFERENCES, build_disturbance, build_reference, parse_scenario
+from ..scenario import REFERENCES, build_disturbance, build_reference, parse_scenario, resolve_rig
 
 __all__ = [
     "ReproductionStudy",
@@ -202,11 +202,8 @@ class ReproductionStudy:
 
     def rig(self) -> Rig:
         """The rig: the preset with the overrides applied (validated)."""
-        from ..presets import get_preset
-
-        rig = get_preset(self.rig_preset)
+        rig = resolve_rig(self.rig_preset, self.rig_overrides or None, where="base.rig")
         if self.rig_overrides:
-            rig = from_dict(Rig, self.rig_overrides, base=rig, prefix="base.rig")
             rig = dataclasses.replace(rig, preset=f"{self.rig_preset}+overrides")
         return rig
 

@@ -45,6 +45,7 @@ from .. import __version__
 from ..controllers import get_controller, make_gains
 from ..errors import ConfigError, EhraError
 from ..params import to_dict
+from ..scenario import resolve_rig
 from .objective import Constraints, evaluate_population
 from .scenarios import SPEED_SHARE, training_set
 from .space import TunableField, decode, encode, tunable_fields
@@ -440,11 +441,9 @@ def tune(
     import pandas as pd
     from .._pool import progress_bar
 
-    from ..sim import _resolve_rig
-
     t_start = time.perf_counter()
     spec = get_controller(controller)
-    rig = _resolve_rig(rig)
+    rig = resolve_rig(rig)
     base = make_gains(spec, base_gains) if not dataclasses.is_dataclass(base_gains) else base_gains
     scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
                         settings.train_amplitude, settings.train_speed_share)

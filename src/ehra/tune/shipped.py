@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..scenario import resolve_rig
 
 __all__ = ["SHIPPED_CONTROLLERS", "SHIPPED_SETTINGS", "shipped_dir", "generate", "load_gain_sets", "main"]
 
@@ -94,14 +95,13 @@ def generate(controllers=SHIPPED_CONTROLLERS, preset: str = "ehra-rig-v1", setti
         ``{controller: {"file": Path, "wall_s": float, "objective": float, "default_objective": float}}``.
     """
     from .. import __version__
-    from ..presets import get_preset
     from .gainsfile import write_gains
     from .optimise import tune
 
     settings = SHIPPED_SETTINGS if settings is None else settings
     dest = shipped_dir(preset) if dest is None else Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
-    rig = get_preset(preset)
+    rig = resolve_rig(preset, where="preset")
     out = {}
     for c in controllers:
         t0 = time.perf_counter()
