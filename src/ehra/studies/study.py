@@ -44,7 +44,7 @@ from ..disturbances import Disturbance
 from ..errors import ConfigError, EhraError, missing_file
 from ..params import Rig, to_dict
 from ..scenario import DEFAULTS as SCENARIO_DEFAULTS
-from ..scenario import REFERENCES, build_disturbance, build_reference, parse_scenario, resolve_rig
+from ..scenario import REFERENCES, Scenario, build_reference, parse_scenario
 
 __all__ = [
     "ReproductionStudy",
@@ -156,12 +156,15 @@ class ReproductionStudy:
     id : str
     version : int
     title : str
-    rig_preset : str
-    rig_overrides : dict
-        Nested dict of :class:`ehra.params.Rig` fields applied on top of the preset.
-    plant : str
-    duration : float
-        Duration of every run [s].
+    base : Scenario
+        The parsed ``[base]`` (:func:`ehra.scenario.parse_scenario`): the rig (named
+        ``<preset>+overrides`` when ``[base.rig]`` changes it), plant, duration and
+        disturbance of every run. Its controller, gains, reference and seed are the
+        scenario defaults: a member of the study replaces them (the study's
+        ``controllers``, ``gains``, ``cases`` and ``case_seeds``).
+    base_table : dict
+        The ``[base]`` table as written, merged over its defaults (``preset``, ``plant``,
+        ``duration``, ``disturbance``, ``rig``): what :meth:`to_dict` writes back.
     seed : int
         Master seed; case ``i`` runs with ``ehra.sim.scenario_seeds(seed, n_cases)[i]``
         for every controller.
@@ -171,45 +174,65 @@ class ReproductionStudy:
     gains : dict
         Per-controller gain overrides (``{}``: documented defaults).
     cases : tuple of CaseSpec
-    disturbance : str or dict
-        ``[base] disturbance``: a name of :data:`ehra.scenario.DISTURBANCES` or a table
-        (``base`` + fields of :class:`ehra.disturbances.Disturbance`).
     claims : ClaimSpec
     paper_table1 : dict
         ``{case: {controller: (rmse_rad, are_pct)}}``.
     source : str
         Where the study came from (packaged id or file path).
+
+    ``rig_preset``, ``rig_overrides``, ``plant``, ``duration`` and ``disturbance`` read
+    ``base`` / ``base_table`` (no second copy).
     """
 
     id: str
     version: int
     title: str
-    rig_preset: str
-    rig_overrides: dict
-    plant: str
-    duration: float
+    base: Scenario = field(compare=False)  # derived from base_table, which is compared
+    base_table: dict
     seed: int
     controllers: tuple
     featured: str
     gains: dict
     cases: tuple
-    disturbance: Any
     claims: ClaimSpec = field(default_factory=ClaimSpec)
     paper_table1: dict = field(default_factory=dict)
     source: str = ""
 
-    # -- derived objects -------------------------------------------------------------
+    # -- views of [base] ---------------------------------------------------------------
+
+    @property
+    def rig_preset(self) -> str:
+        """``[base] preset``."""
+        return self.base_table["preset"]
+
+    @property
+    def rig_overrides(self) -> dict:
+        """``[base.rig]``: nested :class:`ehra.params.Rig` fields applied on top of the preset."""
+        return self.base_table["rig"]
+
+    @property
+    def plant(self) -> str:
+        return self.base.plant
+
+    @property
+    def duration(self) -> float:
+        """Duration of every run [s]."""
+        return self.base.duration
+
+    @property
+    def disturbance(self):
+        """``[base] disturbance`` as written: a name of :data:`ehra.scenario.DISTURBANCES`
+        or a table (``base`` + fields of :class:`ehra.disturbances.Disturbance`)."""
+        return self.base_table["disturbance"]
 
     def rig(self) -> Rig:
-        """The rig: the preset with the overrides applied (validated)."""
-        rig = resolve_rig(self.rig_preset, self.rig_overrides or None, where="base.rig")
-        if self.rig_overrides:
-            rig = dataclasses.replace(rig, preset=f"{self.rig_preset}+overrides")
-        return rig
+        """The rig of every run (``base.rig``: the preset with the overrides applied)."""
+        return self.base.rig
 
     def disturbance_obj(self) -> Disturbance:
-        """The disturbance of every run (``"paper"``: its leakage ramp spans the run)."""
-        return build_disturbance(self.disturbance, self.rig(), float(self.duration), "base.disturbance")
+        """The disturbance of every run (``base.disturbance``; ``"paper"``: its leakage
+        ramp spans the run)."""
+        return self.base.disturbance
 
     def case(self, name: str) -> CaseSpec:
         for c in self.cases:
@@ -252,13 +275,7 @@ class ReproductionStudy:
             "seed": self.seed,
             "controllers": list(self.controllers),
             "featured": self.featured,
-            "base": {
-                "preset": self.rig_preset,
-                "plant": self.plant,
-                "duration": self.duration,
-                "disturbance": copy.deepcopy(self.disturbance),
-                "rig": copy.deepcopy(self.rig_overrides),
-            },
+            "base": {k: copy.deepcopy(self.base_table[k]) for k in ("preset", "plant", "duration", "disturbance", "rig")},
             "gains": copy.deepcopy(self.gains),
             "cases": [
                 {"name": c.name, "case": c.case, **({"reference": copy.deepcopy(c.table)} if c.table else {})}
@@ -414,9 +431,9 @@ def _case(entry, i: int) -> CaseSpec:
     return spec
 
 
-def _base(raw) -> dict:
-    """The [base] scenario table merged over its defaults, validated
-    (:func:`ehra.scenario.parse_scenario`)."""
+def _base(raw) -> tuple[Scenario, dict]:
+    """The [base] scenario (:func:`ehra.scenario.parse_scenario`, every key, type and
+    value checked) and its table merged over its defaults."""
     if not isinstance(raw, dict):
         raise ConfigError(f"base = {raw!r}: expected a scenario table")
     for k, instead in _NOT_IN_BASE.items():
@@ -424,10 +441,11 @@ def _base(raw) -> dict:
             raise ConfigError(f"base.{k}: a reproduction study's [base] does not take it: write {instead}")
     _unknown(raw, _BASE_KEYS, "base")
     base = {**copy.deepcopy(_BASE_DEFAULTS), **copy.deepcopy(raw)}
-    # the one parser of a run description checks every key, type and value
-    parse_scenario(base, where="base", defaults={**SCENARIO_DEFAULTS, **_BASE_DEFAULTS})
+    scenario, _ = parse_scenario(base, where="base", defaults={**SCENARIO_DEFAULTS, **_BASE_DEFAULTS})
+    if base["rig"]:  # a changed rig is not the preset: tables and figures say so
+        scenario = scenario.replace(rig=dataclasses.replace(scenario.rig, preset=f"{base['preset']}+overrides"))
     base["duration"] = float(base["duration"])
-    return base
+    return scenario, base
 
 
 def parse_study(data: dict[str, Any], source: str = "") -> ReproductionStudy:
@@ -452,8 +470,8 @@ def parse_study(data: dict[str, Any], source: str = "") -> ReproductionStudy:
     title = data.get("title", "")
     if not isinstance(title, str):
         raise ConfigError(f"title = {title!r}: expected a string")
-    base = _base(data.get("base", {}))
-    rig_preset, plant, duration = base["preset"], base["plant"], base["duration"]
+    base, base_table = _base(data.get("base", {}))
+    duration = base.duration
     seed = _number(data["seed"], "seed", lo=0, lo_open=False, integer=True)
     from ..config import check_seed
 
@@ -466,7 +484,6 @@ def parse_study(data: dict[str, Any], source: str = "") -> ReproductionStudy:
     featured = data.get("featured", ctrls[-1])
     if featured not in ctrls:
         raise ConfigError(f"featured = {featured!r}: expected one of the study's controllers {ctrls}")
-    overrides = base["rig"]
     gains = data.get("gains", {}) or {}
     if not isinstance(gains, dict):
         raise ConfigError(f"gains = {gains!r}: expected a table of per-controller tables")
@@ -481,7 +498,6 @@ def parse_study(data: dict[str, Any], source: str = "") -> ReproductionStudy:
     names = [c.name for c in cases]
     if len(set(names)) != len(names):
         raise ConfigError(f"cases: names {names} are not unique")
-    dist = base["disturbance"]
     claims_raw = data.get("claims", {}) or {}
     if not isinstance(claims_raw, dict):
         raise ConfigError(f"claims = {claims_raw!r}: expected a table")
@@ -503,24 +519,17 @@ def parse_study(data: dict[str, Any], source: str = "") -> ReproductionStudy:
         id=sid,
         version=version,
         title=title,
-        rig_preset=rig_preset,
-        rig_overrides=copy.deepcopy(overrides),
-        plant=plant,
-        duration=duration,
+        base=base,
+        base_table=base_table,
         seed=seed,
         controllers=tuple(ctrls),
         featured=featured,
         gains=copy.deepcopy(gains),
         cases=cases,
-        disturbance=copy.deepcopy(dist),
         claims=claims,
         paper_table1=paper_t,
         source=source,
     )
-    try:
-        study.disturbance_obj()
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"base.disturbance: {exc}") from None
     dt = float(study.rig().control.sample_time)
     n = duration / dt
     if abs(n - round(n)) > 1e-9 * max(1.0, n):

@@ -31,6 +31,9 @@ path                            what it changes
 
 with an operation ``op``: ``set`` (the value), ``scale`` (base value times the value),
 ``percent`` (base value times ``1 + value/100``) or ``add`` (base value plus the value).
+:func:`build_scenario` applies them: one :class:`ehra.scenario.Scenario` per scenario and
+controller, the study's base Scenario (``SweepStudy.base``, ``[base]`` parsed once) with
+each value replaced at its dotted path.
 The controllers are designed on the nominal (base) rig unless ``design = "perturbed"``.
 
 Reproducibility: the noise seed of draw ``d`` is ``ehra.sim.scenario_seeds(seed, n)[d]``

@@ -6,7 +6,6 @@ Part of :mod:`ehra.studies.sweep` (see its docstring for the study layout).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import sys
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..._pool import run_tasks
+from ...controllers import get_controller
 from ...errors import ConfigError, EhraError, short
 from .spec import STATUS_FAILED, STATUS_OK, SweepStudy
 from .scenarios import Chunk, build_scenario, plan_chunks, scenario_table
@@ -66,8 +66,6 @@ def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
     from ...metrics import METRIC_NAMES
     from ...sim import simulate_batch
 
-    from ...controllers import get_controller, make_gains
-
     _enable_compile_cache()
     spec = get_controller(chunk.controller)
     ctrl = chunk.controller
@@ -77,23 +75,22 @@ def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
     designed: dict = {}
     for i, row in enumerate(chunk.rows):
         try:
-            sc = build_scenario(study, row)
+            sc = build_scenario(study, row, ctrl)  # a Scenario: the base with this row's values
         except EhraError as exc:
             bad[i] = f"invalid parameters: {exc}"
             continue
-        gains = sc["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl))
-        period = getattr(sc["reference"], "period", None)
-        key = (id(sc["design_rig"]), id(gains), None if period is None else float(period))
+        design = study.design_rig(sc)
+        period = getattr(sc.reference, "period", None)
+        key = (id(design), id(sc.gains), None if period is None else float(period))
         if key not in designed:
             try:  # the controller design of this scenario (a drawn bound above its upper bound, ...)
-                g = gains if dataclasses.is_dataclass(gains) else make_gains(spec, gains)
-                spec.make_params(sc["design_rig"], g, None if period is None else float(period))
+                spec.make_params(design, sc.gains, None if period is None else float(period))
                 failure = None
             except (MemoryError, RecursionError):
                 raise
             except Exception as exc:
                 failure = f"controller design failed: {type(exc).__name__}: {exc}"
-            designed[key] = ((sc["design_rig"], gains), failure)
+            designed[key] = ((design, sc.gains), failure)
         if designed[key][1] is not None:
             bad[i] = designed[key][1]
             continue
@@ -108,19 +105,20 @@ def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
+                # the chunk's Scenarios share plant, duration and delay (plan_chunks)
                 res = simulate_batch(
-                    [s["rig"] for s in scen],
+                    [s.rig for s in scen],
                     ctrl,
-                    [s["reference"] for s in scen],
-                    [s["disturbance"] for s in scen],
-                    seeds=[int(chunk.rows[i]["seed"]) for i, _ in members],
+                    [s.reference for s in scen],
+                    [s.disturbance for s in scen],
+                    seeds=[s.seed for s in scen],
                     plant=study.plant,
-                    gains=[s["gains"].get(ctrl, study.config.get("gains", {}).get(ctrl)) for s in scen],
+                    gains=[s.gains for s in scen],
                     duration=study.duration,
                     signals=(),  # scores and final states only: memory independent of the horizon
                     delay_steps=chunk.delay_steps,
                     allow_infeasible=True,
-                    design_rigs=[s["design_rig"] for s in scen],
+                    design_rigs=[study.design_rig(s) for s in scen],
                 )
             dt = float(res.meta["sample_time"])
             for j, (i, _) in enumerate(built):

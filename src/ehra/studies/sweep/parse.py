@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...controllers import get_controller
 from ...errors import ConfigError, EhraError
 from .spec import (
     Axis,
@@ -195,8 +196,7 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     if kind not in ("sweep", "montecarlo"):
         raise _err("kind", f"{kind!r}: expected 'sweep' or 'montecarlo'")
     seed = _number(data.get("seed", 0), "seed", 0, 2**63, lo_open=False, integer=True)
-    base_sc, base_cfg = _parse_base(data.get("base", {}))
-    preset, plant = base_cfg["preset"], base_sc.plant
+    base_sc, _ = _parse_base(data.get("base", {}))
     ctrls = data["controllers"]
     if not isinstance(ctrls, list) or not ctrls or not all(isinstance(c, str) for c in ctrls):
         raise _err("controllers", f"{ctrls!r}: expected a non-empty list of controller names")
@@ -222,7 +222,6 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     chunk_size = _number(data.get("chunk_size", 32), "chunk_size", 1, None, lo_open=False, integer=True)
     repeats = _number(data.get("repeats", 1), "repeats", 1, None, lo_open=False, integer=True)
     n = _number(data.get("n", 100), "n", 1, None, lo_open=False, integer=True)
-    delay = base_sc.delay_steps
     design = data.get("design", "nominal")
     if design not in ("nominal", "perturbed"):
         raise _err("design", f"{design!r}: expected 'nominal' or 'perturbed'")
@@ -265,9 +264,9 @@ def parse_study(data: dict, source: str = "<study>", check_controllers: bool = T
     fail = data.get("fail_error_rad", 0.5 * float(rig.actuator.theta_max - rig.actuator.theta_min))
     fail = float(_number(fail, "fail_error_rad", 0.0))
     study = SweepStudy(
-        name=name, description=description, kind=kind, seed=int(seed), preset=preset, plant=plant,
-        controllers=tuple(ctrls), duration=duration, chunk_size=int(chunk_size),
-        n_draws=int(repeats if kind == "sweep" else n), delay_steps=int(delay), fail_error_rad=fail,
+        name=name, description=description, kind=kind, seed=int(seed), base=base_sc,
+        controllers=tuple(ctrls), chunk_size=int(chunk_size),
+        n_draws=int(repeats if kind == "sweep" else n), fail_error_rad=fail,
         design=design, load_step_time=lst, config=json.loads(json.dumps(data)), axes=axes, params=params,
     )
     _validate_values(study, check_controllers)
@@ -291,17 +290,16 @@ def _validate_values(study: SweepStudy, check_controllers: bool) -> None:
         for v in vals:
             if not check_controllers and it.path.startswith("gains."):
                 continue
+            ctrl = it.path.split(".")[1] if it.path.startswith("gains.") else None
             try:
-                sc = build_scenario(study, {it.name: v}, only=(it,))
+                sc = build_scenario(study, {it.name: v}, ctrl, only=(it,))
             except EhraError as exc:
                 raise ConfigError(f"{where} ({it.path}) value {v!r}: {exc}") from None
             if it.path.startswith("reference."):
                 try:
-                    check_feasible(sc["reference"], base_rig, study.duration)
+                    check_feasible(sc.reference, base_rig, study.duration)
                     if check_controllers:
-                        from ...controllers import get_controller
-
-                        period = getattr(sc["reference"], "period", None)
+                        period = getattr(sc.reference, "period", None)
                         for c in study.controllers:
                             get_controller(c).make_params(
                                 base_rig, study.base_gains(c), None if period is None else float(period)

@@ -8,11 +8,13 @@ from __future__ import annotations
 import dataclasses
 import itertools
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from ...controllers import get_controller
 from ...errors import ConfigError, EhraError
+from ...params import replace_path
+from ...scenario import Scenario
 from .spec import Axis, Distribution, SweepStudy
 
 
@@ -41,83 +43,77 @@ def _apply(op, base, v):
     return base + v
 
 
-def build_scenario(study: SweepStudy, values: dict, only=None) -> dict:
-    """The objects of one scenario.
+def build_scenario(study: SweepStudy, values: dict, controller: str | None = None, only=None) -> Scenario:
+    """One scenario of the study: the base :class:`ehra.scenario.Scenario` with the value
+    of every axis and parameter applied at its dotted path (``dataclasses.replace``).
 
     Parameters
     ----------
     study : SweepStudy
     values : dict
         Parameter name -> value (of the study's axes and params; missing ones keep
-        their base value).
+        their base value); a ``seed`` entry (a row of :func:`scenario_table`) becomes the
+        scenario's seed.
+    controller : str, optional
+        The controller of the scenario, with its gains of the study
+        (:meth:`SweepStudy.base_gains`); ``gains.<other controller>.*`` items leave it
+        alone. Default: the base scenario's controller and gains.
     only : sequence of Axis/Distribution, optional
         Apply only these items (validation).
 
     Returns
     -------
-    dict
-        ``rig`` (plant), ``design_rig``, ``reference``, ``disturbance``, ``gains``
-        (controller -> gains dataclass or dict), ``delay_steps``.
+    Scenario
+        Its controller is designed on :meth:`SweepStudy.design_rig` (the base rig unless
+        ``design = "perturbed"``). The disturbance is built on the scenario's rig (a
+        named one follows its load) before the ``disturbance.*`` items apply.
 
     Raises
     ------
     EhraError
         A value is outside its parameter's range.
     """
-    from ...params import replace_path
-
     items = study.items if only is None else tuple(only)
-    base_rig = study.base_rig
-    rig = base_rig
-    ref = study.base_reference
-    ref0 = ref
-    gains: dict[str, Any] = {}
-    delay = study.delay_steps
-    dist_vals = {}
-    load_step = None
+    base = study.base
+    if controller is not None:
+        base = base.replace(controller=controller, gains=study.base_gains(controller))
+    if "seed" in values:
+        base = base.replace(seed=int(values["seed"]))
+    sc = base
+    dist_items = []
     for it in items:
         if it.name not in values:
             continue
         v = values[it.name]
         head, _, rest = it.path.partition(".")
-        if head == "rig":
-            rig = replace_path(rig, rest, _apply(it.op, _get_path(base_rig, rest), v))
-        elif head == "reference":
-            ref = replace_path(ref, rest, _apply(it.op, _get_path(ref0, rest), v))
-        elif head == "disturbance":
-            if rest == "load_step_pct":
-                load_step = float(v)
-            else:
-                dist_vals[rest] = (it.op, v)
+        if head == "disturbance":  # after the rig: the disturbance follows the rig's load
+            dist_items.append((it, rest, v))
+        elif head == "delay_steps":
+            iv = int(round(float(v)))
+            sc = sc.replace(delay_steps=iv if it.op == "set" else base.delay_steps + iv)
         elif head == "gains":
             ctrl, _, gname = rest.partition(".")
-            if ctrl not in gains:
-                gains[ctrl] = study.base_gains(ctrl)
-            gains[ctrl] = replace_path(gains[ctrl], gname, _apply(it.op, _get_path(study.base_gains(ctrl), gname), v))
-        else:  # delay_steps
-            iv = int(round(float(v)))
-            delay = iv if it.op == "set" else study.delay_steps + iv
-            if delay < 0:
-                raise ConfigError(f"delay_steps = {delay}: expected a non-negative integer")
-    dist0 = study.base_disturbance(rig)
+            if ctrl == sc.controller:  # a gain of another controller leaves this one alone
+                path = f"gains.{gname}"
+                sc = replace_path(sc, path, _apply(it.op, _get_path(base, path), v))
+        else:  # rig.<component>.<field>, reference.<field>
+            sc = replace_path(sc, it.path, _apply(it.op, _get_path(base, it.path), v))
+    dist0 = study.base_disturbance(sc.rig)
     dist = dist0
-    for rest, (op, v) in dist_vals.items():
-        dist = replace_path(dist, rest, _apply(op, _get_path(dist0, rest), v))
+    load_step = None
+    for it, rest, v in dist_items:
+        if rest == "load_step_pct":
+            load_step = float(v)
+        else:
+            dist = replace_path(dist, rest, _apply(it.op, _get_path(dist0, rest), v))
     if any(it.path == "disturbance.load_step_pct" for it in study.items):
         pct = 0.0 if load_step is None else load_step
         dist = dataclasses.replace(
             dist,
             step_times=tuple(dist.step_times) + (study.load_step_time,),
-            step_values=tuple(dist.step_values) + (pct / 100.0 * float(rig.load.torque),),
+            step_values=tuple(dist.step_values) + (pct / 100.0 * float(sc.rig.load.torque),),
         )
-    return {
-        "rig": rig,
-        "design_rig": base_rig if study.design == "nominal" else rig,
-        "reference": ref,
-        "disturbance": dist,
-        "gains": gains,
-        "delay_steps": delay,
-    }
+    return sc.replace(disturbance=dist)
 
 
 def scenario_table(study: SweepStudy):
@@ -182,17 +178,13 @@ def _structure_key(study: SweepStudy, ctrl: str, row: dict, cache: dict) -> str:
     cannot share a compiled program)."""
     import jax
 
-    from ...controllers import get_controller
-
     items = tuple(it for it in study.items if it.path.startswith(("reference.", "gains.")))
     sig = tuple(row[it.name] for it in items)
     if sig not in cache:
-        sc = build_scenario(study, {it.name: row[it.name] for it in items}, only=items)
-        spec = get_controller(ctrl)
-        gains = sc["gains"].get(ctrl) or study.base_gains(ctrl)
-        period = getattr(sc["reference"], "period", None)
-        cparams = spec.make_params(sc["design_rig"], gains, None if period is None else float(period))
-        cache[sig] = str(jax.tree_util.tree_structure((cparams, sc["reference"], sc["disturbance"])))
+        sc = build_scenario(study, {it.name: row[it.name] for it in items}, ctrl, only=items)
+        period = getattr(sc.reference, "period", None)
+        cparams = get_controller(ctrl).make_params(study.design_rig(sc), sc.gains, None if period is None else float(period))
+        cache[sig] = str(jax.tree_util.tree_structure((cparams, sc.reference, sc.disturbance)))
     return cache[sig]
 
 

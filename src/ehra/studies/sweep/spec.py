@@ -7,15 +7,17 @@ Part of :mod:`ehra.studies.sweep` (see its docstring for the study layout).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from ...errors import ConfigError
+from ...controllers import get_controller, make_gains
+from ...errors import ConfigError, describe_range
+from ...scenario import DEFAULTS, build_disturbance, parse_scenario
 
 
 STATUS_OK = "ok"
@@ -155,17 +157,18 @@ class SweepStudy:
         ``kind`` is ``sweep`` or ``montecarlo``.
     seed : int
         Master seed of every random number of the study.
-    preset, plant : str
-        Rig preset and plant model (``hifi`` or ``design``).
+    base : Scenario
+        The parsed ``[base]`` (:func:`ehra.scenario.parse_scenario`): rig, plant,
+        reference, disturbance, duration and delay of every scenario before the axes and
+        parameters change it (its controller and gains are the scenario defaults: a
+        scenario of the study takes each controller with its ``[gains.<controller>]``,
+        :func:`ehra.studies.sweep.build_scenario`). ``plant``, ``duration`` and
+        ``delay_steps`` read it.
     controllers : tuple of str
-    duration : float
-        Run length [s].
     chunk_size : int
         Scenarios per vmapped program.
     n_draws : int
         Draws per grid point (``repeats`` of a sweep, ``n`` of a Monte Carlo study).
-    delay_steps : int
-        Base extra delay of the command [control steps].
     fail_error_rad : float
         A run whose max |e| exceeds this is failed [rad].
     design : str
@@ -183,13 +186,10 @@ class SweepStudy:
     description: str
     kind: str
     seed: int
-    preset: str
-    plant: str
+    base: Any = field(compare=False, repr=False)  # parsed from config["base"], which is compared
     controllers: tuple
-    duration: float
     chunk_size: int
     n_draws: int
-    delay_steps: int
     fail_error_rad: float
     design: str
     load_step_time: float
@@ -197,32 +197,46 @@ class SweepStudy:
     axes: tuple = ()
     params: tuple = ()
 
-    # -- derived objects (rebuilt on demand; the study stays a plain picklable value) --
-    @functools.cached_property
-    def base_scenario(self):
-        """The :class:`ehra.scenario.Scenario` of ``[base]`` (controller: the default's)."""
-        return _parse_base(self.config.get("base", {}))[0]
+    # -- views of the base scenario (no second copy) ------------------------------------
+    @property
+    def plant(self) -> str:
+        """Plant model of every scenario (``base.plant``)."""
+        return self.base.plant
+
+    @property
+    def duration(self) -> float:
+        """Run length [s] (``base.duration``)."""
+        return float(self.base.duration)
+
+    @property
+    def delay_steps(self) -> int:
+        """Base extra delay of the command [control steps] (``base.delay_steps``)."""
+        return self.base.delay_steps
 
     @property
     def base_rig(self):
-        return self.base_scenario.rig
+        return self.base.rig
 
     @property
     def base_reference(self):
-        return self.base_scenario.reference
+        return self.base.reference
 
     def base_disturbance(self, rig=None):
-        """The base disturbance built on ``rig`` (a named one follows the rig's load)."""
-        from ...scenario import DEFAULTS, build_disturbance
-
+        """The base disturbance built on ``rig`` (a named one follows the rig's load;
+        None: ``base.disturbance``)."""
         if rig is None:
-            return self.base_scenario.disturbance
+            return self.base.disturbance
         spec = self.config.get("base", {}).get("disturbance", DEFAULTS["disturbance"])
         return build_disturbance(spec, rig, self.duration, "base.disturbance")
 
-    def base_gains(self, controller: str):
-        from ...controllers import get_controller, make_gains
+    def design_rig(self, scenario):
+        """The rig the controller of ``scenario`` is designed on: the base rig
+        (``design = "nominal"``) or the scenario's own (``"perturbed"``)."""
+        return self.base.rig if self.design == "nominal" else scenario.rig
 
+    def base_gains(self, controller: str):
+        """The gains of ``controller`` in every scenario: its defaults with the study's
+        ``[gains.<controller>]`` (one object per controller)."""
         cache = self.__dict__.setdefault("_gains_cache", {})
         if controller not in cache:
             cache[controller] = make_gains(get_controller(controller), self.config.get("gains", {}).get(controller, {}))
@@ -289,8 +303,6 @@ def _number(value, where, lo=None, hi=None, lo_open=True, hi_open=True, integer=
         hi is not None and (value >= hi if hi_open else value > hi)
     )
     if bad:
-        from ...errors import describe_range
-
         raise _err(where, f"{value!r} is out of range: expected {describe_range(lo, hi, lo_open, hi_open)}")
     return value
 
@@ -298,8 +310,6 @@ def _number(value, where, lo=None, hi=None, lo_open=True, hi_open=True, integer=
 def _parse_base(base):
     """The scenario of a study's ``[base]`` (:func:`ehra.scenario.parse_scenario`) and
     its merged table."""
-    from ...scenario import DEFAULTS, parse_scenario
-
     if not isinstance(base, dict):
         raise _err("base", f"expected a scenario table, got {base!r}")
     for k, instead in _NOT_IN_BASE.items():
