@@ -357,7 +357,10 @@ def test_design_failure_is_a_failed_row_and_the_study_finishes(tmp_path, fragile
     assert len(df) == 4
     bad = df[df["kp"] == 900.0]
     assert (bad["status"] == "failed").all() and bad["reason"].str.contains("controller design failed").all()
-    assert (df[df["kp"] != 900.0]["status"] == "ok").all()
+    # the others ran: healthy (kp = 60 with the other default gains does not track in 1 s:
+    # poor_tracking, the verdict's status; not a failure), with their scores
+    good = df[df["kp"] != 900.0]
+    assert good["status"].isin(["ok", "poor_tracking"]).all() and good["rmse_rad"].notna().all()
 
 
 def test_all_failed_sweep_exits_non_zero(tmp_path, capsys):

@@ -26,6 +26,7 @@ from ehra.errors import ConfigError
 from ehra.metrics import METRIC_NAMES
 from ehra.sim import scenario_seeds
 from ehra.studies.sweep import (
+    build_scenario,
     list_studies,
     load_study,
     parse_study,
@@ -293,7 +294,11 @@ def test_montecarlo_cli_records_invalid_draws_and_writes_summary(baseline, tmp_p
     assert invalid.any() and (~invalid).any()
     assert (df.loc[invalid, "status"] == "failed").all()
     assert df.loc[invalid, "reason"].str.contains("invalid parameters").all()
-    assert (df.loc[~invalid, "status"] == "ok").all()
+    # the valid draws are healthy: ok, or poor_tracking (the default PID in 1 s: not ok, scores kept)
+    valid = df.loc[~invalid]
+    assert valid["status"].isin(["ok", "poor_tracking"]).all()
+    assert ((valid["status"] == "ok") == (valid["reason"] == "")).all()
+    assert np.isfinite(valid["rmse_rad"]).all()
     text = (tmp_path / "mc" / "summary.md").read_text()
     n_bad = int(invalid.sum())
     assert f"| pid | 10 | {n_bad} | {n_bad / 10:.3f}" in text
@@ -353,3 +358,44 @@ def test_chunks_split_by_controller_structure():
     # a period that is no multiple of the sample time is refused at load time
     with pytest.raises(ConfigError, match="reference.frequency"):
         parse_study(_study(controllers=["ibsoc"], axis=[{"path": "reference.frequency", "values": [0.3]}]))
+
+
+# --------------------------------------------------------------------------- the verdict's rule
+
+
+def test_row_status_reads_the_verdict_then_the_sweeps_own_checks():
+    from ehra.studies.sweep.execute import row_status
+    from ehra.verdict import Finding, Verdict
+
+    def finding(status):
+        return Finding(status, 0.5, "e", 1.0, 0.3, f"{status}: found at 0.5 s")
+
+    scores = {k: 0.01 for k in METRIC_NAMES}
+    ok, poor = Verdict("ok"), Verdict("poor_tracking", (finding("poor_tracking"),))
+    unstable = Verdict("unstable", (finding("unstable"), finding("poor_tracking")))
+    assert row_status(ok, -1, 1e-3, scores, 2.0) == ("ok", "")
+    assert row_status(poor, -1, 1e-3, scores, 2.0) == ("poor_tracking", poor.message)  # healthy, not ok
+    assert row_status(unstable, -1, 1e-3, scores, 2.0) == ("failed", unstable.message)
+    assert row_status(ok, 7, 1e-3, scores, 2.0)[0] == "failed"
+    assert row_status(ok, -1, 1e-3, {**scores, "rmse_rad": float("nan")}, 2.0) == ("failed", "non-finite score: rmse_rad")
+    assert "ran away" in row_status(poor, -1, 1e-3, {**scores, "max_abs_err_rad": 3.0}, 2.0)[1]
+
+
+def test_a_row_is_ok_only_when_the_verdict_of_its_single_run_is(tmp_path):
+    """The stiff PID of the baseline with a hundredth of its kp is healthy but does not
+    track: its row is poor_tracking (before issue 21: ok), the stiff PID's ok, as the
+    verdicts of the single runs say."""
+    from ehra.sim import simulate
+
+    d = _study(repeats=1, axis=[{"name": "kp_scale", "path": "gains.pid.kp", "op": "scale", "values": [0.01, 1.0]}])
+    d["base"]["disturbance"] = "none"
+    d["gains"] = {"pid": {"kp": 250.0, "ki": 2000.0, "kd": 0.5}}
+    study = parse_study(d)
+    df = run_study(study, tmp_path / "o", jobs=1, progress=False)
+    assert len(df) == 2
+    for row in df.to_dict("records"):
+        sc = build_scenario(study, row, "pid")
+        single = simulate(sc.replace(allow_infeasible=True))
+        assert row["status"] == single.verdict.status, (row["kp_scale"], row["reason"])
+        assert math.isclose(row["rmse_rad"], single.metrics["rmse_rad"], rel_tol=1e-9)
+    assert df.set_index("kp_scale")["status"].to_dict() == {0.01: "poor_tracking", 1.0: "ok"}

@@ -41,8 +41,9 @@ Health and tracking. ``poor_tracking`` is a status of its own, the last in prece
 code 8, the tuner's held-out check, ``ehra reproduce``'s tables and ``status`` column)
 gets the tracking judgement without a second rule. Where a run only has to be
 healthy -- the tuner's training constraint (its objective measures tracking), a sweep's
-failed rows (a poor-tracking row keeps its scores, its ``status`` is the sweep's ``ok``),
-``ehra reproduce``'s "some runs failed" -- the reader takes :attr:`Verdict.healthy`. :attr:`Verdict.healthy` says whether
+``failed`` rows (a poor-tracking row keeps its scores, its ``status`` is the verdict's
+``poor_tracking``, not ``ok``), ``ehra reproduce``'s "some runs failed" -- the reader takes
+:attr:`Verdict.healthy`. :attr:`Verdict.healthy` says whether
 the run is healthy regardless of tracking (its only finding, if any, is
 ``poor_tracking``); :attr:`Verdict.tracking_ratio` is ``RMSE / S``. ``RMSE / S = 1`` is
 what an actuator that never moves from ``theta_0`` scores on a reference that starts

@@ -59,8 +59,10 @@ def run_from_args(args, kind: str, n=None) -> int:
 
         path = write_summary(args.out)
         print(f"summary: {path}")
-    n_failed = int((df["status"] != "ok").sum()) if len(df) else 0
-    print(f"{len(df)} runs ({n_failed} failed) in {args.out}/results")
+    n_failed = int((df["status"] == "failed").sum()) if len(df) else 0
+    n_poor = int((df["status"] == "poor_tracking").sum()) if len(df) else 0
+    print(f"{len(df)} runs ({len(df) - n_failed - n_poor} ok, {n_poor} poor_tracking, {n_failed} failed) in "
+          f"{args.out}/results")
     if len(df) == 0 or n_failed == len(df):
         import sys
 

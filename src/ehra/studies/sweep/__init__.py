@@ -52,12 +52,17 @@ so an interruption loses at most the chunks in flight, and running again skips t
 finished chunks. ``DIR/study.json`` holds the study and its hash; a rerun with a
 different study in the same directory is an error.
 
-Status: a run is ``failed`` (with its reason, never dropped) when its state became
-non-finite (``Result.first_bad_step >= 0``), its verdict is not ``ok`` (unstable,
-overpressure, saturated, ...: :mod:`ehra.verdict`, the reason is the verdict's
-message), a score is not finite, or its max |e|
-exceeds ``fail_error_rad`` (default: half the stroke, i.e. the actuator ran away);
-a scenario whose drawn parameters are invalid is ``failed`` for every controller.
+Status (:func:`ehra.studies.sweep.execute.row_status`): a run is ``ok`` only when its
+verdict is ``ok`` (healthy *and* tracking, :mod:`ehra.verdict`) and the sweep's own checks
+pass. It is ``failed`` (with its reason, never dropped) when its state became
+non-finite (``Result.first_bad_step >= 0``), its verdict is unhealthy (unstable,
+overpressure, saturated, ...: the reason is the verdict's message), a score is not
+finite, or its max |e| exceeds ``fail_error_rad`` (default: half the stroke, i.e. the
+actuator ran away); a scenario whose drawn parameters are invalid is ``failed`` for every
+controller. A healthy run that does not track is ``poor_tracking`` (the verdict's status;
+its message the reason): not ``ok``, not ``failed``, its scores kept and counted in the
+summary's statistics (:data:`ehra.verdict.HEALTHY_STATUSES`). Before issue 21 such a row
+was ``ok``.
 """
 
 

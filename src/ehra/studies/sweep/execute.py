@@ -51,8 +51,9 @@ def _clean(v):
 def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
     """Run one chunk and return its result rows (one per scenario).
 
-    Runs whose state became non-finite, whose scores are not finite, or whose max |e|
-    exceeds ``study.fail_error_rad`` get ``status = 'failed'`` and a ``reason``;
+    A simulated row's ``status`` and ``reason`` are :func:`row_status`'s (``ok`` only
+    when the verdict is ``ok``; ``poor_tracking``; ``failed``: non-finite state,
+    unhealthy verdict, non-finite score, max |e| over ``study.fail_error_rad``);
     scenarios whose parameters are invalid are failed without being simulated.
 
     Returns
@@ -137,19 +138,8 @@ def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
             try:
                 m = metrics[i]
                 k_bad, dt, verdict = fbs[i]
-                reason = ""
-                if k_bad >= 0:
-                    reason = f"non-finite state at step {k_bad} (t = {k_bad * dt:.6g} s)"
-                elif not verdict.healthy:  # poor_tracking rows keep their scores (ehra.verdict)
-                    reason = verdict.message
-                elif not all(math.isfinite(v) for v in m.values()):
-                    reason = "non-finite score: " + ", ".join(k for k, v in m.items() if not math.isfinite(v))
-                elif m["max_abs_err_rad"] > study.fail_error_rad:
-                    reason = (
-                        f"max |e| = {m['max_abs_err_rad']:.4g} rad exceeds fail_error_rad = "
-                        f"{study.fail_error_rad:.4g} rad (ran away)"
-                    )
-                rec.update(status=STATUS_FAILED if reason else STATUS_OK, reason=reason, first_bad_step=k_bad)
+                status, reason = row_status(verdict, k_bad, dt, m, study.fail_error_rad)
+                rec.update(status=status, reason=reason, first_bad_step=k_bad)
                 rec.update(m)
             except Exception as exc:  # scoring: still one failed row
                 reason = f"scoring failed: {type(exc).__name__}: {exc}"
@@ -158,6 +148,35 @@ def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
             rec.update({k: float("nan") for k in METRIC_NAMES})
         out_rows.append(rec)
     return out_rows
+
+
+def row_status(verdict, first_bad_step: int, dt: float, scores: dict, fail_error_rad: float) -> tuple[str, str]:
+    """``(status, reason)`` of a simulated row: the verdict's rule (:mod:`ehra.verdict`),
+    then the sweep's own checks.
+
+    ``ok`` only when the verdict is ``ok`` (healthy *and* tracking) and every score is
+    finite and max |e| is within ``fail_error_rad``; ``poor_tracking`` (the verdict's
+    status, its message the reason) for a healthy run that does not track; ``failed``
+    (:data:`STATUS_FAILED`, with the reason) for a non-finite state, an unhealthy
+    verdict, a non-finite score or a run-away. Every simulated row keeps its scores.
+    """
+    reason = ""
+    if first_bad_step >= 0:
+        reason = f"non-finite state at step {first_bad_step} (t = {first_bad_step * dt:.6g} s)"
+    elif not verdict.healthy:
+        reason = verdict.message
+    elif not all(math.isfinite(v) for v in scores.values()):
+        reason = "non-finite score: " + ", ".join(k for k, v in scores.items() if not math.isfinite(v))
+    elif scores["max_abs_err_rad"] > fail_error_rad:
+        reason = (
+            f"max |e| = {scores['max_abs_err_rad']:.4g} rad exceeds fail_error_rad = "
+            f"{fail_error_rad:.4g} rad (ran away)"
+        )
+    if reason:
+        return STATUS_FAILED, reason
+    if not verdict.ok:  # healthy but not tracking: not ok (the verdict's status and message)
+        return verdict.status, verdict.message
+    return STATUS_OK, ""
 
 
 def _worker_init():
@@ -176,7 +195,7 @@ class _Progress:
         self.failed = 0
 
     def update(self, rows):
-        self.failed += sum(r["status"] != STATUS_OK for r in rows)
+        self.failed += sum(r["status"] == STATUS_FAILED for r in rows)
         if self.bar is not None:
             self.bar.update(len(rows))
             self.bar.set_postfix(failed=self.failed)
