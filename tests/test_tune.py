@@ -205,7 +205,12 @@ def test_training_and_evaluation_sets_are_disjoint(rig):
     assert training_set(rig, 6, 5.0, seed=4) != train
     for s in train:  # the load steps fall inside the run
         assert 0 < s.disturbance.step_times[0] < s.disturbance.step_times[1] < 5.0
-    leak = ev["sinusoidal"][0]._replace(seed=train[0].seed)
+    # one type of a run: the tuner's scenarios are ehra.scenario.Scenario, on the rig, of the run's length
+    from ehra.scenario import Scenario
+
+    assert all(isinstance(s, Scenario) and s.rig is rig and s.duration == 5.0 for s in train)
+    assert all(isinstance(s, Scenario) and s.duration == 10.0 for v in ev.values() for s in v)
+    leak = ev["sinusoidal"][0].replace(seed=train[0].seed)
     with pytest.raises(ConfigError, match="also in the training set"):
         check_disjoint(train, {"sinusoidal": [leak]})
 

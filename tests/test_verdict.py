@@ -65,9 +65,11 @@ def test_a_run_that_does_not_track_is_poor_tracking(batch):
 
 def test_the_tuners_heldout_check_fails_a_run_that_does_not_track():
     from ehra.disturbances import Disturbance
-    from ehra.tune import Scenario, evaluate_heldout
+    from ehra.scenario import Scenario
+    from ehra.tune import evaluate_heldout
 
-    ev = {"sine": [Scenario(Sine(amplitude=0.5, frequency=0.5), Disturbance(), 0)]}
+    ev = {"sine": [Scenario(get_preset("ehra-rig-v1"), Sine(amplitude=0.5, frequency=0.5), Disturbance(), None,
+                            duration=DUR, seed=0)]}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         df = evaluate_heldout("pid", {"tracking": TRACKING, "feeble": FEEBLE}, ev, get_preset("ehra-rig-v1"),

@@ -14,7 +14,7 @@ See ``docs/tuning.md``.
 from .gainsfile import read_gains, write_gains
 from .objective import Constraints, evaluate_heldout, evaluate_population, run_status, violations
 from .optimise import TuneResult, TuneSettings, TuningRejected, acceptance_scenarios, tune
-from .scenarios import Scenario, check_disjoint, evaluation_set, training_set
+from .scenarios import check_disjoint, evaluation_set, training_set
 from .space import TunableField, decode, encode, tunable_fields
 
 __all__ = [
@@ -28,7 +28,6 @@ __all__ = [
     "evaluate_heldout",
     "run_status",
     "violations",
-    "Scenario",
     "training_set",
     "evaluation_set",
     "check_disjoint",

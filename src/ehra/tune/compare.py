@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..scenario import Scenario
 from .comparereport import write_report
 from .optimise import TuneSettings
 from .scenarios import SPEED_SHARE, loaded_speed, speed_capped_amplitude
@@ -165,7 +166,7 @@ def _infeasible(reference, rig, duration) -> str:
 
 def heldout_set(rig, settings: CompareSettings, reference=None, disturbance=None) -> tuple[dict, list]:
     """``({case: [Scenario]}, [(case, why left out)])`` (module docstring)."""
-    from .scenarios import Scenario, evaluation_set
+    from .scenarios import evaluation_set
 
     ev = evaluation_set(rig, settings.eval_seeds, settings.eval_duration, settings.seed, settings.cases)
     left = []
@@ -181,7 +182,8 @@ def heldout_set(rig, settings: CompareSettings, reference=None, disturbance=None
         if why:
             left.append(("config", why))
         else:
-            ev["config"] = [Scenario(reference, disturbance, s) for s in seeds]
+            ev["config"] = [Scenario(rig=rig, reference=reference, disturbance=disturbance, gains=None,
+                                     duration=float(settings.eval_duration), seed=s) for s in seeds]
     if not ev:
         raise ConfigError(f"no held-out case is feasible on this rig: {left}")
     return ev, left

@@ -124,7 +124,7 @@ def write_gains(path, controller: str, gains, preset: str = "", tuning: dict | N
         Comment lines at the top.
     rig : Rig, optional
         The resolved rig the gains were tuned on (``[rig]`` and ``rig_sha256``).
-    training : sequence of Scenario, optional
+    training : sequence of ehra.scenario.Scenario, optional
         The training scenarios (``[[training]]``).
     """
     table = {"format": FORMAT, "controller": controller, "preset": preset,

@@ -203,7 +203,7 @@ def evaluate_population(
     controller : str or ControllerSpec
     candidates : sequence of dict
         Gain values ``{name: value}`` over ``base_gains`` (default: the controller's).
-    scenarios : sequence of Scenario
+    scenarios : sequence of ehra.scenario.Scenario
     rig : Rig
         The rig (the plant and the controllers' design rig).
     plant : {'hifi', 'design'}
@@ -281,7 +281,7 @@ def evaluate_heldout(controller, gain_sets: dict, evaluation: dict, rig, *, plan
     controller : str or ControllerSpec
     gain_sets : dict of str -> gains dataclass
         E.g. ``{"default": ..., "tuned": ...}``.
-    evaluation : dict of str -> list of Scenario
+    evaluation : dict of str -> list of ehra.scenario.Scenario
         From :func:`ehra.tune.scenarios.evaluation_set`.
     rig : Rig
     plant : {'hifi', 'design'}

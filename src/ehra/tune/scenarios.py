@@ -20,6 +20,10 @@
   the paper's references) under the paper's disturbance compressed to the run's
   duration (load steps at 30 % and 70 % of it, leakage 1x -> 2x over it).
 
+Every scenario is an :class:`ehra.scenario.Scenario` (the one type of a run): the rig,
+the reference, the disturbance, the duration and the seed; its controller and gains are
+the tuner's (a candidate replaces them), ``gains = None`` (the defaults) until then.
+
 The scenario parameters and seeds of the two sets come from two independent streams
 of one master seed (``numpy.random.SeedSequence(seed, spawn_key=(1,))`` for training,
 ``(2,)`` for evaluation); a seed that would occur in both is redrawn, and
@@ -30,15 +34,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
 
 import numpy as np
 
 from ..disturbances import Disturbance, paper_disturbance
 from ..errors import ConfigError
 from ..references import CASES, Sine, paper_case
+from ..scenario import Scenario
 
-__all__ = ["Scenario", "training_set", "evaluation_set", "check_disjoint", "loaded_speed", "speed_capped_amplitude",
+__all__ = ["training_set", "evaluation_set", "check_disjoint", "loaded_speed", "speed_capped_amplitude",
            "SPEED_SHARE"]
 
 SPEED_SHARE = 0.5
@@ -93,14 +97,6 @@ def speed_capped_amplitude(rig, frequency: float, amplitude, speed_share=SPEED_S
     return min(lo, hi), hi
 
 
-class Scenario(NamedTuple):
-    """One closed-loop scenario: a reference, a disturbance and a seed."""
-
-    reference: object
-    disturbance: Disturbance
-    seed: int
-
-
 def _stream(seed: int, which: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(which,)))
 
@@ -149,7 +145,8 @@ def training_set(
 
     Returns
     -------
-    list of Scenario
+    list of ehra.scenario.Scenario
+        On ``rig``, ``duration`` s each (controller and gains: the tuner's).
     """
     if not isinstance(n, int) or n < 1:
         raise ConfigError(f"number of training scenarios = {n!r}: expected a positive integer")
@@ -182,7 +179,7 @@ def training_set(
             leakage_end=float(rng.uniform(1.5, 2.5)),
             leakage_ramp_time=float(duration),
         )
-        out.append(Scenario(ref, dist, s))
+        out.append(Scenario(rig=rig, reference=ref, disturbance=dist, gains=None, duration=float(duration), seed=s))
     return out
 
 
@@ -194,7 +191,8 @@ def _eval_seed_pool(seed: int) -> list[int]:
 
 
 def evaluation_set(rig, n_seeds: int = 3, duration: float = 10.0, seed: int = 0, cases=CASES) -> dict[str, list[Scenario]]:
-    """The held-out scenarios: ``{case: [Scenario] * n_seeds}`` (see module docstring)."""
+    """The held-out scenarios: ``{case: [ehra.scenario.Scenario] * n_seeds}`` on ``rig``,
+    ``duration`` s each (see module docstring)."""
     if not isinstance(n_seeds, int) or not 1 <= n_seeds <= _EVAL_POOL:
         raise ConfigError(f"number of evaluation seeds = {n_seeds!r}: expected an integer in [1, {_EVAL_POOL}]")
     seeds = _eval_seed_pool(seed)[:n_seeds]
@@ -202,7 +200,8 @@ def evaluation_set(rig, n_seeds: int = 3, duration: float = 10.0, seed: int = 0,
         paper_disturbance(float(rig.load.torque), float(duration)),
         step_times=(0.3 * duration, 0.7 * duration),
     )
-    return {case: [Scenario(paper_case(case), dist, s) for s in seeds] for case in cases}
+    return {case: [Scenario(rig=rig, reference=paper_case(case), disturbance=dist, gains=None, duration=float(duration),
+                            seed=s) for s in seeds] for case in cases}
 
 
 def check_disjoint(train: list[Scenario], evaluation: dict[str, list[Scenario]]) -> None:
