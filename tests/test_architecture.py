@@ -71,7 +71,6 @@ PRIVATE_RATCHET = {
     ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_parse_base"),
     # added by the merge of the issue-22..28 branches (made in parallel with this test): to be made public
     ("ehra.cli.excite", "ehra.cli.identify", "_base_args"),
-    ("ehra.cli.excite", "ehra.cli.identify", "_base_rig"),
     ("ehra.cli.excite", "ehra.cli.identify", "_base_table"),
     ("ehra.cli.export_controller", "ehra.sim.prepare", "_period"),
     ("ehra.cli.identify", "ehra.identify.fit", "_validate_options"),

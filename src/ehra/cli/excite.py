@@ -12,7 +12,8 @@ from __future__ import annotations
 import shlex
 import sys
 
-from .identify import _base_args, _base_rig, _base_table
+from ..scenario import resolve_rig
+from .identify import _base_args, _base_table
 
 __all__ = ["configure", "main"]
 
@@ -50,7 +51,7 @@ def main(args) -> int:
 
     out = check_out_dir(args.out, "--out", owned=EXCITE_FILES)
     table = _base_table(args)
-    rig = _base_rig(table)
+    rig = resolve_rig(table.get("preset"), table.get("rig", {}))  # the base rig: preset + [rig.*]
     spec = ExciteSpec(kind=args.kind, target=args.target, duration=args.duration, f_min=args.f_min,
                       f_max=args.f_max, period=args.period, hold=args.hold, amplitude=args.amplitude,
                       stroke_fraction=args.stroke_fraction, speed_fraction=args.speed_fraction,

@@ -36,10 +36,6 @@ def _base_table(args) -> dict:
     return command_table(args.config, preset=args.preset, sets=args.set)
 
 
-def _base_rig(table: dict):
-    return resolve_rig(table.get("preset"), table.get("rig", {}))
-
-
 #: exit code of ``ehra identify`` when a pass over the whole records stopped at its
 #: evaluation cap (outputs written, the estimates not converged; docs/security.md)
 EXIT_UNCONVERGED = 3
@@ -103,7 +99,7 @@ def main_identify(args) -> int:
         raise ConfigError(f"--segment {args.segment!r}: expected a segment length > 0 [s]")
     out = check_out_dir(args.out, "--out", owned=IDENTIFY_FILES)
     table = _base_table(args)
-    rig = _base_rig(table)
+    rig = resolve_rig(table.get("preset"), table.get("rig", {}))  # the base rig: preset + [rig.*]
     cols = parse_columns(args.columns)
     recs = [load_record(p, cols, rig, args.input) for p in args.data]
     vals = [load_record(p, cols, rig, args.input) for p in args.validate]
