@@ -69,10 +69,8 @@ PRIVATE_RATCHET = {
     ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_err"),
     ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_number"),
     ("ehra.studies.sweep.parse", "ehra.studies.sweep.spec", "_parse_base"),
-    ("ehra.tune.optimise", "ehra.sim", "_resolve_rig"),
     # added by the merge of the issue-22..28 branches (made in parallel with this test): to be made public
     ("ehra.cli.excite", "ehra.cli.identify", "_base_args"),
-    ("ehra.cli.excite", "ehra.cli.identify", "_base_rig"),
     ("ehra.cli.excite", "ehra.cli.identify", "_base_table"),
     ("ehra.cli.export_controller", "ehra.sim.prepare", "_period"),
     ("ehra.cli.identify", "ehra.identify.fit", "_validate_options"),
@@ -97,14 +95,14 @@ LAZY_RATCHET = {
     "cli/ablation.py": 8,
     "cli/compare.py": 6,
     "cli/excite.py": 4,
-    "cli/export_controller.py": 7,
-    "cli/identify.py": 8,
+    "cli/export_controller.py": 6,
+    "cli/identify.py": 6,
     "cli/margins.py": 3,
     "cli/presets.py": 3,
     "cli/run.py": 15,
     "cli/sweep.py": 5,
     "cli/tune.py": 12,
-    "config.py": 2,
+    "config.py": 1,
     "control.py": 5,
     "controllers/base.py": 1,
     "controllers/design.py": 1,
@@ -118,7 +116,7 @@ LAZY_RATCHET = {
     "gym.py": 4,
     "identify/diagnostics.py": 1,
     "identify/excite.py": 4,
-    "identify/problem.py": 3,
+    "identify/problem.py": 1,
     "identify/report.py": 7,
     "identify/solve.py": 1,
     "interop/fmu_export.py": 4,
@@ -127,26 +125,25 @@ LAZY_RATCHET = {
     "params.py": 4,
     "references.py": 5,
     "report/figures.py": 2,
-    "scenario.py": 21,
+    "scenario.py": 19,
     "sim/__init__.py": 2,
     "sim/result.py": 3,
-    "studies/ablation.py": 12,
+    "studies/ablation.py": 11,
     "studies/fair.py": 9,
     "studies/reproduce.py": 13,
-    "studies/study.py": 4,
+    "studies/study.py": 3,
     "studies/summary.py": 2,
-    "studies/sweep/execute.py": 12,
-    "studies/sweep/parse.py": 6,
-    "studies/sweep/scenarios.py": 4,
-    "studies/sweep/spec.py": 4,
+    "studies/sweep/execute.py": 11,
+    "studies/sweep/parse.py": 5,
+    "studies/sweep/scenarios.py": 2,
     "studies/sweep/store.py": 13,
     "tune/compare.py": 19,
     "tune/comparereport.py": 9,
     "tune/gainsfile.py": 1,
     "tune/objective.py": 2,
-    "tune/optimise.py": 8,
+    "tune/optimise.py": 7,
     "tune/rigspace.py": 2,
-    "tune/shipped.py": 7,
+    "tune/shipped.py": 6,
 }
 
 
@@ -239,3 +236,17 @@ def test_one_parser_of_a_run_description():
             if name in text:
                 owners.add(path.relative_to(SRC).as_posix())
     assert owners == {"scenario.py"}
+
+
+def test_one_builder_of_a_rig_from_a_preset_and_overrides():
+    """A rig is built from a preset (and overrides) by ehra.scenario.resolve_rig only:
+    no other module calls get_preset or applies Rig overrides itself (ehra presets
+    --show describes a preset as it is)."""
+    callers = set()
+    for path in SRC.rglob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        if re.search(r"\bget_preset\(|from_dict\(\s*Rig\b", text):
+            callers.add(path.relative_to(SRC).as_posix())
+    # interop/fmu_export.py: the FMU's own script rebuilds the rig it was exported with
+    # from its whole dict (inside the FMU; no preset, no overrides)
+    assert callers == {"presets.py", "scenario.py", "cli/presets.py", "interop/fmu_export.py"}

@@ -12,6 +12,7 @@ at all. The cells are kept in a work folder (default ``.DIR.ehra-compare-work`` 
 from __future__ import annotations
 
 from .._pool import check_scheduler_address
+from ..scenario import parse_scenario
 
 
 def configure(p):
@@ -42,7 +43,7 @@ def configure(p):
 
 def main(args) -> int:
     from .._atomic import check_out_dir
-    from ..config import load_toml, resolve
+    from ..config import load_toml
     from ..tune.compare import REPORT_FILES, CompareSettings, compare
 
     out = check_out_dir(args.out, "--out", owned=REPORT_FILES)  # before any work
@@ -59,11 +60,11 @@ def main(args) -> int:
     table.pop("gains", None)  # every controller starts at its own rig-resolved defaults
     table.pop("controller", None)
     has_reference = bool(args.config) and ("reference" in table or "case" in table)
-    rc = resolve(table)
-    settings.tune_settings(rc.rig, rc.reference, 0)  # budget, popsize, durations checked before any work
-    res = compare(rc.rig, settings, out=out, work=args.work, plant=rc.plant,
-                  reference=rc.reference if has_reference else None,
-                  disturbance=rc.disturbance if has_reference else None,
+    sc, _ = parse_scenario(table)
+    settings.tune_settings(sc.rig, sc.reference, 0)  # budget, popsize, durations checked before any work
+    res = compare(sc.rig, settings, out=out, work=args.work, plant=sc.plant,
+                  reference=sc.reference if has_reference else None,
+                  disturbance=sc.disturbance if has_reference else None,
                   config_path=args.config, jobs=args.jobs, scheduler=args.scheduler,
                   progress=not args.no_progress)
     r = res["ranking"]

@@ -20,6 +20,8 @@ from __future__ import annotations
 import shlex
 import sys
 
+from ..scenario import resolve_rig
+
 
 def _base_args(p):
     p.add_argument("--preset", help="base rig preset id (default ehra-rig-v1)")
@@ -32,14 +34,6 @@ def _base_table(args) -> dict:
     from ..config import command_table
 
     return command_table(args.config, preset=args.preset, sets=args.set)
-
-
-def _base_rig(table: dict):
-    from ..params import Rig, from_dict
-    from ..presets import get_preset
-
-    rig = get_preset(table.get("preset", "ehra-rig-v1"))
-    return from_dict(Rig, table.get("rig", {}), base=rig, prefix="rig")
 
 
 #: exit code of ``ehra identify`` when a pass over the whole records stopped at its
@@ -105,7 +99,7 @@ def main_identify(args) -> int:
         raise ConfigError(f"--segment {args.segment!r}: expected a segment length > 0 [s]")
     out = check_out_dir(args.out, "--out", owned=IDENTIFY_FILES)
     table = _base_table(args)
-    rig = _base_rig(table)
+    rig = resolve_rig(table.get("preset"), table.get("rig", {}))  # the base rig: preset + [rig.*]
     cols = parse_columns(args.columns)
     recs = [load_record(p, cols, rig, args.input) for p in args.data]
     vals = [load_record(p, cols, rig, args.input) for p in args.validate]
