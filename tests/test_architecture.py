@@ -91,7 +91,7 @@ PRIVATE_RATCHET = {
 LAZY_RATCHET = {
     "_cache.py": 5,
     "_pool.py": 2,
-    "cli/__init__.py": 15,
+    "cli/__init__.py": 12,
     "cli/ablation.py": 8,
     "cli/compare.py": 6,
     "cli/excite.py": 4,

@@ -1048,6 +1048,29 @@ def test_ablation_failing_while_writing_leaves_the_previous_output(tmp_path, cap
 # --------------------------------------------------------------------------- interrupts
 
 
+def test_an_interrupt_arriving_while_the_redelivery_hook_runs_is_scheduled_again():
+    """The redelivery itself can be late on a busy machine: an interrupt that arrives
+    while the hook still runs (raised there it would be swallowed again, "Exception
+    ignored in sys.unraisablehook", and the run would finish with exit 0) is not raised
+    in the hook but delivered once the hook has returned."""
+    from ehra import _interrupt
+
+    previous = signal.signal(signal.SIGINT, _interrupt._on_sigint)
+    try:
+        _interrupt._state["in_hook"] += 1
+        try:
+            _interrupt._on_sigint(signal.SIGINT, None)  # no exception inside the hook
+            time.sleep(5 * _interrupt.REDELIVER_DELAY_S)  # still inside: nothing delivered yet
+        finally:
+            _interrupt._state["in_hook"] -= 1
+        with pytest.raises(KeyboardInterrupt):
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:  # the hook has returned: the interrupt arrives
+                time.sleep(0.001)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def test_an_interrupt_swallowed_by_a_gc_callback_is_delivered_again(monkeypatch, capsys):
     """JAX's ``_xla_gc_callback`` runs inside the garbage collector, where Python cannot
     raise; a Ctrl-C that lands there was printed as "Exception ignored in ..." and lost

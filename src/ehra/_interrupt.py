@@ -8,17 +8,29 @@
 * While the command runs, SIGINT raises ``KeyboardInterrupt`` as usual and is also
   recorded (:func:`interrupted`), so an exception that an interrupt caused inside a C
   extension (an ``ImportError``, a failed callback) is still reported as an interrupt.
+* An interrupt that Python could not raise where it arrived (inside a garbage-collector
+  callback or a ``__del__``: "Exception ignored in ...") is delivered again
+  (:func:`redeliver_later`, called by the CLI's ``sys.unraisablehook``): from a helper
+  thread, once the main thread has left the hook, a moment later. One that arrives while
+  the hook itself runs (its thread start can wait on a busy machine) is not raised there,
+  where it would be lost again, but scheduled once more.
 """
 
 from __future__ import annotations
 
+import _thread
 import os
 import signal
 import sys
+import threading
+import time
 
-__all__ = ["defer_during_import", "command_handler", "interrupted", "restore"]
+__all__ = ["defer_during_import", "command_handler", "interrupted", "restore", "redeliver_later"]
 
-_state = {"pending": False, "interrupted": False}
+_state = {"pending": False, "interrupted": False, "in_hook": 0}
+#: seconds the redelivering thread waits after the hook has returned (the main thread
+#: leaves the garbage collector's callbacks by then)
+REDELIVER_DELAY_S = 0.01
 
 
 def _is_command_process() -> bool:
@@ -46,7 +58,31 @@ def defer_during_import() -> None:
 
 def _on_sigint(signum, frame):
     _state["interrupted"] = True
+    if _state["in_hook"]:  # raised here, it would be swallowed again: deliver it later
+        _start_redelivery()
+        return
     raise KeyboardInterrupt
+
+
+def _redeliver():
+    time.sleep(REDELIVER_DELAY_S)
+    while _state["in_hook"]:  # the main thread is still in the hook (a busy machine)
+        time.sleep(REDELIVER_DELAY_S)
+    _thread.interrupt_main()
+
+
+def _start_redelivery():
+    threading.Thread(target=_redeliver, name="ehra-redeliver-sigint", daemon=True).start()
+
+
+def redeliver_later() -> None:
+    """Deliver a swallowed ``KeyboardInterrupt`` to the main thread again (module
+    docstring): call it from ``sys.unraisablehook``."""
+    _state["in_hook"] += 1
+    try:
+        _start_redelivery()
+    finally:
+        _state["in_hook"] -= 1
 
 
 def command_handler():

@@ -16,6 +16,7 @@ import argparse
 import importlib
 import sys
 
+from .. import _interrupt
 from .._cache import configure_xla_cpu
 
 # name -> (module, one-line help): the registry of subcommands
@@ -153,16 +154,7 @@ class _RedeliverInterrupt:
 
     def __call__(self, unraisable):
         if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
-            import _thread
-            import threading
-
-            def later():
-                import time
-
-                time.sleep(0.01)  # the main thread has left the callback by then
-                _thread.interrupt_main()
-
-            threading.Thread(target=later, name="ehra-redeliver-sigint", daemon=True).start()
+            _interrupt.redeliver_later()
             return
         self.previous(unraisable)
 
