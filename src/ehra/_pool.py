@@ -152,13 +152,7 @@ def run_tasks(fn, tasks, jobs: int = 1, progress=None, *, initializer=None, init
         for i, task in enumerate(tasks):
             if progress is not None:
                 progress([task])
-            try:
-                result = fn(task)
-            except Exception as exc:
-                if not catch:
-                    raise
-                result = exc
-            yield task, result
+            yield task, _outcome(lambda: fn(task), catch)
         if progress is not None:
             progress([])
         return
@@ -175,19 +169,23 @@ def run_tasks(fn, tasks, jobs: int = 1, progress=None, *, initializer=None, init
         for fut in as_completed(futures):
             i = futures[fut]
             done.add(i)
-            try:
-                result = fut.result()
-            except Exception as exc:
-                if not catch:
-                    raise
-                result = exc
-            yield tasks[i], result
+            yield tasks[i], _outcome(fut.result, catch)
             if progress is not None:
                 progress(running())
     except BaseException:  # Ctrl-C, SIGTERM, a failed task, the consumer gone: stop every worker now
         stop_pool(pool)
         raise
     pool.shutdown(wait=True)
+
+
+def _outcome(get, catch: bool):
+    """``get()``, or with ``catch`` the exception it raised (a task's result in :func:`run_tasks`)."""
+    try:
+        return get()
+    except Exception as exc:
+        if not catch:
+            raise
+        return exc
 
 
 def _run_on_client(fn, tasks, client, progress, catch, key):
@@ -199,13 +197,7 @@ def _run_on_client(fn, tasks, client, progress, catch, key):
         futures[client.submit(fn, task, pure=False, **kw)] = i
     try:
         for fut in dask_completed(list(futures)):
-            try:
-                result = fut.result()
-            except Exception as exc:
-                if not catch:
-                    raise
-                result = exc
-            yield tasks[futures[fut]], result
+            yield tasks[futures[fut]], _outcome(fut.result, catch)
             if progress is not None:
                 progress([])
     except BaseException:  # Ctrl-C, a failed task, the consumer gone: nothing left queued
