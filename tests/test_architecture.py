@@ -97,7 +97,7 @@ LAZY_RATCHET = {
     "cli/excite.py": 4,
     "cli/export_controller.py": 6,
     "cli/identify.py": 6,
-    "cli/margins.py": 3,
+    "cli/margins.py": 2,
     "cli/presets.py": 3,
     "cli/run.py": 15,
     "cli/sweep.py": 5,

@@ -114,3 +114,27 @@ def test_margins_command(tmp_path, capsys):
     assert main(["margins", "--controller", "pid", "--plant", "design", "--set", "gains.kp=250.0",
                  "--set", "gains.ki=2000.0", "--set", "gains.kd=0.5",
                  "--set", "rig.fluid.bulk_modulus_design=800000000.0"]) == 1
+
+
+def test_margins_command_honours_the_configurations_delay_and_says_its_plant(tmp_path, capsys):
+    """Issue 21: an entry point does not drop a field silently. The configuration's
+    ``delay_steps`` is the loop's delay (``--delay-steps`` overrides it); its ``plant`` (the
+    simulated plant) is not what is linearised, and the summary says so."""
+    import json
+
+    from ehra.cli import main
+
+    out = tmp_path / "m.json"
+    assert main(["margins", "--controller", "pid", "--set", "delay_steps=2", "--set", "plant=hifi",
+                 "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "2 extra delay step(s)" in text and "plant 'hifi' is simulated, not linearised" in text, text
+    (m,) = json.loads(out.read_text())
+    ref = margins(ehra.get_preset("ehra-rig-v1"), "pid", plant="design+drive", delay_steps=2)
+    assert m["pm_deg"] == pytest.approx(ref["pm_deg"], rel=1e-12)
+    assert m["pm_deg"] < margins(ehra.get_preset("ehra-rig-v1"), "pid", plant="design+drive")["pm_deg"]
+    assert main(["margins", "--controller", "pid", "--set", "delay_steps=2", "--delay-steps", "0",
+                 "--json", str(out)]) == 0
+    assert "0 extra delay step(s)" in capsys.readouterr().out
+    assert main(["margins", "--plant", "hifi"]) == 2  # not a linearised plant: refused, named
+    assert "--plant 'hifi': expected one of design+drive" in capsys.readouterr().err
