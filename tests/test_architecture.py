@@ -250,3 +250,21 @@ def test_one_builder_of_a_rig_from_a_preset_and_overrides():
     # interop/fmu_export.py: the FMU's own script rebuilds the rig it was exported with
     # from its whole dict (inside the FMU; no preset, no overrides)
     assert callers == {"presets.py", "scenario.py", "cli/presets.py", "interop/fmu_export.py"}
+
+
+def test_the_builtin_controller_list_names_what_the_builtin_modules_register():
+    """One list of the built-in controllers (``ehra.controllers.BUILTIN_CONTROLLERS``), read
+    by the scenario listings, the shipped gains and ``ehra compare``: it names exactly the
+    controllers that ehra's own controller modules register, and no module of ehra spells
+    the list out again."""
+    from ehra.controllers import base
+
+    base.list_controllers()
+    modules = {f"ehra.controllers.{m}" for m in base._BUILTIN}
+    registered = {n for n, spec in base._REGISTRY.items() if spec.step.__module__ in modules}
+    assert registered == set(base.BUILTIN_CONTROLLERS)
+    spelt = re.compile(r"\(\s*" + r",\s*".join(r'"[a-z]+"' for _ in base.BUILTIN_CONTROLLERS) + r"\s*\)")
+    again = [p.relative_to(SRC).as_posix() for p in SRC.rglob("*.py")
+             if p.name != "base.py" and any(set(re.findall(r'"([a-z]+)"', m)) == set(base.BUILTIN_CONTROLLERS)
+                                            for m in spelt.findall(p.read_text(encoding="utf-8")))]
+    assert again == [], f"the built-in controller list written again in {again}: use BUILTIN_CONTROLLERS"

@@ -178,18 +178,14 @@ def plant_names() -> list[str]:
     return list(PLANTS)
 
 
-#: the built-in controllers in the paper's order (the registry's order follows imports)
-_BUILTIN_CONTROLLERS = ("pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff")
-
-
 def controller_names() -> list[str]:
     """Registered controllers (:func:`ehra.controllers.list_controllers`): the built-in
     ones in the paper's order, then any other in alphabetical order (the same list
     whatever the order in which modules were imported)."""
-    from .controllers import list_controllers
+    from .controllers import BUILTIN_CONTROLLERS, list_controllers
 
     names = list_controllers()
-    return [n for n in _BUILTIN_CONTROLLERS if n in names] + sorted(n for n in names if n not in _BUILTIN_CONTROLLERS)
+    return [n for n in BUILTIN_CONTROLLERS if n in names] + sorted(n for n in names if n not in BUILTIN_CONTROLLERS)
 
 
 def _old_kind(kind) -> str | None:

@@ -4,6 +4,6 @@ Registered names: ``pid``, ``fpid``, ``fsmc``, ``ibsc``, ``ibsoc``, ``pidff``. D
 follow the rig by the rules of :mod:`ehra.controllers.design`.
 """
 
-from .base import ControllerSpec, get_controller, list_controllers, make_gains, register
+from .base import BUILTIN_CONTROLLERS, ControllerSpec, get_controller, list_controllers, make_gains, register
 
-__all__ = ["ControllerSpec", "get_controller", "list_controllers", "make_gains", "register"]
+__all__ = ["BUILTIN_CONTROLLERS", "ControllerSpec", "get_controller", "list_controllers", "make_gains", "register"]

@@ -108,6 +108,13 @@ def make_gains(spec: ControllerSpec, overrides: dict[str, Any] | None = None, ba
 
 _BUILTIN = ("pid", "fpid", "fsmc", "backstepping", "pidff")
 
+#: The built-in controllers, in the paper's order (Table 1, then the practitioner's PID
+#: with feed-forward): the one list that the run description's listings, the shipped tuned
+#: gains and ``ehra compare`` use (the registry's own order follows the order of imports).
+#: ``tests/test_architecture.py`` checks it names exactly what the modules of
+#: :data:`_BUILTIN` register.
+BUILTIN_CONTROLLERS = ("pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff")
+
 
 def _load_builtin():
     import importlib

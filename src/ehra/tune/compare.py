@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from .._pool import dask_client, progress_bar, run_tasks
+from ..controllers import BUILTIN_CONTROLLERS
 from ..errors import ConfigError
 from ..scenario import Scenario
 from .comparereport import write_report
@@ -61,7 +62,7 @@ from .scenarios import SPEED_SHARE, loaded_speed, speed_capped_amplitude
 
 __all__ = ["CompareSettings", "compare", "training_settings", "heldout_set", "rank", "CONTROLLERS"]
 
-CONTROLLERS = ("pid", "pidff", "fpid", "fsmc", "ibsc", "ibsoc")
+CONTROLLERS = BUILTIN_CONTROLLERS  # the default: every built-in controller
 AMPLITUDE_SPAN = (0.4, 2.0)
 MAX_SPEED_SHARE = 0.9
 """Largest share of the loaded speed a training sine may reach (a fast rig-file reference)."""

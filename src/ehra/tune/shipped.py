@@ -24,13 +24,14 @@ import sys
 import time
 from pathlib import Path
 
+from ..controllers import BUILTIN_CONTROLLERS
 from ..errors import ConfigError
 from ..scenario import resolve_rig
 
 __all__ = ["SHIPPED_CONTROLLERS", "SHIPPED_SETTINGS", "shipped_dir", "generate", "load_gain_sets", "main"]
 
 #: the controllers of the reproduction study (ehra-paper-v1)
-SHIPPED_CONTROLLERS = ("pid", "fpid", "fsmc", "ibsc", "ibsoc", "pidff")
+SHIPPED_CONTROLLERS = BUILTIN_CONTROLLERS  # every built-in controller ships tuned gains for ehra-rig-v1
 
 
 def _default_settings():
