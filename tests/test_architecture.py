@@ -32,7 +32,7 @@ SRC = ac.SRC
 
 #: The layer table of docs/architecture.md: layer -> its packages and top-level modules.
 LAYERS = {
-    0: ("errors", "params", "integrators", "_atomic", "_cache", "_pool", "_guard", "_interrupt"),
+    0: ("errors", "params", "integrators", "_atomic", "_cache", "_pool", "_guard", "_interrupt", "_registry"),
     1: ("presets", "plant", "references", "disturbances", "sensors", "controllers", "metrics", "verdict", "analysis"),
     2: ("config", "scenario"),
     3: ("sim",),
@@ -268,3 +268,33 @@ def test_the_builtin_controller_list_names_what_the_builtin_modules_register():
              if p.name != "base.py" and any(set(re.findall(r'"([a-z]+)"', m)) == set(base.BUILTIN_CONTROLLERS)
                                             for m in spelt.findall(p.read_text(encoding="utf-8")))]
     assert again == [], f"the built-in controller list written again in {again}: use BUILTIN_CONTROLLERS"
+
+
+def test_one_registry_idiom():
+    """Controllers, plants, reference kinds and named disturbances are each a
+    :class:`ehra._registry.Registry` (docs/architecture.md, "One registry idiom"), and an
+    unknown name gets one error: the kind, the name, the choices and a near miss."""
+    import pytest
+
+    from ehra._registry import Registry
+    from ehra.controllers import base, get_controller
+    from ehra.errors import ConfigError
+    from ehra.plant import PLANTS, get_plant
+    from ehra.scenario import DISTURBANCES, REFERENCES
+
+    for reg, kind in ((base._REGISTRY, "controller"), (PLANTS, "plant"), (REFERENCES, "reference kind"),
+                      (DISTURBANCES, "disturbance")):
+        assert isinstance(reg, Registry) and reg.kind == kind
+    with pytest.raises(ConfigError, match=r"unknown controller 'fsmcc': expected one of \[.*\] \(did you mean 'fsmc'\?\)"):
+        get_controller("fsmcc")
+    with pytest.raises(ConfigError, match=r"unknown plant 'hifl': expected one of \['design', 'hifi'\] \(did you mean 'hifi'\?\)"):
+        get_plant("hifl")
+    r = Registry("thing")
+
+    @r.register("a")
+    def a():
+        return 1
+
+    assert r.lookup("a") is a and r.names() == ["a"]
+    with pytest.raises(ConfigError, match=r"thing name = ''"):
+        r.register("", a)

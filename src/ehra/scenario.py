@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from ._registry import Registry
 from .errors import ConfigError, ReferenceSpecError, short
 
 __all__ = [
@@ -136,14 +137,16 @@ def check_seed(value, where: str = "seed") -> int:
 # ---------------------------------------------------------------------------
 
 
-def _reference_classes() -> dict:
+def _reference_classes() -> Registry:
     from . import references as R
 
-    return {"Sine": R.Sine, "Chirp": R.Chirp, "MultiStep": R.MultiStep, "Sawtooth": R.Sawtooth}
+    return Registry("reference kind", {"Sine": R.Sine, "Chirp": R.Chirp, "MultiStep": R.MultiStep,
+                                       "Sawtooth": R.Sawtooth})
 
 
 #: ``[reference] kind`` -> reference class of :mod:`ehra.references` (``"csv"``, a
-#: user's samples, is read by :func:`ehra.references.load_csv`).
+#: user's samples, is read by :func:`ehra.references.load_csv`); a
+#: :class:`ehra._registry.Registry`, as the other three.
 REFERENCES = _reference_classes()
 
 
@@ -166,9 +169,10 @@ def _none(rig, duration):
     return _no_disturbance()
 
 
-#: Named disturbances: name -> ``f(rig, duration) -> Disturbance``. ``"paper"``: the
-#: paper's protocol on the rig's nominal load, the leakage ramp over the run.
-DISTURBANCES = {"paper": _paper, "none": _none}
+#: Named disturbances: name -> ``f(rig, duration) -> Disturbance`` (a
+#: :class:`ehra._registry.Registry`). ``"paper"``: the paper's protocol on the rig's
+#: nominal load, the leakage ramp over the run.
+DISTURBANCES = Registry("disturbance", {"paper": _paper, "none": _none})
 
 
 def plant_names() -> list[str]:

@@ -31,7 +31,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from ..errors import ConfigError
+from .._registry import Registry
 from ..params import from_dict
 
 __all__ = ["ControllerSpec", "register", "get_controller", "list_controllers", "make_gains"]
@@ -75,29 +75,20 @@ class ControllerSpec:
     description: str = ""
 
 
-_REGISTRY: dict[str, ControllerSpec] = {}
-
-
 def register(spec: ControllerSpec) -> ControllerSpec:
     """Add ``spec`` to the registry (replacing one of the same name)."""
-    _REGISTRY[spec.name] = spec
-    return spec
+    return _REGISTRY.register(spec.name, spec)
 
 
 def list_controllers() -> list[str]:
-    _load_builtin()
-    return list(_REGISTRY)
+    return _REGISTRY.names()
 
 
 def get_controller(name: str | ControllerSpec) -> ControllerSpec:
     """Controller by name (or pass a spec through)."""
     if isinstance(name, ControllerSpec):
         return name
-    _load_builtin()
-    try:
-        return _REGISTRY[name]
-    except KeyError:
-        raise ConfigError(f"unknown controller {name!r}: expected one of {list(_REGISTRY)}") from None
+    return _REGISTRY.lookup(name)
 
 
 def make_gains(spec: ControllerSpec, overrides: dict[str, Any] | None = None, base=None):
@@ -125,3 +116,8 @@ def _load_builtin():
         except ModuleNotFoundError as exc:  # a controller module not written yet
             if exc.name != f"ehra.controllers.{mod}":
                 raise
+
+
+#: The controllers (:class:`ehra._registry.Registry`): the built-in ones register when
+#: their modules are first needed (:func:`_load_builtin`).
+_REGISTRY = Registry("controller", loader=_load_builtin)

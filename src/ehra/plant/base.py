@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
-from ..errors import ConfigError
+from .._registry import Registry
 
 
 class PlantInput(NamedTuple):
@@ -52,17 +52,14 @@ class PlantModel:
     outputs: Callable
 
 
-PLANTS: dict[str, PlantModel] = {}
+#: The plant models (:class:`ehra._registry.Registry`).
+PLANTS = Registry("plant")
 
 
 def register_plant(model: PlantModel) -> PlantModel:
-    PLANTS[model.name] = model
-    return model
+    return PLANTS.register(model.name, model)
 
 
 def get_plant(name: str) -> PlantModel:
     """Plant model by name (``"design"`` or ``"hifi"``)."""
-    try:
-        return PLANTS[name]
-    except KeyError:
-        raise ConfigError(f"unknown plant {name!r}: expected one of {sorted(PLANTS)}") from None
+    return PLANTS.lookup(name)
