@@ -66,7 +66,8 @@ was ``ok``.
 """
 
 
-from .execute import DASK_CONNECT_TIMEOUT_S, run_chunk, run_study
+from ..._pool import DASK_CONNECT_TIMEOUT_S
+from .execute import run_chunk, run_study
 from .parse import list_studies, load_study, parse_study
 from .scenarios import Chunk, build_scenario, plan_chunks, scenario_table
 from .spec import BASE_DEFAULTS, DISTS, FIXED_COLUMNS, OPS, STATUS_FAILED, STATUS_OK, Axis, Distribution, Study, SweepStudy

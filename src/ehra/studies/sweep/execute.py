@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..._pool import DASK_CONNECT_TIMEOUT_S, dask_client, run_tasks
+from ..._pool import dask_client, run_tasks
 from ...controllers import get_controller
 from ...errors import ConfigError, EhraError, short
 from .spec import STATUS_FAILED, STATUS_OK, SweepStudy
