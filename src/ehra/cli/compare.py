@@ -12,7 +12,7 @@ at all. The cells are kept in a work folder (default ``.DIR.ehra-compare-work`` 
 from __future__ import annotations
 
 from .._pool import check_scheduler_address
-from ..scenario import parse_scenario
+from ..tune.scenarios import rig_file_scenario
 
 
 def configure(p):
@@ -21,7 +21,8 @@ def configure(p):
     from ..tune.rigspace import SPACES
 
     d = CompareSettings()
-    p.add_argument("--config", help="the rig: a run configuration TOML (preset, [rig.*], plant, reference, disturbance)")
+    p.add_argument("--config", help="the rig: a run configuration TOML (preset, [rig.*], plant, delay_steps, reference, "
+                   "disturbance)")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help=f"comma-separated (default {','.join(CONTROLLERS)})")
     p.add_argument("--budget", type=int, default=d.budget, help=f"evaluations per tuning (default {d.budget})")
     p.add_argument("--repeats", type=int, default=d.repeats, help=f"tuning seeds per controller (default {d.repeats})")
@@ -49,18 +50,17 @@ def main(args) -> int:
     out = check_out_dir(args.out, "--out", owned=REPORT_FILES)  # before any work
     if args.scheduler is not None:
         check_scheduler_address(args.scheduler)
+    table = load_toml(args.config) if args.config else {}
+    table.pop("gains", None)  # every controller starts at its own rig-resolved defaults
+    table.pop("controller", None)
+    sc, has_reference = rig_file_scenario(table, f"--config {args.config}")
     settings = CompareSettings(
         controllers=tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
         budget=args.budget, repeats=args.repeats, seed=args.seed, eval_seeds=args.eval_seeds,
         eval_duration=args.eval_duration, cases=tuple(c.strip() for c in args.cases.split(",") if c.strip()),
         train_duration=args.train_duration, accept_duration=args.accept_duration, optimiser=args.optimiser,
-        space=args.space,
+        space=args.space, delay_steps=sc.delay_steps,
     )
-    table = load_toml(args.config) if args.config else {}
-    table.pop("gains", None)  # every controller starts at its own rig-resolved defaults
-    table.pop("controller", None)
-    has_reference = bool(args.config) and ("reference" in table or "case" in table)
-    sc, _ = parse_scenario(table)
     settings.tune_settings(sc.rig, sc.reference, 0)  # budget, popsize, durations checked before any work
     res = compare(sc.rig, settings, out=out, work=args.work, plant=sc.plant,
                   reference=sc.reference if has_reference else None,

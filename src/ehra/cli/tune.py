@@ -17,7 +17,7 @@ import shlex
 import time
 from pathlib import Path
 
-from ..scenario import parse_scenario
+from ..tune.scenarios import rig_file_scenario
 
 
 def configure(p):
@@ -25,7 +25,8 @@ def configure(p):
     from ..tune.rigspace import SPACES
 
     p.add_argument("--controller", required=True, help="controller to tune (pid, fpid, fsmc, ibsc, ibsoc or a registered one)")
-    p.add_argument("--config", help="run configuration TOML: the rig (preset + [rig.*]), plant and start [gains]")
+    p.add_argument("--config", help="run configuration TOML: the rig (preset + [rig.*]), plant, delay_steps, start "
+                   "[gains], and a reference with its disturbance (training sines follow it; held-out case 'config')")
     p.add_argument("--budget", type=int, default=160, help="closed-loop evaluations (candidate gain sets; default 160)")
     p.add_argument("--out", required=True, help="output folder (an unfinished tuning there is resumed)")
     p.add_argument("--seed", type=int, default=0, help="seed of the optimiser and of the scenarios (default 0)")
@@ -103,7 +104,8 @@ def check_args(args) -> None:
 def main(args) -> int:
     from .. import __version__
     from ..config import load_toml
-    from ..tune import TuneSettings, evaluate_heldout, evaluation_set, training_set, check_disjoint, tune, write_gains
+    from ..tune import TuneSettings, check_disjoint, evaluate_heldout, tune, write_gains
+    from ..tune.compare import CompareSettings, heldout_set, training_settings
     from ..tune.figure import plot_convergence
     from ..tune.optimise import acceptance_scenarios
     from ..tune.space import parse_bound
@@ -113,7 +115,11 @@ def main(args) -> int:
     if table.get("controller", args.controller) != args.controller:
         table.pop("gains", None)  # start gains of another controller do not apply
     table["controller"] = args.controller
-    sc, _ = parse_scenario(table)
+    sc, has_reference = rig_file_scenario(table, f"--config {args.config}")
+    follow = {}
+    if has_reference:  # the training sines follow the file's reference, as in ehra compare
+        freq, amp = training_settings(sc.rig, sc.reference)
+        follow = dict(train_frequency=freq, train_amplitude=amp, train_speed_share=None)
     settings = TuneSettings(
         budget=args.budget,
         popsize=args.popsize,
@@ -124,15 +130,22 @@ def main(args) -> int:
         train_duration=args.train_duration,
         accept_duration=args.accept_duration,
         plant=sc.plant,
+        delay_steps=sc.delay_steps,
+        **follow,
         fields=tuple(s.strip() for s in args.fields.split(",") if s.strip()) if args.fields else None,
         bounds=tuple(parse_bound(b) for b in args.bound),
     )
     out = Path(args.out)
-    train = training_set(sc.rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
-                         settings.train_amplitude)
+    train = settings.training_set(sc.rig)
     ev = None
     if args.eval_seeds > 0:  # built and checked disjoint before the tuning
-        ev = evaluation_set(sc.rig, args.eval_seeds, args.eval_duration, settings.seed, _cases(args.eval_cases))
+        ev, left_out = heldout_set(
+            sc.rig, CompareSettings(controllers=(args.controller,), eval_seeds=args.eval_seeds,
+                                    eval_duration=args.eval_duration, seed=settings.seed, cases=_cases(args.eval_cases),
+                                    delay_steps=settings.delay_steps),
+            sc.reference if has_reference else None, sc.disturbance if has_reference else None)
+        for case, why in left_out:
+            print(f"held-out case {case} left out: {why}")
         check_disjoint(train, ev)
         if settings.accept_duration > 0:
             check_disjoint(acceptance_scenarios(sc.rig, settings), ev)

@@ -90,6 +90,9 @@ class CompareSettings:
         Study cases of the held-out set (those infeasible on the rig are left out).
     train_duration, accept_duration : float
     optimiser, space : str
+    delay_steps : int
+        The rig's extra transport delay [control steps] (the rig file's
+        ``delay_steps``): every training, acceptance and held-out run has it.
     """
 
     # the tuning's own settings default to ehra tune's (TuneSettings), stated once
@@ -106,6 +109,7 @@ class CompareSettings:
     accept_duration: float = TuneSettings.accept_duration
     optimiser: str = TuneSettings.optimiser
     space: str = TuneSettings.space
+    delay_steps: int = TuneSettings.delay_steps
 
     def __post_init__(self):
         from ..controllers import get_controller
@@ -134,7 +138,7 @@ class CompareSettings:
                             train_scenarios=self.train_scenarios, train_duration=self.train_duration,
                             train_frequency=freq, train_amplitude=amp, train_speed_share=None,
                             accept_duration=self.accept_duration,
-                            optimiser=self.optimiser, space=self.space)
+                            optimiser=self.optimiser, space=self.space, delay_steps=self.delay_steps)
 
 
 def training_settings(rig, reference=None) -> tuple[float, tuple[float, float]]:
@@ -171,7 +175,8 @@ def heldout_set(rig, settings: CompareSettings, reference=None, disturbance=None
     """``({case: [Scenario]}, [(case, why left out)])`` (module docstring)."""
     from .scenarios import evaluation_set
 
-    ev = evaluation_set(rig, settings.eval_seeds, settings.eval_duration, settings.seed, settings.cases)
+    ev = evaluation_set(rig, settings.eval_seeds, settings.eval_duration, settings.seed, settings.cases,
+                        delay_steps=settings.delay_steps)
     left = []
     for case in list(ev):
         why = _infeasible(ev[case][0].reference, rig, settings.eval_duration)
@@ -186,7 +191,8 @@ def heldout_set(rig, settings: CompareSettings, reference=None, disturbance=None
             left.append(("config", why))
         else:
             ev["config"] = [Scenario(rig=rig, reference=reference, disturbance=disturbance, gains=None,
-                                     duration=float(settings.eval_duration), seed=s) for s in seeds]
+                                     duration=float(settings.eval_duration), seed=s,
+                                     delay_steps=settings.delay_steps) for s in seeds]
     if not ev:
         raise ConfigError(f"no held-out case is feasible on this rig: {left}")
     return ev, left
@@ -239,7 +245,6 @@ def _run_cell(controller, repeat, settings, rig, plant, reference, evaluation, w
     from .gainsfile import write_gains
     from .objective import evaluate_heldout
     from .optimise import TuningRejected, tune
-    from .scenarios import training_set
 
     name = _cell_name(controller, repeat)
     st = dataclasses.replace(settings.tune_settings(rig, reference, repeat), plant=plant)
@@ -275,8 +280,7 @@ def _run_cell(controller, repeat, settings, rig, plant, reference, evaluation, w
                 tuning={"budget": st.budget, "seed": st.seed, "optimiser": st.optimiser, "space": st.space,
                         "train_objective_rad": res.objective, "invalid_candidates": res.invalid},
                 header=f"ehra compare: {controller}, tuning repeat {repeat} (seed {st.seed})",
-                rig=rig, training=training_set(rig, st.train_scenarios, st.train_duration, st.seed,
-                                               st.train_frequency, st.train_amplitude, st.train_speed_share))
+                rig=rig, training=st.training_set(rig))
     write_text(cells / f"{name}.json", json.dumps(info, indent=2))
     write_text(cells / f"{name}.csv", df.to_csv(index=False))  # last: the cell is done
     return name
@@ -379,7 +383,7 @@ def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=Non
 
     from .._atomic import check_out_dir
     from .optimise import acceptance_scenarios
-    from .scenarios import check_disjoint, training_set
+    from .scenarios import check_disjoint
 
     out = check_out_dir(out, "--out", owned=REPORT_FILES)
     if not isinstance(jobs, int) or jobs < 1:
@@ -389,8 +393,7 @@ def compare(rig, settings: CompareSettings = CompareSettings(), *, out, work=Non
     evaluation, left_out = heldout_set(rig, settings, reference, disturbance)
     for r in range(settings.repeats):  # before any work: the held-out set is never trained on
         st = settings.tune_settings(rig, reference, r)
-        check_disjoint(training_set(rig, st.train_scenarios, st.train_duration, st.seed, st.train_frequency,
-                                    st.train_amplitude, st.train_speed_share), evaluation)
+        check_disjoint(st.training_set(rig), evaluation)
         if st.accept_duration > 0:
             check_disjoint(acceptance_scenarios(rig, st), evaluation)
     client = dask_client(scheduler) if scheduler else None  # before anything is written

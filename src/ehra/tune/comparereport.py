@@ -42,7 +42,7 @@ def _replay_table(rig, controller, gains: dict, scen, duration, plant) -> dict:
 
     return {
         "preset": rig.preset, "plant": plant, "controller": controller, "duration": float(duration),
-        "seed": int(scen.seed), "rig": to_dict(rig), "gains": gains,
+        "seed": int(scen.seed), "delay_steps": int(scen.delay_steps), "rig": to_dict(rig), "gains": gains,
         "reference": {"kind": type(scen.reference).__name__, **to_dict(scen.reference)},
         "disturbance": {"base": "none", **to_dict(scen.disturbance)},
     }
@@ -102,7 +102,7 @@ def write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_
     for c in list(ranking.controller[:WINNERS]):
         info = infos[f"{c}-r0"]
         try:
-            m = margins(rig, c, info["gains"], plant="design+drive")
+            m = margins(rig, c, info["gains"], plant="design+drive", delay_steps=settings.delay_steps)
             margins_rows.append({"controller": c, "gm_db": m["gm_db"], "pm_deg": m["pm_deg"], "dm_s": m["dm_s"],
                                  "stable": m["stable"], "note": ""})
         except Exception as exc:  # noqa: BLE001 - a controller the linearisation does not cover

@@ -88,11 +88,15 @@ def rig_differences(recorded: dict, rig) -> list[str]:
 
 
 def scenario_tables(scenarios) -> list[dict]:
-    """Training scenarios as TOML tables: ``seed``, ``reference`` and ``disturbance``."""
+    """Training scenarios as TOML tables: ``seed``, ``reference`` and ``disturbance``, and
+    ``delay_steps`` where the scenarios have an extra delay."""
     out = []
     for s in scenarios:
         ref = {"kind": type(s.reference).__name__, **to_dict(s.reference)}
-        out.append({"seed": int(s.seed), "reference": ref, "disturbance": to_dict(s.disturbance)})
+        entry = {"seed": int(s.seed), "reference": ref, "disturbance": to_dict(s.disturbance)}
+        if s.delay_steps:
+            entry["delay_steps"] = int(s.delay_steps)
+        out.append(entry)
     return out
 
 

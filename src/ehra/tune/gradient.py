@@ -35,7 +35,6 @@ from ..controllers import get_controller
 from ..sim import ScenarioBatch, prepare_batch
 from ..sim.loop import outcome
 from .objective import evaluate_population
-from .scenarios import training_set
 from .space import decode, encode
 
 __all__ = ["refine", "RefineResult", "loss_and_grad", "surrogate_rig"]
@@ -149,8 +148,7 @@ def refine(controller, rig, settings, fields, start_gains, *, steps: int = 20, l
 
     t0 = time.perf_counter()
     spec = get_controller(controller)
-    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
-                        settings.train_amplitude, settings.train_speed_share)
+    scen = settings.training_set(rig)
     z = jnp.asarray(encode(fields, start_gains))
     common = dict(base_gains=start_gains, plant=settings.plant, duration=settings.train_duration,
                   constraints=settings.constraints)

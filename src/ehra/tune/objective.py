@@ -13,8 +13,9 @@ the mean RMSE [rad] over the training scenarios. It is **feasible** when every r
   (:func:`ehra.metrics.pressure_limit`: charge pressure + relief crack, the verdict's);
 * the 99th percentile of the per-sample command change is at most
   ``max_chatter_frac`` of the drive's speed limit;
-* with one extra sample of transport delay (``delay_steps=1``) the candidate passes the
-  same checks on the first ``delay_scenarios`` training scenarios.
+* with one extra sample of transport delay (one more than the scenario's own
+  ``delay_steps``) the candidate passes the same checks on the first
+  ``delay_scenarios`` training scenarios.
 
 The fitness the optimiser minimises is the objective for a feasible candidate and
 ``PENALTY + sum of relative excesses`` (always larger) for an infeasible one.
@@ -224,19 +225,9 @@ def evaluate_population(
         g, why = _valid_gains(spec, rig, base, c, periods)
         gains.append(g if g is not None else base)  # keep the batch shape; the result is discarded
         bad.append(why)
-    def run(scen, delay_steps=0):
+    def run(scen, extra_delay=0):
         # every candidate on every scenario of ``scen``: one batch, candidate-major
-        return simulate_batch(
-            rig,
-            spec,
-            [sc.reference for sc in scen] * p,
-            [sc.disturbance for sc in scen] * p,
-            seeds=[sc.seed for sc in scen] * p,
-            plant=plant,
-            gains=[g for g in gains for _ in range(len(scen))],
-            duration=duration,
-            delay_steps=delay_steps,
-        )
+        return simulate_batch(_members(spec, rig, scen, gains, plant, duration, extra_delay))
 
     res = run(scenarios)
     reasons, excess = violations(res, rig, constraints)
@@ -248,7 +239,7 @@ def evaluate_population(
     sat = np.asarray(res.metrics["saturated_frac"], float).reshape(p, s).max(axis=1)
     nd = min(constraints.delay_scenarios, s)
     if nd:
-        dres = run(scenarios[:nd], delay_steps=1)
+        dres = run(scenarios[:nd], extra_delay=1)
         dreasons, dexcess = violations(dres, rig, constraints)
         excess = excess + dexcess.reshape(p, nd).sum(axis=1)
         for i in range(p):
@@ -270,6 +261,15 @@ def evaluate_population(
         else:
             fitness[i] = PENALTY + float(min(excess[i], 1e3)) if np.isfinite(excess[i]) else PENALTY + 1e3
     return Evaluation(objective, fitness, feasible, reason, rmse, pmax, chat, sat)
+
+
+def _members(spec, rig, scenarios, gains, plant: str, duration: float, extra_delay: int = 0) -> list:
+    """Every gain set of ``gains`` on every scenario (gain-major) as the
+    :class:`ehra.scenario.Scenario` members of one batch: the scenario's reference,
+    disturbance, seed and delay (plus ``extra_delay``), on ``rig`` and ``plant`` for
+    ``duration`` s."""
+    return [dataclasses.replace(s, rig=rig, gains=g, controller=spec, plant=plant, duration=float(duration),
+                                delay_steps=int(s.delay_steps) + extra_delay) for g in gains for s in scenarios]
 
 
 def evaluate_heldout(controller, gain_sets: dict, evaluation: dict, rig, *, plant: str = "hifi", duration: float = 10.0,
@@ -301,16 +301,7 @@ def evaluate_heldout(controller, gain_sets: dict, evaluation: dict, rig, *, plan
     rows = []
     for case, scen in evaluation.items():
         n = len(scen)
-        res = simulate_batch(
-            rig,
-            spec,
-            [s.reference for s in scen] * len(names),
-            [s.disturbance for s in scen] * len(names),
-            seeds=[s.seed for s in scen] * len(names),
-            plant=plant,
-            gains=[gain_sets[k] for k in names for _ in range(n)],
-            duration=duration,
-        )
+        res = simulate_batch(_members(spec, rig, scen, [gain_sets[k] for k in names], plant, duration))
         reasons, _ = violations(res, rig, constraints)
         status = run_status(res)
         for j, name in enumerate(names):

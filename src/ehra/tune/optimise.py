@@ -108,6 +108,10 @@ class TuneSettings:
     accept_scenarios : int
         Acceptance scenarios: the first ``accept_scenarios`` training scenarios (the
         largest amplitudes) regenerated at ``accept_duration``.
+    delay_steps : int
+        The rig's extra transport delay of the command [control steps] (a run
+        configuration's ``delay_steps``): every training and acceptance run has it, and
+        the constraints' delay check adds one sample more (default 0).
     """
 
     budget: int = 160
@@ -127,6 +131,7 @@ class TuneSettings:
     bounds: tuple = ()
     accept_duration: float = 100.0
     accept_scenarios: int = 1
+    delay_steps: int = 0
 
     def __post_init__(self):
         if not isinstance(self.popsize, int) or self.popsize < 4:
@@ -160,6 +165,16 @@ class TuneSettings:
         if not (isinstance(self.accept_scenarios, int) and 1 <= self.accept_scenarios <= self.train_scenarios):
             raise ConfigError(f"accept_scenarios = {self.accept_scenarios!r}: expected an integer in "
                               f"[1, train_scenarios = {self.train_scenarios}]")
+        if not (isinstance(self.delay_steps, int) and not isinstance(self.delay_steps, bool) and self.delay_steps >= 0):
+            raise ConfigError(f"delay_steps = {self.delay_steps!r}: expected an integer >= 0 (control steps)")
+
+    def training_set(self, rig, duration: float | None = None) -> list:
+        """The training scenarios of this tuning on ``rig``
+        (:func:`ehra.tune.scenarios.training_set` with these settings; ``duration``
+        default ``train_duration``)."""
+        return training_set(rig, self.train_scenarios, float(self.train_duration if duration is None else duration),
+                            self.seed, self.train_frequency, self.train_amplitude, self.train_speed_share,
+                            delay_steps=self.delay_steps)
 
     @property
     def init_generations(self) -> int:
@@ -445,8 +460,7 @@ def tune(
     spec = get_controller(controller)
     rig = resolve_rig(rig)
     base = make_gains(spec, base_gains) if not dataclasses.is_dataclass(base_gains) else base_gains
-    scen = training_set(rig, settings.train_scenarios, settings.train_duration, settings.seed, settings.train_frequency,
-                        settings.train_amplitude, settings.train_speed_share)
+    scen = settings.training_set(rig)
     # the start point is the defaults resolved on *this* rig (gains left None follow the
     # rig: ehra.controllers.design); relative bounds are factors of these values
     base = resolved_gains(spec, rig, base, getattr(scen[0].reference, "period", None))
@@ -572,9 +586,7 @@ def acceptance_scenarios(rig, settings: TuneSettings) -> list:
     training scenarios regenerated at ``accept_duration`` (same seeds, references and
     disturbance draws, the load steps and leakage drift stretched over the longer run;
     disjoint from :func:`ehra.tune.scenarios.evaluation_set` like the training set)."""
-    return training_set(rig, settings.train_scenarios, float(settings.accept_duration), settings.seed,
-                        settings.train_frequency, settings.train_amplitude,
-                        settings.train_speed_share)[: settings.accept_scenarios]
+    return settings.training_set(rig, settings.accept_duration)[: settings.accept_scenarios]
 
 
 def _accept(spec, rig, settings: TuneSettings, base, fields, feas, progress: bool):

@@ -43,10 +43,48 @@ from ..references import CASES, Sine, paper_case
 from ..scenario import Scenario
 
 __all__ = ["training_set", "evaluation_set", "check_disjoint", "loaded_speed", "speed_capped_amplitude",
-           "SPEED_SHARE"]
+           "SPEED_SHARE", "rig_file_scenario", "NOT_FOR_TUNING"]
+
+#: Keys of a run configuration that a tuning cannot honour (its runs have their own
+#: lengths, seeds and storage), with what sets them instead. A rig file of ``ehra tune``
+#: or ``ehra compare`` that gives one of them with a value other than the default is
+#: refused (:func:`rig_file_scenario`); every other key is honoured.
+NOT_FOR_TUNING = {
+    "duration": "--train-duration, --accept-duration and --eval-duration",
+    "seed": "--seed",
+    "store_every": "nothing: a tuning stores no signals",
+    "allow_infeasible": "nothing: a held-out case faster than the rig is left out and listed",
+    "fmu": "nothing: a tuning runs ehra's own plant models",
+}
 
 SPEED_SHARE = 0.5
 """Default cap of the training sines' peak speed, as a share of :func:`loaded_speed`."""
+
+
+def rig_file_scenario(table: dict, where: str) -> tuple[Scenario, bool]:
+    """The rig file of a tuning (``ehra tune --config``, ``ehra compare --config``)
+    parsed by the one parser: ``(scenario, has_reference)``.
+
+    Honoured: the rig (``preset``, ``[rig.*]``), ``plant``, ``delay_steps`` (every
+    training, acceptance and held-out run has it), ``[gains]`` (the start point of
+    ``ehra tune``), and a ``reference`` or ``case`` with the ``disturbance``: the
+    training sines follow the reference (:func:`ehra.tune.compare.training_settings`)
+    and the held-out set gains the case ``config``, that reference under that
+    disturbance (``has_reference`` is true). The keys of :data:`NOT_FOR_TUNING` are
+    refused with a :class:`ConfigError` naming them and what sets them instead, unless
+    they hold their default value (so a run's written ``config.toml`` is accepted).
+    """
+    from ..scenario import DEFAULTS, parse_scenario
+
+    bad = [f"{k} = {table[k]!r} (set by {opt})" for k, opt in NOT_FOR_TUNING.items()
+           if k in table and (k == "fmu" or table[k] != DEFAULTS[k])]
+    if table.get("plant") == "fmu":
+        bad.append(f"plant = 'fmu' ({NOT_FOR_TUNING['fmu']})")
+    if bad:
+        raise ConfigError(f"{where}: {'; '.join(bad)}: a tuning does not use these keys of a run configuration; "
+                          f"remove them from the file")
+    sc, _ = parse_scenario(table)
+    return sc, "reference" in table or "case" in table
 
 
 def loaded_speed(rig) -> float:
@@ -118,6 +156,8 @@ def training_set(
     frequency: float = 0.5,
     amplitude=(0.2, 1.0),
     speed_share=SPEED_SHARE,
+    *,
+    delay_steps: int = 0,
 ) -> list[Scenario]:
     """The training scenarios (see module docstring).
 
@@ -142,6 +182,9 @@ def training_set(
         The fastest training sine peaks at no more than this share of the rig's loaded
         speed (:func:`speed_capped_amplitude`); ``None``: no cap (the training set of
         the shipped tunings).
+    delay_steps : int
+        Extra transport delay of every scenario [control steps] (the rig's, e.g. a run
+        configuration's ``delay_steps``).
 
     Returns
     -------
@@ -179,7 +222,8 @@ def training_set(
             leakage_end=float(rng.uniform(1.5, 2.5)),
             leakage_ramp_time=float(duration),
         )
-        out.append(Scenario(rig=rig, reference=ref, disturbance=dist, gains=None, duration=float(duration), seed=s))
+        out.append(Scenario(rig=rig, reference=ref, disturbance=dist, gains=None, duration=float(duration), seed=s,
+                            delay_steps=delay_steps))
     return out
 
 
@@ -190,9 +234,10 @@ def _eval_seed_pool(seed: int) -> list[int]:
     return _seeds(_stream(seed, 2), _EVAL_POOL)
 
 
-def evaluation_set(rig, n_seeds: int = 3, duration: float = 10.0, seed: int = 0, cases=CASES) -> dict[str, list[Scenario]]:
+def evaluation_set(rig, n_seeds: int = 3, duration: float = 10.0, seed: int = 0, cases=CASES, *,
+                   delay_steps: int = 0) -> dict[str, list[Scenario]]:
     """The held-out scenarios: ``{case: [ehra.scenario.Scenario] * n_seeds}`` on ``rig``,
-    ``duration`` s each (see module docstring)."""
+    ``duration`` s each, with ``delay_steps`` extra samples of delay (see module docstring)."""
     if not isinstance(n_seeds, int) or not 1 <= n_seeds <= _EVAL_POOL:
         raise ConfigError(f"number of evaluation seeds = {n_seeds!r}: expected an integer in [1, {_EVAL_POOL}]")
     seeds = _eval_seed_pool(seed)[:n_seeds]
@@ -201,7 +246,7 @@ def evaluation_set(rig, n_seeds: int = 3, duration: float = 10.0, seed: int = 0,
         step_times=(0.3 * duration, 0.7 * duration),
     )
     return {case: [Scenario(rig=rig, reference=paper_case(case), disturbance=dist, gains=None, duration=float(duration),
-                            seed=s) for s in seeds] for case in cases}
+                            seed=s, delay_steps=delay_steps) for s in seeds] for case in cases}
 
 
 def check_disjoint(train: list[Scenario], evaluation: dict[str, list[Scenario]]) -> None:
