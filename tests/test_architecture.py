@@ -137,7 +137,7 @@ LAZY_RATCHET = {
     "studies/sweep/parse.py": 5,
     "studies/sweep/scenarios.py": 2,
     "studies/sweep/store.py": 13,
-    "tune/compare.py": 19,
+    "tune/compare.py": 18,
     "tune/comparereport.py": 9,
     "tune/gainsfile.py": 1,
     "tune/objective.py": 2,
@@ -298,3 +298,19 @@ def test_one_registry_idiom():
     assert r.lookup("a") is a and r.names() == ["a"]
     with pytest.raises(ConfigError, match=r"thing name = ''"):
         r.register("", a)
+
+
+def test_one_pass_fail_rule():
+    """Whether a run passed is the verdict's status (``ehra.verdict``): the sweep's rows,
+    the tuner's constraints and reproduce's failed runs read ``STATUSES`` /
+    ``HEALTHY_STATUSES`` from there, and no other module writes its own set of statuses."""
+    from ehra.verdict import HEALTHY_STATUSES, STATUSES
+
+    assert HEALTHY_STATUSES == ("ok", "poor_tracking") and set(HEALTHY_STATUSES) <= set(STATUSES)
+    names = "|".join(STATUSES)
+    own_set = re.compile(rf"""[(\[{{]\s*["']({names})["']\s*,\s*["']({names})["']""")
+    again = [p.relative_to(SRC).as_posix() for p in SRC.rglob("*.py")
+             if p.name != "verdict.py" and own_set.search(p.read_text(encoding="utf-8"))]
+    assert again == [], f"a set of verdict statuses written again in {again}: use ehra.verdict.HEALTHY_STATUSES"
+    readers = {p.relative_to(SRC).as_posix() for p in SRC.rglob("*.py") if "HEALTHY_STATUSES" in p.read_text("utf-8")}
+    assert {"tune/objective.py", "studies/reproduce.py"} <= readers, readers

@@ -101,11 +101,11 @@ __all__ = [
 ]
 
 STATUSES = ("ok", "nonfinite", "diverged", "frozen", "unstable", "overpressure", "saturated", "poor_tracking")
+"""Every status, ``ok`` first, then the failures in the order of precedence."""
 
 HEALTHY_STATUSES = ("ok", "poor_tracking")
 """The statuses of a healthy run (:attr:`Verdict.healthy`): its scores are valid, whether it
 tracks or not (readers of a status string, e.g. a table's ``status`` column)."""
-"""Every status, ``ok`` first, then the failures in the order of precedence."""
 
 EXIT_CODES = {
     "ok": 0,

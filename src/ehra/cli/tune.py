@@ -17,6 +17,7 @@ import shlex
 import time
 from pathlib import Path
 
+from ..tune.compare import CompareSettings, heldout_set, training_settings
 from ..tune.scenarios import rig_file_scenario
 
 
@@ -105,7 +106,6 @@ def main(args) -> int:
     from .. import __version__
     from ..config import load_toml
     from ..tune import TuneSettings, check_disjoint, evaluate_heldout, tune, write_gains
-    from ..tune.compare import CompareSettings, heldout_set, training_settings
     from ..tune.figure import plot_convergence
     from ..tune.optimise import acceptance_scenarios
     from ..tune.space import parse_bound

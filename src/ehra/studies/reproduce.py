@@ -58,6 +58,7 @@ import numpy as np
 from .._atomic import write_json
 from .._pool import progress_bar, run_tasks
 from ..errors import ConfigError
+from ..verdict import HEALTHY_STATUSES
 from .study import ReproductionStudy, load_study
 from .tables import (  # noqa: F401  (public here too: the names reproduce always had)
     TABLE_COLUMNS,
@@ -460,7 +461,7 @@ def reproduce(
         seed_df = fair.run_seeds(study, sets, seeds, progress=progress)
     # a failed run is an unhealthy one; poor_tracking (healthy, not tracking) is marked in the tables
     bad = [f"{c['case']}/{c['controller']}: {c['message']}" for c in cells
-           if not c["success"] and c.get("status") != "poor_tracking"]
+           if c.get("status") not in HEALTHY_STATUSES]
     rows = table_rows(study, cells)
     files: list[str] = []
 
@@ -501,7 +502,7 @@ def reproduce(
         prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
         prov["failed_runs"] = bad + ([] if cells_t is None else
                                      [f"tuned {c['case']}/{c['controller']}: {c['message']}" for c in cells_t
-                                      if not c["success"] and c.get("status") != "poor_tracking"])
+                                      if c.get("status") not in HEALTHY_STATUSES])
         if tuned is not None:
             prov["tuned_gains"] = tuned["source"]
         prov["seeds"] = seeds

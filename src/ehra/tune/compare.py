@@ -45,7 +45,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 from functools import partial
 from pathlib import Path
@@ -239,8 +238,6 @@ def _cell_name(controller: str, repeat: int) -> str:
 def _run_cell(controller, repeat, settings, rig, plant, reference, evaluation, work: Path, progress: bool):
     """Tune one (controller, repeat) and score it on the held-out set; writes
     ``work/cells/<cell>.json`` and ``.csv`` (atomically, last)."""
-    import pandas as pd
-
     from .._atomic import write_text
     from .gainsfile import write_gains
     from .objective import evaluate_heldout

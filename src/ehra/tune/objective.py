@@ -4,7 +4,8 @@ A candidate (one set of gains) is scored on the whole training set: its **object
 the mean RMSE [rad] over the training scenarios. It is **feasible** when every run passes
 :func:`violations`:
 
-* the run's status is ``ok`` or ``poor_tracking`` (:func:`run_status`: the result's verdict
+* the run is healthy, its status ``ok`` or ``poor_tracking``
+  (:data:`ehra.verdict.HEALTHY_STATUSES`; :func:`run_status`: the result's verdict
   where the simulator gives one, else "every state stayed finite"): healthy; on the
   training set the objective measures tracking, while the held-out check
   (:func:`evaluate_heldout`, ``passes``) also requires ``ok``;
@@ -36,6 +37,7 @@ from ..controllers import get_controller, make_gains
 from ..errors import EhraError
 from ..metrics import pressure_limit
 from ..sim import simulate_batch
+from ..verdict import HEALTHY_STATUSES
 
 __all__ = ["Constraints", "Evaluation", "run_status", "violations", "evaluate_population", "PENALTY"]
 
@@ -155,7 +157,7 @@ def violations(result, rig, constraints: Constraints) -> tuple[list[str], np.nda
     reasons, excess = [], np.zeros(len(status))
     for i in range(len(status)):
         r = []
-        if status[i] not in ("ok", "poor_tracking"):  # training: the objective itself measures tracking
+        if status[i] not in HEALTHY_STATUSES:  # training: the objective itself measures tracking
             r.append(f"status {status[i]}")
             excess[i] += 1.0
         if not sat[i] <= constraints.max_saturated_frac:

@@ -40,7 +40,7 @@ import numpy as np
 from ..disturbances import Disturbance, paper_disturbance
 from ..errors import ConfigError
 from ..references import CASES, Sine, paper_case
-from ..scenario import Scenario
+from ..scenario import DEFAULTS, Scenario, parse_scenario
 
 __all__ = ["training_set", "evaluation_set", "check_disjoint", "loaded_speed", "speed_capped_amplitude",
            "SPEED_SHARE", "rig_file_scenario", "NOT_FOR_TUNING"]
@@ -74,8 +74,6 @@ def rig_file_scenario(table: dict, where: str) -> tuple[Scenario, bool]:
     refused with a :class:`ConfigError` naming them and what sets them instead, unless
     they hold their default value (so a run's written ``config.toml`` is accepted).
     """
-    from ..scenario import DEFAULTS, parse_scenario
-
     bad = [f"{k} = {table[k]!r} (set by {opt})" for k, opt in NOT_FOR_TUNING.items()
            if k in table and (k == "fmu" or table[k] != DEFAULTS[k])]
     if table.get("plant") == "fmu":

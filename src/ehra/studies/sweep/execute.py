@@ -19,7 +19,7 @@ import numpy as np
 
 from ..._pool import dask_client, run_tasks
 from ...controllers import get_controller
-from ...errors import ConfigError, EhraError, short
+from ...errors import ConfigError, EhraError
 from .spec import STATUS_FAILED, STATUS_OK, SweepStudy
 from .scenarios import Chunk, build_scenario, plan_chunks, scenario_table
 from .store import (
@@ -106,19 +106,13 @@ def run_chunk(study: SweepStudy, chunk: Chunk) -> list[dict]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                # the chunk's Scenarios share plant, duration and delay (plan_chunks)
+                # the chunk's Scenarios share plant, duration and delay (plan_chunks); a sweep
+                # scores every row it can run, a reference faster than the pump included
+                run_wide = dict(controller=ctrl, plant=study.plant, duration=study.duration,
+                                delay_steps=chunk.delay_steps, store_every=1, allow_infeasible=True)
                 res = simulate_batch(
-                    [s.rig for s in scen],
-                    ctrl,
-                    [s.reference for s in scen],
-                    [s.disturbance for s in scen],
-                    seeds=[s.seed for s in scen],
-                    plant=study.plant,
-                    gains=[s.gains for s in scen],
-                    duration=study.duration,
+                    [s.replace(**run_wide) for s in scen],
                     signals=(),  # scores and final states only: memory independent of the horizon
-                    delay_steps=chunk.delay_steps,
-                    allow_infeasible=True,
                     design_rigs=[study.design_rig(s) for s in scen],
                 )
             dt = float(res.meta["sample_time"])
