@@ -314,3 +314,17 @@ def test_one_pass_fail_rule():
     assert again == [], f"a set of verdict statuses written again in {again}: use ehra.verdict.HEALTHY_STATUSES"
     readers = {p.relative_to(SRC).as_posix() for p in SRC.rglob("*.py") if "HEALTHY_STATUSES" in p.read_text("utf-8")}
     assert {"tune/objective.py", "studies/reproduce.py"} <= readers, readers
+
+
+def test_one_order_of_a_control_period():
+    """The building blocks of a period after acting (the delay queue, the plant's advance,
+    the noise filter) are called by ehra.sim.step.period only: every loop (scan, batch,
+    Gymnasium, plant FMU, controller FMU, margins) composes ``period`` instead of writing
+    the order again."""
+    callers = [p.relative_to(SRC).as_posix() for p in SRC.rglob("*.py")
+               if p.relative_to(SRC).as_posix() != "sim/step.py"
+               and re.search(r"\b(S|step)\.(delayed|advance|noise_step)\(|from [.\w]*step import [^\n]*\b(delayed|advance|"
+                             r"noise_step)\b", p.read_text(encoding="utf-8"))]
+    assert callers == [], f"the period's order written again in {callers}: compose ehra.sim.step.period"
+    users = {p.relative_to(SRC).as_posix() for p in SRC.rglob("*.py") if "period(" in p.read_text(encoding="utf-8")}
+    assert {"gym.py", "interop/fmu_plant.py", "deploy/loop.py", "margins.py"} <= users, users

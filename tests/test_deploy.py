@@ -189,6 +189,21 @@ def test_closed_loop_with_controller_fmu_equals_native(ibsoc_fmu):
     assert abs(fmu.metrics["rmse_rad"] - nat.metrics["rmse_rad"]) <= 1e-9
 
 
+def test_closed_loop_with_controller_fmu_honours_the_scenarios_delay(ibsoc_fmu):
+    """The controller-FMU loop is the one period (ehra.sim.step.period) with the FMU
+    acting: a scenario's transport delay is applied as in the native loop."""
+    from ehra.deploy.loop import simulate_controller_fmu
+    from ehra.sim import simulate
+
+    path, _ = ibsoc_fmu
+    sc = _scenario("ibsoc", "hifi", duration=1.0).replace(delay_steps=3)
+    fmu, nat = simulate_controller_fmu(sc, path), simulate(sc)
+    undelayed = simulate(sc.replace(delay_steps=0))
+    assert np.abs(nat.signals["theta"] - undelayed.signals["theta"]).max() > 1e-6  # the delay matters
+    np.testing.assert_allclose(fmu.signals["theta"], nat.signals["theta"], rtol=0, atol=1e-9)
+    assert fmu.meta["delay_steps"] == 3
+
+
 def test_cli_export_controller_c(tmp_path):
     out = tmp_path / "exp"
     proc = subprocess.run([sys.executable, "-m", "ehra.cli", "export-controller", "--controller", "pid",

@@ -1,11 +1,10 @@
 """ehra's plant closed with an exported controller FMU (``ehra run --controller-fmu``).
 
-The plant side is ehra's own, composed of the building blocks of :mod:`ehra.sim.step`
-in the order of :mod:`ehra.sim.loop`: at step ``k`` the exogenous inputs and the true
-outputs at ``t_k``, the sensors (:func:`ehra.sensors.measure`: quantised angle, noisy
-pressures) and the reference; then the controller -- here the FMU: its inputs set,
-``fmi2DoStep(t_k, dt)``, its output ``u`` read -- then the transport delay and the plant
-integrated over the period. The only thing the FMU replaces is the controller step (and
+The plant side is ehra's own: every control period is :func:`ehra.sim.step.period`, the
+one order of the simulation loop (sense -> act -> delay -> advance), with the FMU
+acting: at step ``k`` the FMU's inputs (measurement and reference at ``t_k``) are set,
+``fmi2DoStep(t_k, dt)`` runs, its output ``u`` is read, and the period senses, applies
+the transport delay and integrates the plant with it. The only thing the FMU replaces is the controller step (and
 the encoder-speed filter, which is the controller's side and inside the FMU).
 """
 
@@ -23,9 +22,6 @@ import numpy as np
 
 from .. import metrics as met
 from ..errors import ConfigError
-from ..plant.base import PlantInput
-from ..references import evaluate
-from ..sensors import measure
 from ..sim import step as S
 from ..sim.result import Result
 from .trace import INPUTS
@@ -86,40 +82,42 @@ class ControllerFmu:
             shutil.rmtree(self._dir, ignore_errors=True)
 
 
-def _sense(plant, rig, reference, disturbance, stochastic, k, key_steps, x, u_held, noise, sensor):
-    """The plant side at ``t_k``: true outputs, measurement, reference (as the loop)."""
-    t = k * rig.control.sample_time
+def _observe(plant, stochastic, rig, reference, disturbance, state):
+    """The controller FMU's inputs at ``t_k`` of ``state`` (measurement and reference, as
+    :func:`ehra.sim.step.period` senses them)."""
+    x, sensor, noise, _, u_held, k, key_steps = state
     z = S.normals(key_steps, k, stochastic)
-    tl, lf = S.exogenous(disturbance, rig, t, noise)
-    true = plant.outputs(x, PlantInput(u_held, tl, lf), rig)
-    ref = evaluate(reference, t)
-    obs, sensor = measure(t, true, sensor, z[:2], rig)
-    ctrl_in = jnp.stack([obs.theta, obs.p1, obs.p2, ref.r, ref.r1, ref.r2, ref.r3])
-    rec = jnp.stack([true["theta"], true["omega"], true["p1"], true["p2"], true["motor_speed"], tl, lf, obs.omega])
-    return ctrl_in, rec, sensor, z, tl, lf
+    _, _, _, ref, obs, _ = S.sense(plant.outputs, rig, reference, disturbance, k * rig.control.sample_time, x, sensor,
+                                   noise, u_held, z)
+    return jnp.stack([obs.theta, obs.p1, obs.p2, ref.r, ref.r1, ref.r2, ref.r3])
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2))
 def _first(plant, stochastic, delay, rig, reference, disturbance, key, theta0):
     ini = S.initial(plant, rig, disturbance, key, theta0, None, stochastic)
-    ubuf = jnp.zeros((max(delay, 1),))
-    u0 = jnp.asarray(0.0)
-    k = jnp.asarray(0, dtype=jnp.int64)
-    ctrl_in, rec, sensor, z, tl, lf = _sense(plant, rig, reference, disturbance, stochastic, k, ini.key_steps,
-                                             ini.x, u0, ini.noise, ini.sensor)
-    return (ini.x, sensor, ini.noise, ubuf, u0, k, ini.key_steps, z, tl, lf), ctrl_in, rec
+    state = (ini.x, ini.sensor, ini.noise, S.delay_buffer(delay), jnp.asarray(0.0), jnp.asarray(0, dtype=jnp.int64),
+             ini.key_steps)
+    return state, _observe(plant, stochastic, rig, reference, disturbance, state)
 
 
-def _advance_fn(plant, stochastic, delay, rig, reference, disturbance, carry, u):
-    x, sensor, noise, ubuf, _, k, key_steps, z, tl, lf = carry
-    t = k * rig.control.sample_time
-    u_applied, ubuf = S.delayed(ubuf, u, delay)
-    x_new = S.advance(plant, rig, t, x, u_applied, tl, lf)
-    noise = S.noise_step(noise, z, disturbance, rig.control.sample_time, stochastic)
-    k1 = k + 1
-    ctrl_in, rec, sensor, z1, tl1, lf1 = _sense(plant, rig, reference, disturbance, stochastic, k1, key_steps, x_new,
-                                                u_applied, noise, sensor)
-    return (x_new, sensor, noise, ubuf, u_applied, k1, key_steps, z1, tl1, lf1), ctrl_in, rec
+def _period_fn(plant, stochastic, delay, rig, reference, disturbance, state, u):
+    """One control period with the FMU's command ``u`` (the one order of
+    :func:`ehra.sim.step.period`, the FMU acting): the record of step ``k``, the state at
+    ``t_k+1`` and the FMU's next inputs."""
+    x, sensor, noise, ubuf, u_held, k, key_steps = state
+    z = S.normals(key_steps, k, stochastic)
+
+    def act(obs, ref, c):  # the FMU's command for this period
+        return u, c
+
+    per = S.period(plant, rig, reference, disturbance, k, z, x, sensor, noise, ubuf, u_held, act, None,
+                   delay_steps=delay, stochastic=stochastic)
+    smp = per.sample
+    true = smp.true
+    rec = jnp.stack([true["theta"], true["omega"], true["p1"], true["p2"], true["motor_speed"], smp.load_torque,
+                     smp.leakage_factor, smp.obs.omega])
+    new = (per.x, per.sensor, per.noise, per.ubuf, smp.u_applied, k + 1, key_steps)
+    return new, rec, _observe(plant, stochastic, rig, reference, disturbance, new)
 
 
 def simulate_controller_fmu(scenario, fmu_path) -> Result:
@@ -143,18 +141,17 @@ def simulate_controller_fmu(scenario, fmu_path) -> Result:
     us = np.empty(n)
     # one compiled program per run with the run's arguments closed over: a call per step
     # then passes only the carry (flattening the rig at every call cost ~ms)
-    advance = jax.jit(lambda carry, u: _advance_fn(*statics, *dyn, carry, u))
+    step = jax.jit(lambda state, u: _period_fn(*statics, *dyn, state, u))
     t0 = time.perf_counter()
     try:
-        carry, ci, rec = _first(*statics, *dyn, pr.key, jnp.asarray(pr.theta0, float))
+        state, ci = _first(*statics, *dyn, pr.key, jnp.asarray(pr.theta0, float))
         ctrl.start(_theta_prev0(pr))
         for k in range(n):
-            ci = np.asarray(ci)
-            ins[k], recs[k] = ci, np.asarray(rec)
+            ins[k] = ci = np.asarray(ci)
             u = ctrl.step(k * dt, ci)
             us[k] = u
-            if k + 1 < n:
-                carry, ci, rec = advance(carry, np.float64(u))
+            state, rec, ci = step(state, np.float64(u))
+            recs[k] = np.asarray(rec)
     finally:
         ctrl.close()
     wall = time.perf_counter() - t0
