@@ -129,7 +129,7 @@ LAZY_RATCHET = {
     "sim/__init__.py": 2,
     "sim/result.py": 3,
     "studies/ablation.py": 11,
-    "studies/fair.py": 9,
+    "studies/fair.py": 8,
     "studies/reproduce.py": 13,
     "studies/study.py": 3,
     "studies/summary.py": 2,

@@ -158,19 +158,20 @@ def test_reproduce_batch_gives_the_cells_of_single_runs():
     for case, (c_def, c_tun) in cells.items():
         for st, got in ((study, c_def), (tuned, c_tun)):
             want = run_cell(st, case, "pid")
-            assert set(got) == set(want) and got["case"] == case and got["seed"] == want["seed"]
-            assert (got["status"], got["success"], got["message"]) == (want["status"], want["success"], want["message"])
-            for k, v in want["metrics"].items():
+            assert type(got) is type(want) and got.case == case and got.seed == want.seed
+            assert (got.status, got.success, got.message) == (want.status, want.success, want.message)
+            for k, v in want.metrics.items():
                 # a standard deviation is sqrt(mean(e^2) - mean(e)^2) of streaming sums: the
                 # rounding of the batch's other summation order is amplified by
                 # (rms / std)^2 where the error is nearly constant (measured 1.8e-12, PID,
                 # multistep, final window, with the loop-shaped defaults)
                 rtol = 1e-11 if k.startswith("std_err") else 1e-12
-                assert _close(got["metrics"][k], v, rtol=rtol), (case, k)
-            for k, v in want["plot"].items():
-                assert _close(got["plot"][k], v, rtol=1e-12), (case, k)
-            assert got["convergence"]["period_s"] == want["convergence"]["period_s"]
-            assert _close(got["convergence"]["rmse_rad"], want["convergence"]["rmse_rad"], rtol=1e-12)
-        assert c_def["metrics"]["rmse_rad"] != c_tun["metrics"]["rmse_rad"]  # the gains did reach the batch
+                assert _close(got.metrics[k], v, rtol=rtol), (case, k)
+            assert set(got.plot.arrays()) == set(want.plot.arrays()) and got.plot.stride == want.plot.stride
+            for k, v in want.plot.arrays().items():
+                assert _close(got.plot.arrays()[k], v, rtol=1e-12), (case, k)
+            assert got.convergence["period_s"] == want.convergence["period_s"]
+            assert _close(got.convergence["rmse_rad"], want.convergence["rmse_rad"], rtol=1e-12)
+        assert c_def.metrics["rmse_rad"] != c_tun.metrics["rmse_rad"]  # the gains did reach the batch
     with pytest.raises(ConfigError, match="differs from .* in more than its gains"):
         _check_twins([study, study.replace(seed=study.seed + 1)])

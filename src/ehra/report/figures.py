@@ -96,28 +96,28 @@ def _save(fig, out: Path, name: str) -> str:
 
 
 def _by(cells):
-    return {(c["case"], c["controller"]): c for c in cells}
+    return {(c.case, c.controller): c for c in cells}
 
 
 def _tracking(study, cells, case, out, kind):
     plt = _plt()
     by = _by(cells)
     ctrls = list(study.controllers)
-    ref_cell = by[(case, ctrls[0])]["plot"]
-    period = by[(case, ctrls[0])]["convergence"]["period_s"]
+    ref_cell = by[(case, ctrls[0])].plot
+    period = by[(case, ctrls[0])].convergence["period_s"]
     zoom = _zoom_window(study.duration, period)
     fig, axes = plt.subplots(2, 1, figsize=(10, 6.4), layout="constrained")
-    t = ref_cell["t"]
+    t = ref_cell.t
     for ax, (lo, hi, title) in zip(
         axes, [(0.0, study.duration, "whole run"), (study.duration - zoom, study.duration, f"last {zoom:g} s")]
     ):
         sel = (t >= lo - 1e-9) & (t <= hi + 1e-9)
         if kind == "tracking":
-            ax.plot(t[sel], ref_cell["ref"][sel], color="black", linewidth=1.0, label="reference")
+            ax.plot(t[sel], ref_cell.ref[sel], color="black", linewidth=1.0, label="reference")
         for i, k in enumerate(ctrls):
-            p = by[(case, k)]["plot"]
-            y = p["theta"] if kind == "tracking" else p["err"]
-            ax.plot(p["t"][sel], y[sel], **style_of(k, i))
+            p = by[(case, k)].plot
+            y = p.theta if kind == "tracking" else p.err
+            ax.plot(p.t[sel], y[sel], **style_of(k, i))
         if kind == "error":
             ax.axhline(0.0, color="0.6", linewidth=0.6)
         ax.set_xlabel("time t [s]")
@@ -142,11 +142,11 @@ def _tracking(study, cells, case, out, kind):
 def _pump(study, cells, case, out):
     plt = _plt()
     feat = study.featured
-    p = _by(cells)[(case, feat)]["plot"]
+    p = _by(cells)[(case, feat)].plot
     rig = study.rig()
     fig, ax = plt.subplots(figsize=(10, 3.6), layout="constrained")
-    ax.plot(p["t"], p["u"], color=style_of(feat)["color"], linewidth=0.9, label=f"{feat.upper()} command u")
-    ax.plot(p["t"], p["motor_speed"], color="0.25", linewidth=0.7, linestyle=(0, (3, 2)), label="motor speed (drive lag)")
+    ax.plot(p.t, p.u, color=style_of(feat)["color"], linewidth=0.9, label=f"{feat.upper()} command u")
+    ax.plot(p.t, p.motor_speed, color="0.25", linewidth=0.7, linestyle=(0, (3, 2)), label="motor speed (drive lag)")
     lim = float(rig.drive.speed_limit)
     for s in (-lim, lim):
         ax.axhline(s, color="0.5", linewidth=0.8, linestyle=":")
@@ -178,10 +178,10 @@ def _load_phrase(rig) -> str:
 def _pressure(study, cells, case, out):
     plt = _plt()
     feat = study.featured
-    p = _by(cells)[(case, feat)]["plot"]
+    p = _by(cells)[(case, feat)].plot
     fig, ax = plt.subplots(figsize=(10, 3.6), layout="constrained")
-    ax.plot(p["t"], 1e-6 * p["p1"], color="#c0392b", linewidth=0.8, label="P1 (chamber 1)")
-    ax.plot(p["t"], 1e-6 * p["p2"], color="#2471a3", linewidth=0.8, label="P2 (chamber 2)")
+    ax.plot(p.t, 1e-6 * p.p1, color="#c0392b", linewidth=0.8, label="P1 (chamber 1)")
+    ax.plot(p.t, 1e-6 * p.p2, color="#2471a3", linewidth=0.8, label="P2 (chamber 2)")
     ax.set_xlabel("time t [s]")
     ax.set_ylabel("pressure [MPa] (gauge)")
     ax.set_title(f"{case}: chamber pressures under {feat.upper()}", fontsize=10)
@@ -198,7 +198,7 @@ def _pressure(study, cells, case, out):
 
 
 def _convergence(study, cells, out):
-    learners = [k for k in study.controllers if any(c["controller"] == k and c["learns"] for c in cells)]
+    learners = [k for k in study.controllers if any(c.controller == k and c.learns for c in cells)]
     if not learners:
         return None
     plt = _plt()
@@ -212,13 +212,13 @@ def _convergence(study, cells, out):
         for i, k in enumerate(study.controllers):
             if k not in learners:
                 continue
-            conv = by[(case, k)]["convergence"]
+            conv = by[(case, k)].convergence
             y = np.asarray(conv["rmse_rad"], float)
             if y.size:
                 st = style_of(k, i)
                 ax.plot(np.arange(1, y.size + 1), y, marker="o", markersize=3, **st)
                 drawn += 1
-        period = by[(case, learners[0])]["convergence"]["period_s"]
+        period = by[(case, learners[0])].convergence["period_s"]
         from matplotlib.ticker import MaxNLocator
 
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -248,8 +248,8 @@ def _estimation(study, cells, out):
 
     feat = study.featured
     by = _by(cells)
-    states = [s for s in ESTIMATED_STATES if any(f"est_err_{s}" in by[(c, feat)]["plot"] for c in study.case_names)]
-    has_d = any("d_hat" in by[(c, feat)]["plot"] for c in study.case_names)
+    states = [s for s in ESTIMATED_STATES if any(s in by[(c, feat)].plot.est_err for c in study.case_names)]
+    has_d = any(by[(c, feat)].plot.d_hat is not None for c in study.case_names)
     if not states:
         return None
     plt = _plt()
@@ -259,9 +259,9 @@ def _estimation(study, cells, out):
     for ax, s in zip(axes[:, 0], states):
         _, truth, unit = ESTIMATED_STATES[s]
         for j, case in enumerate(study.case_names):
-            p = by[(case, feat)]["plot"]
-            if f"est_err_{s}" in p:
-                ax.plot(p["t"], p[f"est_err_{s}"], color=colours[j % len(colours)], linewidth=0.7, label=case)
+            p = by[(case, feat)].plot
+            if s in p.est_err:
+                ax.plot(p.t, p.est_err[s], color=colours[j % len(colours)], linewidth=0.7, label=case)
         ax.axvline(study.claims.estimation_skip_s, color="0.5", linewidth=0.8, linestyle=":")
         ax.set_ylabel(f"{s} error [{unit}]")
         ax.set_title(f"estimate - true, {s} (true: {truth})", fontsize=9)
@@ -270,11 +270,11 @@ def _estimation(study, cells, out):
     if has_d:
         ax = axes[-1, 0]
         for j, case in enumerate(study.case_names):
-            p = by[(case, feat)]["plot"]
-            if "d_hat" in p:
-                ax.plot(p["t"], p["d_hat"], color=colours[j % len(colours)], linewidth=0.7, label=f"{case}: d_hat")
-        p0 = by[(study.case_names[0], feat)]["plot"]
-        ax.plot(p0["t"], p0["d_nominal"], color="black", linewidth=0.8, label="-T_L/J (load only)")
+            p = by[(case, feat)].plot
+            if p.d_hat is not None:
+                ax.plot(p.t, p.d_hat, color=colours[j % len(colours)], linewidth=0.7, label=f"{case}: d_hat")
+        p0 = by[(study.case_names[0], feat)].plot
+        ax.plot(p0.t, p0.d_nominal, color="black", linewidth=0.8, label="-T_L/J (load only)")
         ax.set_ylabel("d [rad/s^2]")
         ax.set_title("lumped disturbance estimate (not a claim: the true d also holds friction and model error)", fontsize=9)
         ax.grid(True, alpha=0.3)

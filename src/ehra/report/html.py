@@ -82,7 +82,7 @@ def _table1(study, rows) -> str:
             finite = [(v[0], c) for v, c in zip(vals, ctrls) if v is not None]
             pbest = min(finite)[1] if finite else ""
             order = sorted(v[0] for v in vals if v is not None)
-            h.append(f'<tr class="paper"><td class="l"></td><td class="l">paper</td>')
+            h.append('<tr class="paper"><td class="l"></td><td class="l">paper</td>')
             for v in vals:
                 h.append("<td>n/a</td>" if v is None else f"<td>{v[0]:.5f} / {v[1]:.5f} (#{order.index(v[0]) + 1})</td>")
             h.append(f"<td>{escape(pbest.upper())}</td></tr>")

@@ -305,8 +305,6 @@ def tuned_study(study, gains):
 
 
 def _source(gains) -> str:
-    from ..tune.shipped import shipped_dir
-
     return "tuned" if str(gains) == "tuned" else str(gains)
 
 

@@ -59,6 +59,7 @@ from .._atomic import write_json
 from .._pool import progress_bar, run_tasks
 from ..errors import ConfigError
 from ..verdict import HEALTHY_STATUSES
+from .cells import Cell, Traces
 from .study import ReproductionStudy, load_study
 from .tables import (  # noqa: F401  (public here too: the names reproduce always had)
     TABLE_COLUMNS,
@@ -102,7 +103,7 @@ def _decimate(x, stride):
 # ---------------------------------------------------------------------------
 
 
-def run_cell(study: ReproductionStudy, case: str, controller: str, keep_signals: bool = False) -> dict:
+def run_cell(study: ReproductionStudy, case: str, controller: str, keep_signals: bool = False) -> Cell:
     """Simulate one (case, controller) of ``study`` alone and analyse it (:func:`analyse_cell`).
 
     ``ehra reproduce`` runs every case of a controller as one batch
@@ -110,7 +111,7 @@ def run_cell(study: ReproductionStudy, case: str, controller: str, keep_signals:
 
     Returns
     -------
-    dict
+    Cell
         As :func:`analyse_cell`.
     """
     from ..sim import simulate
@@ -130,7 +131,7 @@ def run_cell(study: ReproductionStudy, case: str, controller: str, keep_signals:
 
 
 def analyse_cell(study: ReproductionStudy, case: str, controller: str, res, keep_signals: bool = False, t0=None,
-                 sim_s: float = 0.0) -> dict:
+                 sim_s: float = 0.0) -> Cell:
     """Analyse the run ``res`` (a single-run :class:`ehra.sim.Result`) of one (case, controller).
 
     ``t0``: :func:`time.perf_counter` at the start of the run (``wall_s`` is counted from
@@ -138,12 +139,10 @@ def analyse_cell(study: ReproductionStudy, case: str, controller: str, res, keep
 
     Returns
     -------
-    dict
-        ``case, controller, seed, success, message, metrics`` (every score of
-        :mod:`ehra.metrics`), ``claim1`` and (if the controller estimates states)
-        ``claim2``, ``convergence`` (RMSE per iteration), ``plot`` (decimated signals for
-        the figures), ``wall_s``; ``signals`` (every signal at full rate) if
-        ``keep_signals``.
+    Cell
+        Its status and findings (the verdict), every score of :mod:`ehra.metrics`, the
+        two claims, the convergence per iteration, the decimated :class:`Traces` of the
+        figures, ``wall_s``; every signal at full rate if ``keep_signals``.
     """
     from ..controllers import get_controller
 
@@ -170,35 +169,34 @@ def analyse_cell(study: ReproductionStudy, case: str, controller: str, res, keep
     )
     n = sig["t"].shape[0]
     stride = max(1, n // _PLOT_POINTS)
-    plot = {k: _decimate(sig[k], stride) for k in ("t", "ref", "theta", "u", "motor_speed", "p1", "p2", "load_torque")}
-    plot["err"] = _decimate(np.asarray(sig["ref"]) - np.asarray(sig["theta"]), stride)
     truth = true_states(sig, rig)
-    for state, (name, _, _) in ESTIMATED_STATES.items():
-        if name in sig:
-            plot[f"est_err_{state}"] = _decimate(np.asarray(sig[name]) - truth[state], stride)
-    if "ctrl_d_hat" in sig:
-        plot["d_hat"] = _decimate(sig["ctrl_d_hat"], stride)
-        plot["d_nominal"] = _decimate(-np.asarray(sig["load_torque"]) / float(rig.actuator.inertia), stride)
-    out = {
-        "case": case,
-        "controller": controller,
-        "learns": bool(spec.learns),
-        "seed": int(seed),
-        "success": bool(res.success),
-        "status": res.status,
-        "message": res.message,
-        "metrics": {k: float(v) for k, v in res.metrics.items()},
-        "claim1": claim1,
-        "claim2": claim2,
-        "convergence": conv,
-        "err_share_disturbance_freq": share,
-        "plot": plot,
-        "plot_stride": stride,
-        "wall_s": (time.perf_counter() - t0) if t0 is not None else sim_s + time.perf_counter() - t_a,
-    }
-    if keep_signals:
-        out["signals"] = {k: np.array(v) for k, v in sig.items()}  # a copy: not a view of the whole batch
-    return out
+    has_d = "ctrl_d_hat" in sig
+    plot = Traces(
+        **{k: _decimate(sig[k], stride) for k in ("t", "ref", "theta", "u", "motor_speed", "p1", "p2", "load_torque")},
+        err=_decimate(np.asarray(sig["ref"]) - np.asarray(sig["theta"]), stride),
+        est_err={state: _decimate(np.asarray(sig[name]) - truth[state], stride)
+                 for state, (name, _, _) in ESTIMATED_STATES.items() if name in sig},
+        d_hat=_decimate(sig["ctrl_d_hat"], stride) if has_d else None,
+        d_nominal=_decimate(-np.asarray(sig["load_torque"]) / float(rig.actuator.inertia), stride) if has_d else None,
+        stride=stride,
+    )
+    return Cell(
+        case=case,
+        controller=controller,
+        learns=bool(spec.learns),
+        seed=int(seed),
+        status=str(res.status),
+        message=res.message,
+        metrics={k: float(v) for k, v in res.metrics.items()},
+        claim1=claim1,
+        claim2=claim2,
+        convergence=conv,
+        err_share_disturbance_freq=share,
+        plot=plot,
+        wall_s=(time.perf_counter() - t0) if t0 is not None else sim_s + time.perf_counter() - t_a,
+        # a copy: not a view of the whole batch
+        signals={k: np.array(v) for k, v in sig.items()} if keep_signals else None,
+    )
 
 
 def run_controller(studies, controller: str, keep_signals: bool = False) -> dict:
@@ -460,8 +458,7 @@ def reproduce(
         sets = {"default": {}} if study_t is None else {"default": {}, "tuned": tuned_sets}
         seed_df = fair.run_seeds(study, sets, seeds, progress=progress)
     # a failed run is an unhealthy one; poor_tracking (healthy, not tracking) is marked in the tables
-    bad = [f"{c['case']}/{c['controller']}: {c['message']}" for c in cells
-           if c.get("status") not in HEALTHY_STATUSES]
+    bad = [f"{c.case}/{c.controller}: {c.message}" for c in cells if c.status not in HEALTHY_STATUSES]
     rows = table_rows(study, cells)
     files: list[str] = []
 
@@ -481,8 +478,8 @@ def reproduce(
         if save_signals:
             (tmp / "signals").mkdir(exist_ok=True)
             for c in cells:
-                name = f"signals/{c['case']}_{c['controller']}.npz"
-                np.savez_compressed(tmp / name, **c["signals"])
+                name = f"signals/{c.case}_{c.controller}.npz"
+                np.savez_compressed(tmp / name, **c.signals)
                 wrote(name)
         figures = figs.study_figures(study, cells, tmp)
         for f in figures:
@@ -499,10 +496,10 @@ def reproduce(
         wall = time.perf_counter() - t0
         prov = provenance(study, jobs, wall, started)
         prov["simulation_s"] = round(sim_s, 3)
-        prov["per_run_wall_s"] = {f"{c['case']}/{c['controller']}": round(c["wall_s"], 3) for c in cells}
+        prov["per_run_wall_s"] = {f"{c.case}/{c.controller}": round(c.wall_s, 3) for c in cells}
         prov["failed_runs"] = bad + ([] if cells_t is None else
-                                     [f"tuned {c['case']}/{c['controller']}: {c['message']}" for c in cells_t
-                                      if c.get("status") not in HEALTHY_STATUSES])
+                                     [f"tuned {c.case}/{c.controller}: {c.message}" for c in cells_t
+                                      if c.status not in HEALTHY_STATUSES])
         if tuned is not None:
             prov["tuned_gains"] = tuned["source"]
         prov["seeds"] = seeds

@@ -54,15 +54,15 @@ def table_rows(study: ReproductionStudy, cells: list) -> list[dict]:
     """Rows of table1.csv (study order) with ``rank`` by RMSE within each case."""
     rows = []
     for case in study.case_names:
-        group = [c for c in cells if c["case"] == case]
-        ranks = rank_order([c["metrics"]["rmse_rad"] for c in group])
+        group = [c for c in cells if c.case == case]
+        ranks = rank_order([c.metrics["rmse_rad"] for c in group])
         for c, r in zip(group, ranks):
-            row = {"case": case, "controller": c["controller"]}
+            row = {"case": case, "controller": c.controller}
             for k in TABLE_COLUMNS:
-                row[k] = c["metrics"][k]
+                row[k] = c.metrics[k]
             row["rank_rmse"] = r
-            row["success"] = c["success"]
-            row["status"] = c.get("status", "ok" if c["success"] else "failed")
+            row["success"] = c.success
+            row["status"] = c.status
             rows.append(row)
     return rows
 
@@ -125,12 +125,12 @@ def build_claims(study: ReproductionStudy, cells: list, rows: list[dict]) -> dic
     """claims.json: the paper's two claims for the featured controller, per case."""
     cl = study.claims
     feat = study.featured
-    by = {(c["case"], c["controller"]): c for c in cells}
+    by = {(c.case, c.controller): c for c in cells}
     row_by = {(r["case"], r["controller"]): r for r in rows}
     c1_cases, c2_cases = {}, {}
     for case in study.case_names:
         cell = by[(case, feat)]
-        p = cell["claim1"]
+        p = cell.claim1
         strict_met = p["strict_pct"] is not None and p["strict_pct"] < cl.position_error_pct
         excl_met = p["excluding_load_steps_pct"] is not None and p["excluding_load_steps_pct"] < cl.position_error_pct
         c1_cases[case] = {
@@ -138,9 +138,9 @@ def build_claims(study: ReproductionStudy, cells: list, rows: list[dict]) -> dic
             "met_strict": bool(strict_met),
             "met_excluding_load_steps": bool(excl_met),
             "table": {k: row_by[(case, feat)][k] for k in ("rmse_rad", "max_abs_err_rad", "max_abs_err_final_window_rad")},
-            "all_controllers_strict_pct": {k: by[(case, k)]["claim1"]["strict_pct"] for k in study.controllers},
+            "all_controllers_strict_pct": {k: by[(case, k)].claim1["strict_pct"] for k in study.controllers},
         }
-        states = cell["claim2"]
+        states = cell.claim2
         c2_cases[case] = {
             "states": {s: {**v, "met": bool(v["pct"] < cl.estimation_error_pct)} for s, v in states.items()},
             "met": bool(states) and all(v["pct"] < cl.estimation_error_pct for v in states.values()),
@@ -190,10 +190,10 @@ def honesty_notes(study: ReproductionStudy, rows: list[dict], cells: list | None
     """Sentences on who wins each case, with the figures that bear on why (``gains_note``
     replaces the sentence on which gains ran)."""
     feat = study.featured
-    share = {(c["case"], c["controller"]): c.get("err_share_disturbance_freq") for c in (cells or [])}
+    share = {(c.case, c.controller): c.err_share_disturbance_freq for c in (cells or [])}
     fdist = float(study.disturbance_obj().sine_frequency)
     notes = []
-    msg = {(c["case"], c["controller"]): c.get("message", "") for c in (cells or [])}
+    msg = {(c.case, c.controller): c.message for c in (cells or [])}
     for r in rows:  # the diagnostics come first: a failed verdict explains a cell before any ranking does
         if r.get("status", "ok") != "ok":
             notes.append(f"{r['case']}/{r['controller'].upper()}: verdict {r['status']} -- "
