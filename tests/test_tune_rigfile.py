@@ -84,3 +84,42 @@ def test_tune_follows_the_rig_files_reference_and_judges_it_held_out(tmp_path, c
     assert sorted(set(held.case)) == ["config", "sinusoidal"]
     text = (out / "gains.toml").read_text()
     assert "frequency = 1.0" in text and "delay_steps = 1" in text, text
+
+
+def test_load_steps_stay_within_what_the_rig_holds():
+    """On a rig that holds 3/4 of its relief setting, the paper's +50 % load step and the
+    tuner's +25-75 % steps are loads no controller holds (the relief opens, the actuator
+    is back-driven); the tuner caps them at what the rig holds (LOAD_SHARE of the relief
+    crack x displacement) and binds nowhere else in the family."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from rig_family import FAMILY, HELD_OUT, family_rig
+
+    from ehra.disturbances import paper_disturbance
+    from ehra.tune.scenarios import (LOAD_SHARE, heldout_disturbance, holding_torque, load_step_note,
+                                     max_load_step, training_set)
+
+    binds = {n for n in [*FAMILY, *HELD_OUT] if load_step_note(family_rig(n))}
+    assert binds == {"heavily-loaded"}  # docs/tuning.md
+    rig = family_rig("heavily-loaded")
+    hold, load = holding_torque(rig), float(rig.load.torque)
+    for s in training_set(rig, 6, 3.0):
+        d = s.disturbance
+        assert load + d.step_values[0] + d.sine_amplitude + 3 * d.noise_std <= LOAD_SHARE * hold + 1e-9
+        assert d.step_values[0] > 0  # capped, not removed
+    d = heldout_disturbance(rig, 3.0)
+    assert load + d.step_values[0] + d.sine_amplitude + 3 * d.noise_std == pytest.approx(LOAD_SHARE * hold)
+    # the physics behind the cap: the default FSMC holds the capped step within pressure,
+    # and with the paper's step the relief opens whatever it does
+    ev, _ = heldout_set(rig, CompareSettings(controllers=("fsmc",), eval_seeds=1, eval_duration=3.0,
+                                             cases=("sinusoidal",)))
+    sc = ev["sinusoidal"][0].replace(controller="fsmc")
+    assert sc.disturbance == d and sc.duration == 3.0
+    assert simulate(sc).status == "ok"
+    paper = dataclasses.replace(paper_disturbance(load, 3.0), step_times=(0.9, 2.1))
+    assert simulate(sc.replace(disturbance=paper)).status == "overpressure"
+    # ehra-rig-v1: the largest training step (75 % of 40 N m) and the paper's are below the cap
+    v1 = get_preset("ehra-rig-v1")
+    assert max_load_step(v1, 7.5, 1.0) > 0.75 * 40.0 and heldout_disturbance(v1, 10.0).step_values == (20.0, -20.0)

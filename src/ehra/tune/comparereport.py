@@ -19,6 +19,8 @@ import shutil
 
 import numpy as np
 
+from .scenarios import load_step_note
+
 __all__ = ["write_report"]
 
 WINNERS = 2
@@ -144,7 +146,7 @@ def write_report(out, work, settings, rig, plant, runs, infos, evaluation, left_
         write_text(tmp / "report.html", _html(md))
         summary = {"ehra_version": __version__, "settings": json.loads(json.dumps(vars_of(settings), default=str)),
                    "ranking": json.loads(ranking.to_json(orient="records")), "wall_s": wall,
-                   "left_out_cases": [list(x) for x in left_out]}
+                   "left_out_cases": [list(x) for x in left_out], "load_step_note": load_step_note(rig)}
         write_text(tmp / "summary.json", json.dumps(summary, indent=2, allow_nan=False, default=str)
                    .replace("NaN", "null"))
         write_manifest(tmp, {"ehra_output": "compare", "ehra_version": __version__})
@@ -202,6 +204,9 @@ def _markdown(settings, rig, ranking, ranking_default, cells, status, margins_df
     ]
     if left_out:
         lines += ["Cases left out (infeasible on this rig): " + "; ".join(f"`{c}`: {w}" for c, w in left_out), ""]
+    note = load_step_note(rig)
+    if note:
+        lines += [f"Load: {note}.", ""]
     lines += ["## Margins of the winners (tuned, repeat 0; design model with drive lag)", "",
               *_table(margins_df.round(4)), "",
               "## Budget curves", "", "![budget](budget.png)", "",

@@ -43,7 +43,8 @@ from ..references import CASES, Sine, paper_case
 from ..scenario import DEFAULTS, Scenario, parse_scenario
 
 __all__ = ["training_set", "evaluation_set", "check_disjoint", "loaded_speed", "speed_capped_amplitude",
-           "SPEED_SHARE", "rig_file_scenario", "NOT_FOR_TUNING"]
+           "SPEED_SHARE", "rig_file_scenario", "NOT_FOR_TUNING", "LOAD_SHARE", "holding_torque", "max_load_step",
+           "heldout_disturbance", "load_step_note"]
 
 #: Keys of a run configuration that a tuning cannot honour (its runs have their own
 #: lengths, seeds and storage), with what sets them instead. A rig file of ``ehra tune``
@@ -59,6 +60,38 @@ NOT_FOR_TUNING = {
 
 SPEED_SHARE = 0.5
 """Default cap of the training sines' peak speed, as a share of :func:`loaded_speed`."""
+
+LOAD_SHARE = 0.9
+"""A training or held-out load step is capped so that the peak load torque (nominal, step,
+ripple amplitude and three standard deviations of the noise) stays within this share of
+:func:`holding_torque` (:func:`max_load_step`)."""
+
+_TRAIN_RIPPLE_MAX = 7.5  # N m: the largest training ripple amplitude drawn (training_set)
+
+
+def holding_torque(rig) -> float:
+    """Largest load torque [N m] the actuator holds with its relief valves closed: the
+    relief crack times the actuator displacement (the low chamber at the charge pressure;
+    friction, which would help, left out)."""
+    return float(rig.valves.relief_crack) * abs(float(rig.actuator.displacement))
+
+
+def max_load_step(rig, ripple: float, noise_std: float) -> float:
+    """Largest load step [N m] (in the nominal load's direction) that keeps
+    ``|nominal| + step + |ripple| + 3 noise_std`` within :data:`LOAD_SHARE` of
+    :func:`holding_torque`; 0 when the nominal load leaves no room.
+
+    A larger step is a load no controller can hold: the relief valves open and the
+    actuator is back-driven (on the family's ``heavily-loaded`` rig, holding 3/4 of the
+    relief setting, the paper's +50 % step and the tuner's +25-75 % steps both exceed it,
+    and every candidate of every controller failed with ``overpressure`` before the cap).
+    """
+    room = LOAD_SHARE * holding_torque(rig) - abs(float(rig.load.torque)) - abs(float(ripple)) - 3.0 * float(noise_std)
+    return max(0.0, room)
+
+
+def _capped(step: float, cap: float) -> float:
+    return math.copysign(min(abs(step), cap), step)
 
 
 def rig_file_scenario(table: dict, where: str) -> tuple[Scenario, bool]:
@@ -198,6 +231,7 @@ def training_set(
     seeds = _seeds(rng, n, avoid=frozenset(_eval_seed_pool(seed)))
     out = []
     lo, hi = speed_capped_amplitude(rig, frequency, amplitude, speed_share)
+    cap = max_load_step(rig, _TRAIN_RIPPLE_MAX, 1.0)
     for i, s in enumerate(seeds):
         stratum = n - 1 - i  # largest amplitude first
         ref = Sine(
@@ -207,7 +241,7 @@ def training_set(
         )
         t_on = float(rng.uniform(0.2, 0.45)) * duration
         t_off = float(rng.uniform(0.6, 0.85)) * duration
-        step = float(rng.uniform(0.25, 0.75)) * (load if load != 0 else 40.0)
+        step = _capped(float(rng.uniform(0.25, 0.75)) * (load if load != 0 else 40.0), cap)
         dist = Disturbance(
             step_times=(t_on, t_off),
             step_values=(step, -step),
@@ -239,12 +273,31 @@ def evaluation_set(rig, n_seeds: int = 3, duration: float = 10.0, seed: int = 0,
     if not isinstance(n_seeds, int) or not 1 <= n_seeds <= _EVAL_POOL:
         raise ConfigError(f"number of evaluation seeds = {n_seeds!r}: expected an integer in [1, {_EVAL_POOL}]")
     seeds = _eval_seed_pool(seed)[:n_seeds]
-    dist = dataclasses.replace(
-        paper_disturbance(float(rig.load.torque), float(duration)),
-        step_times=(0.3 * duration, 0.7 * duration),
-    )
+    dist = heldout_disturbance(rig, duration)
     return {case: [Scenario(rig=rig, reference=paper_case(case), disturbance=dist, gains=None, duration=float(duration),
                             seed=s, delay_steps=delay_steps) for s in seeds] for case in cases}
+
+
+def heldout_disturbance(rig, duration: float):
+    """The paper's disturbance (:func:`ehra.disturbances.paper_disturbance`) compressed to
+    ``duration`` (load steps at 30 % and 70 % of it, leakage 1x -> 2x over it), its +50 %
+    load step capped by :func:`max_load_step` where the rig could not hold it."""
+    paper = paper_disturbance(float(rig.load.torque), float(duration))
+    cap = max_load_step(rig, paper.sine_amplitude, paper.noise_std)
+    step = _capped(float(paper.step_values[0]), cap)
+    return dataclasses.replace(paper, step_times=(0.3 * duration, 0.7 * duration), step_values=(step, -step))
+
+
+def load_step_note(rig) -> str:
+    """A sentence on the held-out load step when :func:`max_load_step` caps it ('' else)."""
+    paper = paper_disturbance(float(rig.load.torque), 10.0)
+    d = heldout_disturbance(rig, 10.0)
+    if d.step_values[0] == paper.step_values[0]:
+        return ""
+    return (f"the held-out load step is {d.step_values[0]:.4g} N m, not the paper's +50 % = {paper.step_values[0]:.4g} "
+            f"N m: the rig holds at most {holding_torque(rig):.4g} N m with its relief valves closed (relief crack x "
+            f"actuator displacement), and the peak load is kept within {LOAD_SHARE:.0%} of it; the training load steps "
+            f"are capped the same way")
 
 
 def check_disjoint(train: list[Scenario], evaluation: dict[str, list[Scenario]]) -> None:
