@@ -101,7 +101,7 @@ LAZY_RATCHET = {
     "cli/presets.py": 3,
     "cli/run.py": 15,
     "cli/sweep.py": 5,
-    "cli/tune.py": 12,
+    "cli/tune.py": 11,
     "config.py": 1,
     "control.py": 5,
     "controllers/base.py": 1,

@@ -470,3 +470,22 @@ def test_tune_says_when_nothing_beat_the_defaults(tmp_path, capsys, monkeypatch)
     assert cli_main(argv) == 0
     out = capsys.readouterr().out
     assert "no candidate beat the defaults" in out and "raise --budget" in out
+
+
+def test_tune_with_refinement_writes_its_record(tmp_path, capsys):
+    # ehra.tune.folder.tune_into: the gradient refinement after the search, its history
+    # and its verdict in summary.json (the tuned gains are the refined ones only if accepted)
+    out = tmp_path / "t"
+    assert cli_main(["tune", "--controller", "pid", "--budget", "4", "--popsize", "4", "--train-scenarios", "1",
+                     "--train-duration", "0.3", "--accept-duration", "0", "--eval-seeds", "0", "--refine-steps", "2",
+                     "--no-progress", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert (out / "refine.parquet").is_file() and set(summary["refine"]) >= {"accepted", "final_objective_rad"}
+    controller, gains = read_gains(out / "gains.toml")
+    if summary["refine"]["accepted"]:
+        assert summary["train_objective_refined_rad"] <= summary["train_objective_tuned_rad"]
+    else:
+        assert "train_objective_refined_rad" not in summary
+    assert controller == "pid"
+    for k, v in summary["tuned"].items():  # the file holds the gains the summary reports (12 digits)
+        assert gains[k] == pytest.approx(v, rel=1e-11)

@@ -12,9 +12,7 @@ checked before any work.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
-import time
 from pathlib import Path
 
 from ..tune.compare import CompareSettings, heldout_set, training_settings
@@ -105,8 +103,8 @@ def check_args(args) -> None:
 def main(args) -> int:
     from .. import __version__
     from ..config import load_toml
-    from ..tune import TuneSettings, check_disjoint, evaluate_heldout, tune, write_gains
-    from ..tune.figure import plot_convergence
+    from ..tune import TuneSettings, check_disjoint
+    from ..tune.folder import tune_into
     from ..tune.optimise import acceptance_scenarios
     from ..tune.space import parse_bound
 
@@ -149,59 +147,15 @@ def main(args) -> int:
         check_disjoint(train, ev)
         if settings.accept_duration > 0:
             check_disjoint(acceptance_scenarios(sc.rig, settings), ev)
-    res = tune(sc.controller, sc.rig, settings, base_gains=sc.gains, out=out, progress=not args.no_progress)
-    gains, refine_info = res.gains, None
-    if args.refine_steps > 0:
-        from ..tune.gradient import refine
-
-        ref = refine(sc.controller, sc.rig, settings, res.fields, res.gains, steps=args.refine_steps)
-        refine_info = ref.summary()
-        ref.history.to_parquet(out / "refine.parquet", index=False)
-        if ref.accepted:
-            gains = ref.gains
-    plot_convergence(res.history, out / "convergence.png", title=f"{sc.controller}: {settings.optimiser}, budget {settings.budget}")
-    summary = {
-        "ehra_version": __version__,
-        "controller": sc.controller,
-        "budget": settings.budget,
-        "optimiser": settings.optimiser,
-        "space": settings.space,
-        "evaluations": res.evaluations,
-        "invalid_candidates": res.invalid,
-        "seed": settings.seed,
-        "train_objective_default_rad": res.default_objective,
-        "train_objective_tuned_rad": res.objective,
-        "train_improvement": res.improvement,
-        "tune_wall_s": res.wall_s,
-        "accept_duration_s": settings.accept_duration,
-        "accept_tried": res.accept_rank,
-        "tuned": {f.name: float(getattr(gains, f.name)) for f in res.fields},
-        "default": {f.name: float(getattr(res.default_gains, f.name)) for f in res.fields},
-        "bounds": {f.name: [f.lo, f.hi, f.scale] + ([f"of {f.of}"] if f.of else []) for f in res.fields},
-    }
-    if refine_info is not None:
-        summary["refine"] = refine_info
-        if refine_info["accepted"]:
-            summary["train_objective_refined_rad"] = refine_info["final_objective_rad"]
-    if ev is not None:
-        t0 = time.perf_counter()
-        df = evaluate_heldout(sc.controller, {"default": res.default_gains, "tuned": gains}, ev, sc.rig,
-                              plant=sc.plant, duration=args.eval_duration, constraints=settings.constraints)
-        df.to_csv(out / "heldout.csv", index=False)
-        table_ = df.groupby(["case", "gains"]).rmse_rad.mean().unstack("gains")
-        summary["heldout_rmse_rad"] = {c: {k: float(v) for k, v in row.items()} for c, row in table_.iterrows()}
-        summary["heldout_all_pass"] = {k: bool(v) for k, v in df.groupby("gains").passes.all().items()}
-        summary["heldout_wall_s"] = time.perf_counter() - t0
+    header = (f"ehra {__version__} tuned gains; use: ehra run --gains THIS ...\n"
+              f"reproduce: {reproduce_command(args)}")
+    done = tune_into(out, sc.controller, sc.rig, settings, base_gains=sc.gains, evaluation=ev,
+                     eval_duration=args.eval_duration, refine_steps=args.refine_steps, header=header,
+                     progress=not args.no_progress)
+    res = done.result
+    if done.heldout is not None:
         print(f"held-out RMSE [rad], mean over {args.eval_seeds} seed(s) of {args.eval_duration:g} s:")
-        print(table_.to_string(float_format=lambda v: f"{v:.4g}"))
-    write_gains(
-        out / "gains.toml", sc.controller, gains, preset=sc.rig.preset,
-        tuning={k: v for k, v in summary.items() if not isinstance(v, dict)},
-        header=(f"ehra {__version__} tuned gains; use: ehra run --gains THIS ...\n"
-                f"reproduce: {reproduce_command(args)}"),
-        rig=sc.rig, training=train,
-    )
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(done.heldout.to_string(float_format=lambda v: f"{v:.4g}"))
     print(
         f"{sc.controller}: training RMSE {res.default_objective:.4g} -> {res.objective:.4g} rad "
         f"({100 * res.improvement:.1f} % lower) in {res.evaluations} evaluations "

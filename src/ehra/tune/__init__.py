@@ -6,7 +6,10 @@
 * :mod:`ehra.tune.optimise` -- :func:`tune` (CMA-ES, history, resume);
 * :mod:`ehra.tune.gradient` -- optional gradient refinement (``jax.grad`` + optax);
 * :mod:`ehra.tune.gainsfile` -- ``gains.toml`` writer and reader;
-* :mod:`ehra.tune.figure` -- convergence figure.
+* :mod:`ehra.tune.figure` -- convergence figure;
+* :mod:`ehra.tune.folder` -- :func:`~ehra.tune.folder.tune_into`: one tuning into a folder
+  (tuning, refinement, held-out evaluation, gains file, summary), what ``ehra tune`` runs;
+* :mod:`ehra.tune.compare` -- ``ehra compare``: every controller tuned the same way, with intervals.
 
 See ``docs/tuning.md``.
 """
