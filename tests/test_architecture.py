@@ -121,7 +121,7 @@ LAZY_RATCHET = {
     "identify/solve.py": 1,
     "interop/fmu_export.py": 4,
     "interop/fmu_map.py": 1,
-    "interop/fmu_plant.py": 5,
+    "interop/fmu_plant.py": 2,
     "params.py": 4,
     "references.py": 5,
     "report/figures.py": 2,

@@ -60,8 +60,11 @@ import numpy as np
 from .. import metrics as met
 from ..errors import ConfigError
 from ..sensors import sensor_init
+from ..scenario import Scenario
+from ..sim import prepare, run_meta
 from ..sim import step as S
 from ..sim.loop import TreeStructure
+from ..sim.result import Result
 from .fmu_map import FmuError, FmuMap, load_map, parse_map, resolve_units  # noqa: F401  (FmuError: re-exported)
 
 __all__ = ["simulate_fmu", "inspect_fmu", "FmuError", "FmuInfo"]
@@ -587,14 +590,19 @@ def simulate_fmu(
     FmuMapError
         The map is malformed.
     """
-    import fmpy
-
-    from ..scenario import Scenario
-    from ..sim import run_meta, prepare
-    from ..sim.result import Result
-
     # the setup of every run (ehra.sim.prepare); the FMU integrates itself, so ehra's
     # cost guard on integrator steps does not apply
+    scenario = _fmu_scenario(controller, rig, reference, disturbance, gains, duration, seed, delay_steps, store_every)
+    prep = prepare(scenario, allow_large=True, model=False)
+    info = inspect_fmu(fmu_path, map_path, validation=fmu_validation)
+    diag_names = [f"ctrl_{k}" for k in prep.spec.diagnostics(prep.spec.init(prep.cparams), prep.cparams)]
+    outs, trues, timing = _run_loop(info, prep, len(diag_names))
+    return _fmu_result(info, prep, diag_names, outs, trues, timing)
+
+
+def _fmu_scenario(controller, rig, reference, disturbance, gains, duration, seed, delay_steps, store_every):
+    """The run description of :func:`simulate_fmu` (its plant the FMU); refuses the fields
+    an FMU plant cannot honour."""
     if isinstance(controller, Scenario):  # a whole run description; its plant is the FMU
         scenario = dataclasses.replace(controller, plant="fmu")
     else:
@@ -605,20 +613,20 @@ def simulate_fmu(
         if getattr(scenario, name) is not None:
             raise ConfigError(f"{name} = {getattr(scenario, name)!r}: an FMU plant starts from its own initial "
                               "state (the map's [start] values); expected None")
-    prep = prepare(scenario, allow_large=True, model=False)
-    duration, seed = prep.scenario.duration, prep.scenario.seed
-    rig, reference, dist = prep.scenario.rig, prep.scenario.reference, prep.scenario.disturbance
-    spec, g, cparams, stats = prep.spec, prep.gains, prep.cparams, prep.stats
-    dt, n_steps, stochastic = prep.dt, prep.n_steps, prep.stochastic
+    return scenario
 
-    info = inspect_fmu(fmu_path, map_path, validation=fmu_validation)
-    md = info.model_description
+
+def _run_loop(info, prep, n_diag: int):
+    """The closed loop with the FMU: ``(outs, trues, timing)``, one row per control step
+    (the compiled step's outputs; the FMU's true theta, omega, p1, p2, motor speed)."""
+    import fmpy
+
+    rig, reference, dist = prep.scenario.rig, prep.scenario.reference, prep.scenario.disturbance
+    spec, cparams = prep.spec, prep.cparams
+    dt, n_steps, stochastic = prep.dt, prep.n_steps, prep.stochastic
     delay = prep.scenario.delay_steps
     init = _compiled_init(spec, stochastic, delay)
-    diag_names = [f"ctrl_{k}" for k in spec.diagnostics(spec.init(cparams), cparams)]
-
-    n_sig = 10 + len(diag_names)
-    outs = np.full((n_steps, n_sig), np.nan)
+    outs = np.full((n_steps, 10 + n_diag), np.nan)
     trues = np.full((n_steps, len(_OUTPUT_ORDER)), np.nan)
     unzipdir = tempfile.mkdtemp(prefix="ehra-fmu-")
     plant = None
@@ -627,7 +635,7 @@ def simulate_fmu(
         fmpy.extract(info.path, unzipdir)
         plant = _Plant(info, unzipdir, dt)
         _warn_unmapped(plant.in_roles, dist, path=info.path)
-        key = jax.random.PRNGKey(int(seed))
+        key = jax.random.PRNGKey(int(prep.scenario.seed))
         carry, key_steps, tl_lf0 = init(rig, cparams, dist, key, jnp.asarray(0.0))
         step = _closed_step(spec, stochastic, delay, (rig, cparams, reference, dist))
         normals = np.asarray(_normals(key_steps, n_steps)) if stochastic else np.zeros((n_steps, 3))
@@ -680,7 +688,20 @@ def simulate_fmu(
         if plant is not None:
             plant.close()
         shutil.rmtree(unzipdir, ignore_errors=True)
+    timing = {
+        "loop_us_per_step": 1e6 * loop_s / n_steps,
+        "fmu_us_per_step": 1e6 * fmu_s / n_steps,
+        "ehra_us_per_step": 1e6 * (loop_s - fmu_s) / n_steps,
+        "compile_s": compile_s,
+    }
+    return outs, trues, timing
 
+
+def _fmu_result(info, prep, diag_names, outs, trues, timing):
+    """The :class:`ehra.sim.Result` of a run with the FMU: signals, scores, health, meta."""
+    sc = prep.scenario
+    rig, dt, n_steps, duration = sc.rig, prep.dt, prep.n_steps, sc.duration
+    md = info.model_description
     times = np.arange(n_steps) * dt
     signals = {
         "t": times,
@@ -705,9 +726,8 @@ def simulate_fmu(
     metrics = met.from_signals(
         times, signals["ref"], signals["theta"], signals["u"], power, float(rig.drive.speed_limit), dt, float(duration)
     )
-    store_every = prep.scenario.store_every
-    meta = run_meta(rig, spec, g, _FmuPlantTag(f"fmu:{md.modelName}"), reference, dist, duration, dt, store_every, delay,
-                 seed=int(seed))
+    meta = run_meta(rig, prep.spec, prep.gains, _FmuPlantTag(f"fmu:{md.modelName}"), sc.reference, sc.disturbance,
+                    duration, dt, sc.store_every, sc.delay_steps, seed=int(sc.seed))
     fmap = info.fmu_map
     meta["fmu"] = {
         "path": str(Path(info.path).resolve()),
@@ -724,15 +744,9 @@ def simulate_fmu(
             "tolerance": fmap.tolerance,
         },
     }
-    meta["timing"] = {
-        "loop_us_per_step": 1e6 * loop_s / n_steps,
-        "fmu_us_per_step": 1e6 * fmu_s / n_steps,
-        "ehra_us_per_step": 1e6 * (loop_s - fmu_s) / n_steps,
-        "compile_s": compile_s,
-    }
+    meta["timing"] = timing
     health = met.health_from_signals(signals, rig, float(duration))
-    if store_every > 1:  # scores and health saw every sample
-        signals = {name: v[::store_every] for name, v in signals.items()}
+    signals = {name: v[::sc.store_every] for name, v in signals.items()}  # scores and health saw every sample
     return Result(signals=signals, metrics=metrics, meta=meta, first_bad_step=-1, final_state=None, health=health)
 
 
