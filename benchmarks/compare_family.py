@@ -61,7 +61,16 @@ def run_rigs(a) -> None:
             f.write(line + "\n")
 
 
+def _verdicts(sub) -> str:
+    counts = sub.status.value_counts()
+    return ", ".join(f"{k} {v}" for k, v in counts.items())
+
+
 def table(a) -> None:
+    """Per rig: controller x case (default -> tuned held-out RMSE [mrad], mean over the
+    evaluation seeds), the tuned score with its 95 % interval and rank, the default/tuned
+    ratio of the scores and the verdicts of the tuned runs (of the default runs where they
+    differ)."""
     import pandas as pd
 
     work = Path(a.work)
@@ -71,9 +80,27 @@ def table(a) -> None:
             continue
         runs = pd.read_csv(rep / "runs.csv")
         rank = pd.read_csv(rep / "ranking.csv")
-        print(f"\n### `{name}`\n")
-        print(runs.columns.tolist() if a.columns else "", end="")
-        print(rank.to_markdown(index=False))
+        cells = pd.read_csv(rep / "cells.csv")
+        tuned, default = rank[rank.gains == "tuned"].set_index("controller"), rank[rank.gains == "default"].set_index("controller")
+        cases = list(dict.fromkeys(runs.case))
+        mean = runs.groupby(["controller", "gains", "case"]).rmse_rad.mean()
+        print(f"\n`{name}` ({', '.join(cases)}):\n")
+        print("| controller | " + " | ".join(f"{c} default -> tuned" for c in cases)
+              + " | tuned score [95 % CI] (rank) | default / tuned | verdicts tuned (default) | constraints pass, "
+                "tuned / default | feasible share |")
+        print("|---|" + "---|" * (len(cases) + 5))
+        for c in tuned.sort_values("rank").index:
+            per = " | ".join(f"{1e3 * mean[(c, 'default', k)]:.3g} -> {1e3 * mean[(c, 'tuned', k)]:.3g}" for k in cases)
+            t = tuned.loc[c]
+            ratio = default.loc[c].mean_rad / t.mean_rad
+            vt = _verdicts(runs[(runs.controller == c) & (runs.gains == "tuned")])
+            vd = _verdicts(runs[(runs.controller == c) & (runs.gains == "default")])
+            share = float(cells[cells.controller == c].feasible_share.mean())
+            mine = runs[runs.controller == c]
+            passes = "/".join(f"{int(mine[mine.gains == g].passes.sum())}" for g in ("tuned", "default"))
+            print(f"| `{c}` | {per} | {1e3 * t.mean_rad:.3g} [{1e3 * t.lo_rad:.3g}, {1e3 * t.hi_rad:.3g}] "
+                  f"({int(t['rank'])}{', ' + t.vs_next if isinstance(t.vs_next, str) else ''}) | {ratio:.2f} | "
+                  f"{vt}{'' if vd == vt else f' ({vd})'} | {passes} of {len(mine) // 2} | {share:.0%} |")
 
 
 def main(argv=None):
@@ -87,7 +114,6 @@ def main(argv=None):
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--work", default="out/compare-family")
     p.add_argument("--table", action="store_true")
-    p.add_argument("--columns", action="store_true")
     a = p.parse_args(argv)
     if a.table:
         table(a)

@@ -17,8 +17,9 @@ RK4 x 10, itself within 1.2e-10 rad of a Radau reference at rtol 1e-10:
 * whether any run's verdict changed;
 * (``--ideal-sensors``: with the encoder's quantisation and the sensor noise off, so
   that an angle difference below the 4.8e-5-rad quantum is not hidden by it);
-* the warm wall time of one batch of ``--batch`` IBSOC scenarios of ``--duration`` s
-  (the second of two calls: compilation excluded), as a ratio of the first configuration's.
+* the warm wall time of one batch of ``--batch`` IBSOC scenarios of ``--timing-duration`` s
+  (compilation excluded; the configurations interleaved, the fastest of ``--repeats``
+  rounds each), as a ratio of the first configuration's.
 
 Prints a Markdown table.
 """
@@ -61,7 +62,6 @@ def _timing(study, rig, n, duration):
     cases = ["sinusoidal"] * n
     kw = dict(seeds=list(range(n)), plant="hifi", duration=duration, signals=(), segment_steps=0)
     ref = [study.case(c).reference() for c in cases]
-    simulate_batch(rig, "ibsoc", ref, study.disturbance_obj(), **kw)  # compile
     t0 = time.perf_counter()
     simulate_batch(rig, "ibsoc", ref, study.disturbance_obj(), **kw)
     return time.perf_counter() - t0
@@ -74,6 +74,7 @@ def main(argv=None):
     p.add_argument("--controllers", default="pid,fpid,fsmc,ibsc,ibsoc,pidff")
     p.add_argument("--batch", type=int, default=64, help="IBSOC scenarios of the timing batch")
     p.add_argument("--timing-duration", type=float, default=5.0)
+    p.add_argument("--repeats", type=int, default=3, help="timing rounds (the fastest counts)")
     p.add_argument("--ideal-sensors", action="store_true",
                    help="no encoder quantisation and no sensor noise (a quantum of 4.8e-5 rad hides smaller differences)")
     a = p.parse_args(argv)
@@ -95,10 +96,9 @@ def main(argv=None):
                            np.asarray(res.status, dtype=object).astype(str))
             except Exception as exc:  # noqa: BLE001 - an unstable integrator setting is a row too
                 runs[c] = exc
-        wall = _timing(study, rig, a.batch, a.timing_duration)
         if base is None:
-            base = (runs, wall)
-        row = {"config": f"{method.upper()} x {sub}", "wall": wall / base[1]}
+            base = (runs, None)
+        row = {"config": f"{method.upper()} x {sub}", "rig": rig}
         d_th, d_p, d_rmse, d_nare, changed, failed = 0.0, 0.0, 0.0, 0.0, [], []
         for c in ctrls:
             if isinstance(runs[c], Exception):
@@ -118,7 +118,17 @@ def main(argv=None):
         row.update(d_theta=d_th, d_p=d_p, d_rmse=d_rmse, d_nare=d_nare, changed="; ".join(changed) or "none",
                    failed=", ".join(failed) or "none")
         rows.append(row)
-        print(row, flush=True)
+        print({k: v for k, v in row.items() if k != "rig"}, flush=True)
+    # timing: the configurations interleaved, the fastest of --repeats rounds each (the
+    # machine is shared: a ratio within one round, not across the accuracy runs above)
+    walls = {r["config"]: [] for r in rows}
+    for r in rows:
+        _timing(study, r["rig"], a.batch, a.timing_duration)  # compile every program first
+    for _ in range(a.repeats):
+        for r in rows:
+            walls[r["config"]].append(_timing(study, r["rig"], a.batch, a.timing_duration))
+    for r in rows:
+        r["wall"] = min(walls[r["config"]]) / min(walls[rows[0]["config"]])
     print(f"\nehra-paper-v1 protocol, {a.duration:g} s, controllers {', '.join(ctrls)} (default gains), hifi plant, "
           f"{'ideal sensors' if a.ideal_sensors else 'the rig sensors (quantised, noisy)'};"
           f" timing: {a.batch} IBSOC x {a.timing_duration:g} s, warm\n")
