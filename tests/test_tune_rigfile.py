@@ -55,8 +55,8 @@ def test_the_rig_files_delay_reaches_every_tuning_run():
     st = TuneSettings(train_scenarios=2, train_duration=0.4, delay_steps=2)
     train = st.training_set(rig)
     assert [s.delay_steps for s in train] == [2, 2]
-    ev, _ = heldout_set(rig, CompareSettings(controllers=("pid",), eval_seeds=1, eval_duration=0.4, cases=("sinusoidal",),
-                                             delay_steps=2))
+    ev, _ = heldout_set(rig, CompareSettings(controllers=("pid",), eval_seeds=1, eval_duration=0.4,
+                                             cases=("sinusoidal", "multistep"), delay_steps=2))
     assert all(s.delay_steps == 2 for scen in ev.values() for s in scen)
     # the tuner's objective is the RMSE of exactly these runs, delay included
     ev_pop = evaluate_population("pid", [{}], train, rig, duration=0.4, constraints=Constraints(delay_scenarios=0))
@@ -64,10 +64,12 @@ def test_the_rig_files_delay_reaches_every_tuning_run():
     np.testing.assert_allclose(ev_pop.rmse[0], single, rtol=1e-12)
     undelayed = [simulate(dataclasses.replace(s, controller="pid", delay_steps=0)).metrics["rmse_rad"] for s in train]
     assert not np.allclose(single, undelayed, rtol=1e-6)  # the delay changes the runs
+    # the held-out cases run as one batch (references of two kinds): each row is its single run
     df = evaluate_heldout("pid", {"default": make_gains(get_controller("pid"), {})}, ev, rig, duration=0.4)
-    s0 = ev["sinusoidal"][0]
-    assert df.rmse_rad.iloc[0] == pytest.approx(simulate(dataclasses.replace(s0, controller="pid")).metrics["rmse_rad"],
-                                                rel=1e-12)
+    assert df.case.tolist() == ["sinusoidal", "multistep"]
+    for case, row in zip(df.case, df.itertuples()):
+        one = simulate(dataclasses.replace(ev[case][0], controller="pid")).metrics["rmse_rad"]
+        assert row.rmse_rad == pytest.approx(one, rel=1e-11)
 
 
 def test_tune_follows_the_rig_files_reference_and_judges_it_held_out(tmp_path, capsys):

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple, Sequence
 
+import jax
 import numpy as np
 
 from ..controllers import get_controller, make_gains
@@ -293,32 +294,39 @@ def evaluate_heldout(controller, gain_sets: dict, evaluation: dict, rig, *, plan
     Returns
     -------
     pandas.DataFrame
-        One row per (gains, case, seed): ``rmse_rad``, ``nare_pct``, ``status``, ``reason``.
-        One batch per case (members: gain sets x seeds).
+        One row per (case, gains, seed): ``rmse_rad``, ``nare_pct``, ``status``, ``passes``,
+        ``reason``. One batch per disturbance structure (members: gain sets x cases x
+        seeds; the study cases share one), each member equal to its single run.
     """
     import pandas as pd
 
     spec = get_controller(controller)
     names = list(gain_sets)
-    rows = []
+    # one batch (one compiled program) per disturbance structure: the study cases share
+    # theirs, their references of different kinds held as one Switched structure
+    groups: dict = {}
     for case, scen in evaluation.items():
-        n = len(scen)
+        groups.setdefault(jax.tree.structure(scen[0].disturbance), []).append(case)
+    out = {}  # (case, gains, seed index) -> (rmse, nare, status, reason)
+    for cases in groups.values():
+        scen = [s for c in cases for s in evaluation[c]]
         res = simulate_batch(_members(spec, rig, scen, [gain_sets[k] for k in names], plant, duration))
         reasons, _ = violations(res, rig, constraints)
         status = run_status(res)
         for j, name in enumerate(names):
-            for i, s in enumerate(scen):
-                k = j * n + i
-                rows.append(
-                    {
-                        "gains": name,
-                        "case": case,
-                        "seed": int(s.seed),
-                        "rmse_rad": float(res.metrics["rmse_rad"][k]),
-                        "nare_pct": float(res.metrics["nare_pct"][k]),
-                        "status": str(status[k]),
-                        "passes": reasons[k] == "" and str(status[k]) == "ok",  # and it tracks
-                        "reason": reasons[k],
-                    }
-                )
+            i = 0
+            for c in cases:
+                for m in range(len(evaluation[c])):
+                    k = j * len(scen) + i
+                    out[(c, name, m)] = (float(res.metrics["rmse_rad"][k]), float(res.metrics["nare_pct"][k]),
+                                         str(status[k]), reasons[k])
+                    i += 1
+    rows = []
+    for case, scen in evaluation.items():
+        for name in names:
+            for m, s in enumerate(scen):
+                rmse, nare, st, why = out[(case, name, m)]
+                rows.append({"gains": name, "case": case, "seed": int(s.seed), "rmse_rad": rmse, "nare_pct": nare,
+                             "status": st, "passes": why == "" and st == "ok",  # and it tracks
+                             "reason": why})
     return pd.DataFrame(rows)
