@@ -46,10 +46,12 @@ from ehra.studies.sweep import load_study, parse_study, run_study  # noqa: E402
 TARGET = 10_000
 
 
-def _study(n: int, chunk: int, duration: float):
+def _study(n: int, chunk: int, duration: float, substeps: int | None = None):
     base = load_study("rig-tolerance", check_controllers=True)
     cfg = {**base.config, "controllers": ["ibsoc"], "chunk_size": chunk, "name": "montecarlo10k",
            "base": {**base.config["base"], "duration": duration}}
+    if substeps is not None:  # the cheaper integrator setting of docs/performance.md (rig.control.substeps)
+        cfg["base"]["rig"] = {**cfg["base"].get("rig", {}), "control": {"substeps": substeps}}
     cfg["n"] = n
     return parse_study(cfg, "montecarlo10k")
 
@@ -129,11 +131,19 @@ def main(argv=None) -> int:
     p.add_argument("--chunk-size", type=int, default=32)
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.add_argument("--substeps", type=int, default=None,
+                   help="RK4 substeps per control period (default the rig's 10; docs/performance.md)")
+    p.add_argument("--model-only", action="store_true",
+                   help="only the CPU-time model (no timed study): steady CPU s per scenario and the idle estimate")
     args = p.parse_args(argv)
+    if args.model_only:
+        study = _study(max(args.n, 8 * args.chunk_size), args.chunk_size, args.duration, args.substeps)
+        print(json.dumps({"substeps": args.substeps or 10, **_cpu_model(study, args.jobs)}, indent=2))
+        return 0
 
     chunk = min(args.chunk_size, args.n)
     load0 = os.getloadavg()
-    t_n, rows, failed, finish, cpu = _timed_run(_study(args.n, chunk, args.duration), args.jobs)
+    t_n, rows, failed, finish, cpu = _timed_run(_study(args.n, chunk, args.duration, args.substeps), args.jobs)
     load1 = os.getloadavg()
     res = {"measured_n": args.n, "measured_s": round(t_n, 2), "cpu_s": round(cpu, 1)}
     if args.n >= TARGET:
@@ -184,7 +194,7 @@ def main(argv=None) -> int:
     # ... but it scales each worker's start-up and compilations with the scenarios. The
     # model below separates them: one chunk of each program run twice in this process
     # (CPU seconds: the first compiles, the second is the steady cost per scenario)
-    res.update(_cpu_model(_study(args.n, chunk, args.duration), args.jobs))
+    res.update(_cpu_model(_study(args.n, chunk, args.duration, args.substeps), args.jobs))
     res.update({
         "failed_runs": failed,
         "rows": rows,

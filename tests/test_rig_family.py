@@ -103,6 +103,9 @@ def test_the_defaults_follow_the_rig(family):
     k1 = {n: float(v.k1) for n, v in g.items()}
     assert k1["heavy-soft"] < 0.5 * k1["default"]
     assert k1["light-stiff"] == pytest.approx(100.0 * design.BACKSTEPPING_S_MAX)  # faster rig: sped up, capped
+    fsmc = get_controller("fsmc")  # FSMC the same way (capped at 1 before: 26x its tuned score on light-stiff)
+    lam = {n: float(fsmc.make_params(family_rig(n), make_gains(fsmc), None).gains.lam) for n in names}
+    assert lam["light-stiff"] == pytest.approx(40.0 * design.BACKSTEPPING_S_MAX) and lam["default"] == pytest.approx(40.0)
     # a slower drive does not slow the rates down (the 25-ms drive of slow-drive, same hydraulics)
     assert k1["slow-drive"] == pytest.approx(k1["default"])
     # the pressure-innovation rate follows the leakage (10x cross-vane, a worn pump); ehra-rig-v1: 200 1/s

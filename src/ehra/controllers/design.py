@@ -423,17 +423,21 @@ IBSOC ``unstable`` (9.1 mrad, a sustained 7-100 Hz oscillation of the command) -
 2.6 mrad at ``h_p`` 998 1/s (``unstable`` still at 600); ``ehra-rig-v1`` unchanged."""
 
 BACKSTEPPING_S_MAX = 1.8
-"""Largest time scale of the IBSC / IBSOC rates (:func:`time_scale`): on a rig faster than
-``ehra-rig-v1`` (higher ``w_h`` and a shorter drive lag) they are sped up, by at most 1.8x.
-Measured on ``light-stiff`` (3-s 0.5-Hz sinusoid, ``s`` = 1.8 by its drive lag): IBSOC RMSE
-2.82 -> 1.02 mrad, IBSC 4.36 -> 1.16 mrad, both ``ok`` (IBSOC tuned: 0.70 mrad). FSMC keeps
-``s <= 1`` (its ``s^3`` switching gain was not checked above 1)."""
+"""Largest time scale of the IBSC / IBSOC and FSMC rates (:func:`time_scale`): on a rig
+faster than ``ehra-rig-v1`` (higher ``w_h`` and a shorter drive lag) they are sped up, by at
+most 1.8x. Measured on ``light-stiff`` (3-s 0.5-Hz sinusoid, ``s`` = 1.8 by its drive lag):
+IBSOC RMSE 2.82 -> 1.02 mrad, IBSC 4.36 -> 1.16 mrad, both ``ok`` (IBSOC tuned: 0.70 mrad).
+FSMC (capped at 1 before, its ``s^3`` switching gain unchecked above it), on the same rig's
+10-s held-out runs of ``ehra compare`` (paper disturbance, 2 seeds): 19.2 -> 2.11 mrad on
+the sinusoid, 27.2 -> 2.00 on the multistep, 19.4 -> 1.44 on the chirp, every run ``ok`` and
+within the tuner's constraints; its linearised loop (``design+drive``) 0.79 dB / 7.7 deg ->
+3.7 dB / 25 deg (at ``s = 1`` the rig-v1 rates sit near a limit cycle of the lighter rig)."""
 
 
 def time_scale(rig, s_max: float = 1.0) -> float:
     """Time-scaling factor ``s = min(s_max, w_h / REF_W_H, max(1, REF_TAU / (tau_drive +
-    t_delay)))`` of the model-based controllers' rates (FSMC: ``s_max = 1``; IBSC, IBSOC:
-    :data:`BACKSTEPPING_S_MAX`).
+    t_delay)))`` of the model-based controllers' rates (FSMC, IBSC, IBSOC:
+    ``s_max =`` :data:`BACKSTEPPING_S_MAX`).
 
     Their gains were tuned and justified on ``ehra-rig-v1`` (``docs/controllers-*.md``);
     on another rig every rate is multiplied by ``s`` (every gain of dimension ``1/s^n`` by
@@ -461,10 +465,11 @@ def backstepping_defaults(rig) -> dict:
 
 
 def fsmc_defaults(rig) -> dict:
-    """FSMC rule: the ``ehra-rig-v1`` values scaled by ``s`` of :func:`time_scale`: ``lam = 40 s``,
+    """FSMC rule: the ``ehra-rig-v1`` values scaled by ``s`` of :func:`time_scale` (at most
+    :data:`BACKSTEPPING_S_MAX`): ``lam = 40 s``,
     ``eta = 100 s``, ``l_d = 150 s`` [1/s], ``phi = 60 s^2`` [rad/s^2], ``k_sw = 2000 s^3``,
     ``phi_d = 20000 s^3`` [rad/s^3], ``sd_tf = 10 ms / s``, ``x3_tf = 2 ms / s``."""
-    sc = time_scale(rig)
+    sc = time_scale(rig, BACKSTEPPING_S_MAX)
     return {"lam": 40.0 * sc, "eta": 100.0 * sc, "l_d": 150.0 * sc, "phi": 60.0 * sc**2, "k_sw": 2000.0 * sc**3,
             "phi_d": 20000.0 * sc**3, "sd_tf": 1.0e-2 / sc, "x3_tf": 2.0e-3 / sc}
 
