@@ -67,6 +67,39 @@ def _timing(study, rig, n, duration):
     return time.perf_counter() - t0
 
 
+def montecarlo(n: int, substeps: int, controllers=("ibsoc",)) -> None:
+    """The rig-tolerance Monte Carlo (``n`` draws, 20 s) at the rig's 10 substeps and at
+    ``substeps``: per scenario, the verdict and the RMSE compared."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    import pandas as pd
+
+    from ehra.studies.sweep import load_study as load_sweep
+    from ehra.studies.sweep import parse_study, run_study
+
+    base = load_sweep("rig-tolerance", check_controllers=True)
+    dfs = {}
+    for sub in (10, substeps):
+        cfg = {**base.config, "controllers": list(controllers), "n": n, "chunk_size": 32, "name": f"acc-{sub}",
+               "base": {**base.config["base"], "rig": {"control": {"substeps": sub}}}}
+        out = Path(tempfile.mkdtemp(prefix="ehra-acc-"))
+        try:
+            dfs[sub] = run_study(parse_study(cfg, f"acc-{sub}"), out, jobs=1, progress=False, log=lambda m: None)
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+    a, b = (dfs[k].sort_values(["controller", "scenario"]).reset_index(drop=True) for k in (10, substeps))
+    both = (a.status == "ok") & (b.status == "ok")
+    rel = (b.rmse_rad[both] / a.rmse_rad[both] - 1).abs()
+    changed = a.status != b.status
+    print(f"rig-tolerance Monte Carlo, {n} draws x {', '.join(controllers)}, 20 s: RK4 x 10 vs RK4 x {substeps}: "
+          f"verdicts changed {int(changed.sum())} of {len(a)} "
+          f"({pd.crosstab(a.status[changed], b.status[changed]).to_dict() if changed.any() else 'none'}); "
+          f"not ok {int((a.status != 'ok').sum())} -> {int((b.status != 'ok').sum())}; "
+          f"RMSE of the runs ok in both: max relative change {rel.max():.2e}, median {rel.median():.2e}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--configs", default="rk4:10,rk4:5,rk4:4,rk4:3,rk4:2,rk2:10,rk2:5")
@@ -77,8 +110,14 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3, help="timing rounds (the fastest counts)")
     p.add_argument("--ideal-sensors", action="store_true",
                    help="no encoder quantisation and no sensor noise (a quantum of 4.8e-5 rad hides smaller differences)")
+    p.add_argument("--montecarlo", type=int, default=0, metavar="N",
+                   help="instead: the rig-tolerance Monte Carlo with N draws at 10 substeps and at --mc-substeps")
+    p.add_argument("--mc-substeps", type=int, default=5)
     a = p.parse_args(argv)
     warnings.simplefilter("ignore")  # short runs of the 100-s protocol's disturbance
+    if a.montecarlo:
+        montecarlo(a.montecarlo, a.mc_substeps)
+        return
     study = load_study("ehra-paper-v1").replace(duration=a.duration)
     configs = [(c.split(":")[0], int(c.split(":")[1])) for c in a.configs.split(",")]
     ctrls = a.controllers.split(",")

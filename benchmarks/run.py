@@ -40,6 +40,9 @@ p0_batch1000_peak_rss_gb
 montecarlo10k_s        ``benchmarks/montecarlo10k.py --jobs 2`` (10,000 IBSOC scenarios
                        of 20 s, hifi plant, rig-tolerance draws); ``--quick``: 500
                        scenarios, extrapolated to 10,000 (stated in the notes)
+montecarlo10k_substeps5_s
+                       the same with ``rig.control.substeps = 5`` (RK4 x 5, the setting
+                       offered for Monte Carlo and tuning; docs/performance.md)
 ibsoc_hifi_single_s    IBSOC on ``ehra-rig-v1``, hifi plant, 100-s sinusoidal case with
                        the study's disturbances, after compile, median of 3
 reproduce_cold_s       ``ehra reproduce`` in a subprocess with an empty compilation cache
@@ -82,6 +85,7 @@ TARGETS = {
     "p0_batch_setup_share": 0.10,
     "p0_batch1000_peak_rss_gb": 0.5,
     "montecarlo10k_s": 240.0,
+    "montecarlo10k_substeps5_s": 240.0,
     "ibsoc_hifi_single_s": 0.3,
     "p0_compile_s": 3.0,
     "reproduce_cold_s": 30.0,
@@ -396,25 +400,29 @@ def fig_p0_rss(n: int, horizon: float, out: dict, notes: dict):
 
 
 def fig_montecarlo(quick: bool, jobs: int, out: dict, notes: dict):
+    """``montecarlo10k_s`` at the rig's integrator (RK4 x 10) and
+    ``montecarlo10k_substeps5_s`` at the cheaper setting offered for Monte Carlo and tuning
+    (``rig.control.substeps = 5``; its accuracy table in docs/performance.md)."""
     n = 500 if quick else 10_000
-    cmd = [sys.executable, str(HERE / "montecarlo10k.py"), "--n", str(n), "--jobs", str(jobs)]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        out["montecarlo10k_s"] = None
-        notes["montecarlo"] = f"failed (rc {proc.returncode}): {proc.stderr.strip()[-400:]}"
-        return
-    res = json.loads(proc.stdout[proc.stdout.index("{"):])
-    out["montecarlo10k_s"] = res["montecarlo10k_s"]
-    out["montecarlo10k_cpu_s_per_scenario"] = res["cpu_s_per_scenario"]
-    # the CPU-time model (start-up and compilations once per worker, then the steady cost
-    # per scenario): what an otherwise idle machine needs; no target of its own
-    out["montecarlo10k_idle_model_s"] = res.get("idle_model_10k_s")
-    notes["montecarlo"] = (
-        f"`montecarlo10k.py --n {n} --jobs {jobs}`: {res['how']}; measured {res['measured_s']} s for {n}, "
-        f"{res['failed_runs']} failed runs, chunk size {res['chunk_size']}"
-        + (" (QUICK: extrapolated from 500 scenarios)" if quick else "")
-        + (f"; idle model: {res['idle_model_how']}" if res.get("idle_model_how") else "")
-    )
+    for key, extra in (("montecarlo10k", []), ("montecarlo10k_substeps5", ["--substeps", "5"])):
+        cmd = [sys.executable, str(HERE / "montecarlo10k.py"), "--n", str(n), "--jobs", str(jobs), *extra]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            out[f"{key}_s"] = None
+            notes[key] = f"failed (rc {proc.returncode}): {proc.stderr.strip()[-400:]}"
+            continue
+        res = json.loads(proc.stdout[proc.stdout.index("{"):])
+        out[f"{key}_s"] = res["montecarlo10k_s"]
+        out[f"{key}_cpu_s_per_scenario"] = res["cpu_s_per_scenario"]
+        # the CPU-time model (start-up and compilations once per worker, then the steady cost
+        # per scenario): what an otherwise idle machine needs; no target of its own
+        out[f"{key}_idle_model_s"] = res.get("idle_model_10k_s")
+        notes[key] = (
+            f"`montecarlo10k.py --n {n} --jobs {jobs}{' ' + ' '.join(extra) if extra else ''}`: {res['how']}; "
+            f"measured {res['measured_s']} s for {n}, {res['failed_runs']} failed runs, chunk size {res['chunk_size']}"
+            + (" (QUICK: extrapolated from 500 scenarios)" if quick else "")
+            + (f"; idle model: {res['idle_model_how']}" if res.get("idle_model_how") else "")
+        )
 
 
 def fig_ibsoc(horizon: float, out: dict, notes: dict):
