@@ -461,23 +461,7 @@ def tune(
     rig = resolve_rig(rig)
     base = make_gains(spec, base_gains) if not dataclasses.is_dataclass(base_gains) else base_gains
     scen = settings.training_set(rig)
-    # the start point is the defaults resolved on *this* rig (gains left None follow the
-    # rig: ehra.controllers.design); relative bounds are factors of these values
-    base = resolved_gains(spec, rig, base, getattr(scen[0].reference, "period", None))
-    space = {}
-    if settings.space == "rig":
-        from .rigspace import rig_space
-
-        space = rig_space(spec, rig, base)
-    fields: list[TunableField] = tunable_fields(
-        spec.gains_cls, settings.fields, dict(settings.bounds) or None, start=base, space=space
-    )
-    for f in fields:
-        v = float(getattr(base, f.name))
-        if f.of:
-            v = v / float(getattr(base, f.of)) if float(getattr(base, f.of)) > 0 else f.lo
-        if not f.lo <= v <= f.hi:
-            warnings.warn(f"start value {spec.name}.{f.name} = {v!r} lies outside [{f.lo!r}, {f.hi!r}]: clipped", stacklevel=2)
+    base, fields = _start_and_space(spec, rig, settings, base, scen)
     common = dict(base_gains=base, plant=settings.plant, duration=settings.train_duration, constraints=settings.constraints)
     fp = _fingerprint(spec, fields, settings, rig, base)
 
@@ -492,32 +476,9 @@ def tune(
         (out / "tune.json").write_text(json.dumps(fp, indent=2))
         hist_path = out / "history.parquet"
 
-    d, P = len(fields), settings.popsize
-    z0 = encode(fields, base)
-    opt = _Optimiser(z0, settings)
-    if not any(int(r["generation"]) < 0 for r in rows):
-        t0 = time.perf_counter()
-        # the defaults (as given, even outside the bounds) in a batch of the population's
-        # size: the generations' compiled program
-        ev = evaluate_population(spec, [{}] * P, scen, rig, **common)
-        ev = type(ev)(*(x[:1] for x in ev))
-        rows = _rows(-1, 0, fields, [z0], ev, time.perf_counter() - t0,
-                     values=[{f.name: float(getattr(base, f.name)) for f in fields}]) + rows
-        if hist_path is not None:
-            _write_parquet(rows, hist_path)
-    opt.note(z0, next(float(r["fitness"]) for r in rows if int(r["generation"]) < 0))
-    done = sorted({int(r["generation"]) for r in rows if int(r["generation"]) >= 0})
-    if done != list(range(len(done))):
-        raise ConfigError(f"{hist_path}: generations {done} are not consecutive")
-    zcols = [f"z_{f.name}" for f in fields]
-    for g in done:  # replay: same asks, recorded tells
-        recorded = [r for r in rows if int(r["generation"]) == g]
-        recorded.sort(key=lambda r: int(r["index"]))
-        asked = opt.ask()
-        zr = np.array([[r[c] for c in zcols] for r in recorded])
-        if zr.shape != (P, d) or not np.allclose(np.array(asked), zr, rtol=0, atol=1e-12):
-            raise ConfigError(f"{hist_path}: generation {g} does not replay (the optimiser asked other candidates)")
-        opt.tell(asked, [float(r["fitness"]) for r in recorded])
+    P = settings.popsize
+    opt = _Optimiser(encode(fields, base), settings)
+    rows, done = _score_defaults_and_replay(spec, rig, scen, common, base, fields, opt, rows, hist_path, P)
 
     bar = progress_bar(settings.budget, f"tune {spec.name}", unit="eval", initial=len(done) * P, enabled=progress)
     for g in range(len(done), settings.generations):
@@ -548,16 +509,7 @@ def tune(
             return base
         return make_gains(spec, {f.name: float(row[f.name]) for f in fields}, base=base)
 
-    acceptance, accept_rank = None, None
-    if not len(feas):
-        warnings.warn(f"no feasible gain set for {spec.name} (the defaults included): returning the defaults", stacklevel=2)
-        best_row = default_row
-    elif settings.accept_duration > 0:
-        best_row, acceptance, accept_rank = _accept(spec, rig, settings, base, fields, feas, progress)
-        if out is not None:
-            _write_parquet(acceptance.to_dict("records"), out / "acceptance.parquet")
-    else:
-        best_row = feas.iloc[0]
+    best_row, acceptance, accept_rank = _select(spec, rig, settings, base, fields, feas, default_row, out, progress)
     result = TuneResult(
         controller=spec.name,
         fields=fields,
@@ -579,6 +531,76 @@ def tune(
             f"({settings.accept_scenarios} run(s) of {settings.accept_duration:g} s; the best training candidate: "
             f"{first.reason}); lengthen the training runs (train_duration) or raise the budget", result)
     return result
+
+
+def _start_and_space(spec, rig, settings: TuneSettings, base, scen):
+    """The start point, the defaults resolved on *this* rig (gains left None follow the
+    rig: ehra.controllers.design; relative bounds are factors of these values), and the
+    tunable fields of the search space (warning where the start lies outside them)."""
+    base = resolved_gains(spec, rig, base, getattr(scen[0].reference, "period", None))
+    space = {}
+    if settings.space == "rig":
+        from .rigspace import rig_space
+
+        space = rig_space(spec, rig, base)
+    fields: list[TunableField] = tunable_fields(
+        spec.gains_cls, settings.fields, dict(settings.bounds) or None, start=base, space=space
+    )
+    for f in fields:
+        v = float(getattr(base, f.name))
+        if f.of:
+            v = v / float(getattr(base, f.of)) if float(getattr(base, f.of)) > 0 else f.lo
+        if not f.lo <= v <= f.hi:
+            warnings.warn(f"start value {spec.name}.{f.name} = {v!r} lies outside [{f.lo!r}, {f.hi!r}]: clipped",
+                          stacklevel=3)
+    return base, fields
+
+
+def _score_defaults_and_replay(spec, rig, scen, common, base, fields, opt, rows, hist_path, P):
+    """The defaults scored (once: generation -1) and the recorded generations replayed
+    into ``opt`` (the same asks, the recorded tells; a history that does not replay is
+    refused). Returns the rows and the generations done."""
+    z0 = encode(fields, base)
+    if not any(int(r["generation"]) < 0 for r in rows):
+        t0 = time.perf_counter()
+        # the defaults (as given, even outside the bounds) in a batch of the population's
+        # size: the generations' compiled program
+        ev = evaluate_population(spec, [{}] * P, scen, rig, **common)
+        ev = type(ev)(*(x[:1] for x in ev))
+        rows = _rows(-1, 0, fields, [z0], ev, time.perf_counter() - t0,
+                     values=[{f.name: float(getattr(base, f.name)) for f in fields}]) + rows
+        if hist_path is not None:
+            _write_parquet(rows, hist_path)
+    opt.note(z0, next(float(r["fitness"]) for r in rows if int(r["generation"]) < 0))
+    done = sorted({int(r["generation"]) for r in rows if int(r["generation"]) >= 0})
+    if done != list(range(len(done))):
+        raise ConfigError(f"{hist_path}: generations {done} are not consecutive")
+    zcols = [f"z_{f.name}" for f in fields]
+    for g in done:  # replay: same asks, recorded tells
+        recorded = [r for r in rows if int(r["generation"]) == g]
+        recorded.sort(key=lambda r: int(r["index"]))
+        asked = opt.ask()
+        zr = np.array([[r[c] for c in zcols] for r in recorded])
+        if zr.shape != (P, len(fields)) or not np.allclose(np.array(asked), zr, rtol=0, atol=1e-12):
+            raise ConfigError(f"{hist_path}: generation {g} does not replay (the optimiser asked other candidates)")
+        opt.tell(asked, [float(r["fitness"]) for r in recorded])
+    return rows, done
+
+
+def _select(spec, rig, settings: TuneSettings, base, fields, feas, default_row, out, progress: bool):
+    """The gain set a tuning returns: ``(row, acceptance table, its rank)``; the defaults
+    (with a warning) when nothing was feasible, the best feasible candidate that passes
+    the long-horizon acceptance (``None`` when none does) or, without it, the best."""
+    if not len(feas):
+        warnings.warn(f"no feasible gain set for {spec.name} (the defaults included): returning the defaults",
+                      stacklevel=3)
+        return default_row, None, None
+    if settings.accept_duration > 0:
+        best_row, acceptance, accept_rank = _accept(spec, rig, settings, base, fields, feas, progress)
+        if out is not None:
+            _write_parquet(acceptance.to_dict("records"), out / "acceptance.parquet")
+        return best_row, acceptance, accept_rank
+    return feas.iloc[0], None, None
 
 
 def acceptance_scenarios(rig, settings: TuneSettings) -> list:
