@@ -31,6 +31,9 @@ KNOWN_GAPS = {
                         "on that plant (linearised: GM -1.4 dB; simulated with only the pump leakage and the drive "
                         "lag on: unstable) and leans on the hifi plant's nonlinear effects",
     ("slow-drive", "pid"): "as default (the same hydraulics); the 25-ms drive lag takes phase at the crossover",
+    ("heavily-loaded", "pid"): "as default, with a 10-ms drive; found when the tuner could first tune on this rig "
+                               "(its training load steps capped within what the relief holds): tuned 11.8 mrad, "
+                               "default 44.9 mrad",
 }
 
 
