@@ -51,11 +51,11 @@ __all__ = ["training_set", "evaluation_set", "check_disjoint", "loaded_speed", "
 #: or ``ehra compare`` that gives one of them with a value other than the default is
 #: refused (:func:`rig_file_scenario`); every other key is honoured.
 NOT_FOR_TUNING = {
-    "duration": "--train-duration, --accept-duration and --eval-duration",
-    "seed": "--seed",
-    "store_every": "nothing: a tuning stores no signals",
-    "allow_infeasible": "nothing: a held-out case faster than the rig is left out and listed",
-    "fmu": "nothing: a tuning runs ehra's own plant models",
+    "duration": "the run lengths are --train-duration, --accept-duration and --eval-duration",
+    "seed": "the seed is --seed",
+    "store_every": "a tuning stores no signals",
+    "allow_infeasible": "a held-out case faster than the rig is left out and listed",
+    "fmu": "a tuning runs ehra's own plant models",
 }
 
 SPEED_SHARE = 0.5
@@ -107,7 +107,7 @@ def rig_file_scenario(table: dict, where: str) -> tuple[Scenario, bool]:
     refused with a :class:`ConfigError` naming them and what sets them instead, unless
     they hold their default value (so a run's written ``config.toml`` is accepted).
     """
-    bad = [f"{k} = {table[k]!r} (set by {opt})" for k, opt in NOT_FOR_TUNING.items()
+    bad = [f"{k} = {table[k]!r} ({why})" for k, why in NOT_FOR_TUNING.items()
            if k in table and (k == "fmu" or table[k] != DEFAULTS[k])]
     if table.get("plant") == "fmu":
         bad.append(f"plant = 'fmu' ({NOT_FOR_TUNING['fmu']})")
