@@ -52,13 +52,17 @@ def test_presets_show_prints_every_value_with_its_unit(capsys):
 
 def test_pressure_caption_follows_the_rig(tmp_path):
     from ehra.report import figures
+    from ehra.studies.cells import Cell, Traces
 
     t = np.linspace(0, 1, 11)
     for load, phrase in ((25.0, "the 25 N m load is held with P1 > P2"), (-10.0, "P2 > P1"), (0.0, "no nominal load")):
         rig = ehra.get_preset("ehra-rig-v1")
         rig = dataclasses.replace(rig, load=dataclasses.replace(rig.load, torque=load))
         study = types.SimpleNamespace(featured="pid", rig=lambda rig=rig: rig)
-        cells = [{"case": "sinusoidal", "controller": "pid", "plot": {"t": t, "p1": 0 * t + 1e6, "p2": 0 * t}}]
+        z = 0 * t
+        plot = Traces(t=t, ref=z, theta=z, u=z, motor_speed=z, p1=z + 1e6, p2=z, load_torque=z, err=z)
+        cells = [Cell(case="sinusoidal", controller="pid", learns=False, seed=0, status="ok", message="ok", metrics={},
+                      claim1={}, claim2={}, convergence={}, err_share_disturbance_freq=None, plot=plot, wall_s=0.0)]
         fig = figures._pressure(study, cells, "sinusoidal", tmp_path)
         assert phrase in fig["caption"] and "40 N m" not in fig["caption"]
 
