@@ -4,8 +4,9 @@ The plant side is ehra's own: every control period is :func:`ehra.sim.step.perio
 one order of the simulation loop (sense -> act -> delay -> advance), with the FMU
 acting: at step ``k`` the FMU's inputs (measurement and reference at ``t_k``) are set,
 ``fmi2DoStep(t_k, dt)`` runs, its output ``u`` is read, and the period senses, applies
-the transport delay and integrates the plant with it. The only thing the FMU replaces is the controller step (and
-the encoder-speed filter, which is the controller's side and inside the FMU).
+the transport delay and integrates the plant with it. The only thing the FMU replaces is
+the controller step (and the encoder-speed filter, which is the controller's side and
+inside the FMU).
 """
 
 from __future__ import annotations
