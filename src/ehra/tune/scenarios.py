@@ -66,7 +66,8 @@ LOAD_SHARE = 0.9
 ripple amplitude and three standard deviations of the noise) stays within this share of
 :func:`holding_torque` (:func:`max_load_step`)."""
 
-_TRAIN_RIPPLE_MAX = 7.5  # N m: the largest training ripple amplitude drawn (training_set)
+_TRAIN_RIPPLE = (2.5, 7.5)  # N m: the range of the training ripple amplitudes (training_set)
+_TRAIN_NOISE_STD = 1.0  # N m: the training load noise
 
 
 def holding_torque(rig) -> float:
@@ -231,7 +232,7 @@ def training_set(
     seeds = _seeds(rng, n, avoid=frozenset(_eval_seed_pool(seed)))
     out = []
     lo, hi = speed_capped_amplitude(rig, frequency, amplitude, speed_share)
-    cap = max_load_step(rig, _TRAIN_RIPPLE_MAX, 1.0)
+    cap = max_load_step(rig, _TRAIN_RIPPLE[1], _TRAIN_NOISE_STD)
     for i, s in enumerate(seeds):
         stratum = n - 1 - i  # largest amplitude first
         ref = Sine(
@@ -245,10 +246,10 @@ def training_set(
         dist = Disturbance(
             step_times=(t_on, t_off),
             step_values=(step, -step),
-            sine_amplitude=float(rng.uniform(2.5, 7.5)),
+            sine_amplitude=float(rng.uniform(*_TRAIN_RIPPLE)),
             sine_frequency=float(rng.uniform(1.0, 6.0)),
             sine_phase=float(rng.uniform(0.0, 2.0 * np.pi)),
-            noise_std=1.0,
+            noise_std=_TRAIN_NOISE_STD,
             noise_bandwidth=100.0,
             leakage_start=1.0,
             leakage_end=float(rng.uniform(1.5, 2.5)),
